@@ -1,0 +1,97 @@
+"""Command line: ``python -m mpf_ros {build-map,evaluate,bench,demo,...}``."""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from pathlib import Path
+
+from mpf_ros.core.errors import MPFError
+
+
+def _build_map(args) -> int:
+    from mpf_ros.tools.traverse import build_from_source, extractor_config
+    ecfg = extractor_config(args.methods, layer=args.layer, device=args.device,
+                            resize=args.resize, crop_bottom=args.crop_bottom)
+    store = build_from_source(Path(args.source), ecfg, metadata=args.metadata, topic=args.topic,
+                              label='build-map')
+    store.save(Path(args.output))
+    logging.getLogger('mpf_ros').info(
+        'wrote %s: %d templates, methods %s, %.0f bytes/template, network %s',
+        args.output, store.n_templates, ','.join(store.methods), store.bytes_per_template(),
+        store.network.get('identity', '-'))
+    return 0
+
+
+def _evaluate(args) -> int:
+    from mpf_ros.tools.evaluate import main
+    return main(args)
+
+
+def _bench(args) -> int:
+    from mpf_ros.tools.bench import main
+    return main(args)
+
+
+def _demo(args) -> int:
+    from mpf_ros.tools.demo import main
+    return main(args)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog='python -m mpf_ros',
+                                     description='Multi-Process Fusion visual place recognition')
+    parser.add_argument('-v', '--verbose', action='store_true', help='debug logging')
+    sub = parser.add_subparsers(dest='command', required=True)
+
+    p = sub.add_parser('build-map', help='build a template store from a reference traverse')
+    p.add_argument('source', type=Path, help='image folder (sorted names) or rosbag2 bag')
+    p.add_argument('-o', '--output', type=Path, required=True, help='map file to write (.npz)')
+    p.add_argument('--methods', default='sad,hog,cnn,cnnd')
+    p.add_argument('--metadata', type=Path, help='CSV with timestamp and x,y or lat,lon')
+    p.add_argument('--topic', help='image topic when the source is a bag')
+    p.add_argument('--layer', type=int, help='EfficientNet-Lite0 block for CNN/CNN-D')
+    p.add_argument('--device', choices=['cpu', 'cuda'])
+    p.add_argument('--resize', choices=['pil-lanczos', 'area'])
+    p.add_argument('--crop-bottom', type=int)
+    p.add_argument('--preset', default='paper', help='accepted for symmetry with evaluate')
+    p.set_defaults(func=_build_map)
+
+    from mpf_ros.tools.evaluate import add_arguments
+    p = sub.add_parser('evaluate', help='match a query traverse and score it against ground '
+                       'truth')
+    add_arguments(p)
+    p.set_defaults(func=_evaluate)
+
+    from mpf_ros.tools.bench import add_arguments as bench_args
+    p = sub.add_parser('bench', help='time extraction and matching on this machine')
+    bench_args(p)
+    p.set_defaults(func=_bench)
+
+    from mpf_ros.tools.demo import add_arguments as demo_args
+    p = sub.add_parser('demo', help='run the whole pipeline on the built-in demo route')
+    demo_args(p)
+    p.set_defaults(func=_demo)
+
+    try:
+        from mpf_ros.bags import add_commands
+    except ImportError:
+        pass
+    else:
+        add_commands(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format='%(levelname)s %(name)s: %(message)s')
+    try:
+        return int(args.func(args) or 0)
+    except MPFError as err:
+        print(f'error: {err}', file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130

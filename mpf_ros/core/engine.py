@@ -1,0 +1,179 @@
+"""The MPF engine: distances -> observations -> fused emission -> dynamic-length Viterbi.
+
+Streaming (``MPFEngine.step``, one frame at a time over a ring buffer of ``s_max`` emission
+columns) and batch (``run_batch``) share one code path, so they give identical results.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterable, Mapping
+
+import numpy as np
+
+from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.errors import ConfigError, MapCompatibilityError
+from mpf_ros.core.fusion import RULES
+from mpf_ros.core.hmm import column_quality, normalise_observation, ratio_at, viterbi
+from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
+from mpf_ros.core.methods.hog import HOGMatcher
+from mpf_ros.core.methods.sad import SADMatcher
+
+NOT_LOCALIZED = 'not_localized'
+LOCALIZED = 'localized'
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    """The answer for one query frame.
+
+    Attributes
+    ----------
+    frame : index of the query frame in the traverse (0-based).
+    status : ``'localized'``, or ``'not_localized'`` before ``s_min`` frames have arrived
+        (then ``template`` is -1 and ``quality`` is NaN).
+    template : matched template index, the Viterbi state of the newest frame.
+    quality : sequence quality (REFERENCE.md section 3): the mean over the path of
+        ``value at the path / largest value outside +-R``; LOWER is better.
+    accepted : ``quality <= accept_threshold``.
+    sequence_length : tau, the number of frames the Viterbi ran over.
+    vote_weights : per method, the fraction of the tau frames of the sequence whose emission
+        used that method (1.0 everywhere without fusion; MPF drops one method per frame).
+    path : the Viterbi path over the sequence, oldest first.
+    """
+
+    frame: int
+    status: str
+    template: int = -1
+    quality: float = float('nan')
+    accepted: bool = False
+    sequence_length: int = 0
+    vote_weights: Mapping[str, float] = field(default_factory=dict)
+    path: tuple[int, ...] = ()
+
+    @property
+    def localized(self) -> bool:
+        return self.status == LOCALIZED
+
+
+def build_matchers(descriptors: Mapping[str, np.ndarray], methods: Iterable[str],
+                   cnnd_grid: tuple[int, int] | None = None, hog_storage: str = 'int8'):
+    """Distance functions over the reference descriptors, one per method (in ``methods`` order).
+    """
+    out = {}
+    for m in methods:
+        if m not in descriptors:
+            raise MapCompatibilityError(
+                f'method {m!r} requested but the map holds only {sorted(descriptors)}')
+        t = descriptors[m]
+        if m == 'sad':
+            out[m] = SADMatcher(t)
+        elif m == 'hog':
+            out[m] = HOGMatcher(t, hog_storage)
+        elif m == 'cnn':
+            out[m] = CNNMatcher(t)
+        elif m == 'cnnd':
+            if cnnd_grid is None:
+                raise MapCompatibilityError('cnnd needs the feature-map grid size of the map')
+            out[m] = CNNDMatcher(t, cnnd_grid)
+    return out
+
+
+class MPFEngine:
+    """Streaming MPF over N templates.
+
+    Parameters
+    ----------
+    n_templates : N.
+    config : engine parameters; ``config.methods`` fixes the order of the distance vectors.
+    """
+
+    def __init__(self, n_templates: int, config: EngineConfig) -> None:
+        if n_templates < 1:
+            raise ConfigError(f'the map must hold at least one template, got {n_templates}')
+        self.config = config
+        self.n = int(n_templates)
+        self.methods = config.methods
+        self._rule = RULES[config.fusion]
+        self._emissions = np.empty((config.s_max, self.n))
+        self._keep = np.zeros((config.s_max, len(self.methods)), dtype=bool)
+        self._col_quality = np.ones(config.s_max)
+        self.reset()
+
+    def reset(self) -> None:
+        """Empty the ring buffer (a new traverse, or after a long gap)."""
+        self._count = 0
+        self._frame = -1
+
+    @property
+    def frames_seen(self) -> int:
+        return self._frame + 1
+
+    def observe(self, distances: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """Distances of one frame -> ``(emission (N,), keep mask (M,))``."""
+        cfg = self.config
+        obs = np.empty((len(self.methods), self.n))
+        for i, m in enumerate(self.methods):
+            d = distances[m]
+            if d.shape != (self.n,):
+                raise ValueError(f'{m}: expected {self.n} distances, got shape {d.shape}')
+            obs[i] = normalise_observation(d, cfg.eps, cfg.o_thresh)
+        keep = self._rule(obs, self.methods, cfg.r_window)
+        emission = np.log(obs[keep]).sum(axis=0)
+        return emission, keep
+
+    def step(self, distances: Mapping[str, np.ndarray]) -> MatchResult:
+        """Add one query frame (its ``(N,)`` distance vector per method) and match it."""
+        emission, keep = self.observe(distances)
+        return self.push(emission, keep)
+
+    def push(self, emission: np.ndarray, keep: np.ndarray) -> MatchResult:
+        cfg = self.config
+        self._frame += 1
+        slot = self._frame % cfg.s_max
+        self._emissions[slot] = emission
+        self._keep[slot] = keep
+        self._col_quality[slot] = column_quality(emission, cfg.r_window)
+        self._count = min(self._count + 1, cfg.s_max)
+        if self._count < cfg.s_min:
+            return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
+        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        em = self._emissions[order]
+        start = self.sequence_start(self._col_quality[order])
+        em = em[start:]
+        path, scores = viterbi(em, cfg.v_max, cfg.eps)
+        values = em if cfg.quality_source == 'emission' else scores
+        quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
+                                 for i in range(len(path))]))
+        kept = self._keep[order[start:]].mean(axis=0)
+        return MatchResult(
+            frame=self._frame, status=LOCALIZED, template=int(path[-1]), quality=quality,
+            accepted=quality <= cfg.accept_threshold, sequence_length=len(path),
+            vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
+            path=tuple(int(p) for p in path))
+
+    def sequence_start(self, col_quality: np.ndarray) -> int:
+        """Dynamic start (paper eqs. 5, 6) from the buffered columns' qualities, oldest first.
+
+        ``Q_i`` is column i's quality (``hmm.column_quality``); ``dQ_i = Q_i - Q_(i-1)`` for the starts ``i`` that
+        leave at least ``s_min`` frames. The sequence starts at ``argmin dQ`` when the drop is
+        large enough: ``min dQ <= -q_t`` (rule ``'drop'``, the paper's intent) or
+        ``|min dQ| >= q_t`` (rule ``'abs'``, the authors' code); else it uses every column.
+        """
+        cfg = self.config
+        last_start = col_quality.shape[0] - cfg.s_min
+        if last_start < 1:
+            return 0
+        dq = np.diff(col_quality[:last_start + 1])
+        i = int(np.argmin(dq))
+        q_roc = float(dq[i])
+        hit = q_roc <= -cfg.q_t if cfg.dynamic_rule == 'drop' else abs(q_roc) >= cfg.q_t
+        return i + 1 if hit else 0
+
+
+def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:
+    """Batch API: ``distances[m]`` is ``(n_frames, N)``; returns one result per frame."""
+    methods = config.methods
+    n_frames, n = distances[methods[0]].shape
+    engine = MPFEngine(n, config)
+    return [engine.step({m: distances[m][i] for m in methods}) for i in range(n_frames)]

@@ -1,0 +1,58 @@
+"""Multi-Process Fusion: which methods a frame's emission uses (paper section III-E).
+
+Each rule takes the methods' normalised observations of one frame, ``obs`` ``(M, N)`` in the
+order of ``methods``, and returns a keep mask ``(M,)`` bool. Rules need at least three methods
+to single one out; with fewer every method is kept.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpf_ros.core.config import CODE_RULE_PRIORITY
+
+
+def keep_all(obs: np.ndarray, methods: tuple[str, ...], r_window: int) -> np.ndarray:
+    return np.ones(obs.shape[0], dtype=bool)
+
+
+def drop_furthest_from_mean(obs: np.ndarray, methods: tuple[str, ...], r_window: int
+                            ) -> np.ndarray:
+    """Paper rule (and code until Sept 2018): each method's best template index; the method
+    whose index is furthest from the mean of those indices is dropped (first one on ties)."""
+    keep = np.ones(obs.shape[0], dtype=bool)
+    if obs.shape[0] < 3:
+        return keep
+    best = obs.argmax(axis=1).astype(np.float64)
+    keep[int(np.argmax(np.abs(best - best.mean())))] = False
+    return keep
+
+
+def vote_within_window(obs: np.ndarray, methods: tuple[str, ...], r_window: int) -> np.ndarray:
+    """The authors' code after Dec 2018: a method scores a point for every other method whose
+    best index lies within +-R of its own. All scores 0 or all M-1: keep all. Otherwise the top
+    scorer wins (ties broken in the order CNN, CNN-D, HOG, SAD) and, of the others, the one with
+    the lowest observation at the winner's best index is dropped."""
+    m = obs.shape[0]
+    keep = np.ones(m, dtype=bool)
+    if m < 3:
+        return keep
+    best = obs.argmax(axis=1)
+    close = np.abs(best[:, None] - best[None, :]) <= r_window
+    scores = close.sum(axis=1) - 1
+    if np.all(scores == 0) or np.all(scores == m - 1):
+        return keep
+    top = scores.max()
+    order = [methods.index(p) for p in CODE_RULE_PRIORITY if p in methods]
+    winner = next(i for i in order if scores[i] == top)
+    others = [i for i in range(m) if i != winner]
+    at_winner = obs[others, best[winner]]
+    keep[others[int(np.argmin(at_winner))]] = False
+    return keep
+
+
+RULES = {
+    'none': keep_all,
+    'mpf': drop_furthest_from_mean,
+    'mpf-code': vote_within_window,
+}

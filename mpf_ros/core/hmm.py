@@ -1,0 +1,105 @@
+"""The HMM pieces: observation normalisation, quality ratio and the O(N) Viterbi.
+
+Shapes: a distance vector ``D`` is ``(N,)`` over the N templates, smaller = more similar. An
+emission column ``E`` is ``(N,)`` of summed log observations, larger (closer to 0) = more likely.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def normalise_observation(d: np.ndarray, eps: float = 0.001, o_thresh: float = 0.5) -> np.ndarray:
+    """Paper eq. 2: ``O = (max D - D) / (max D - min D) - eps``, floored to ``eps`` below
+    ``o_thresh``. Returns ``(N,)`` float64 in ``[eps, 1 - eps]``, ``1 - eps`` = best template.
+
+    A flat ``D`` (max == min, or any non-finite value) carries no information: every template
+    gets ``1 - eps``, which adds the same constant to every emission (never NaN).
+    """
+    d = np.asarray(d, dtype=np.float64)
+    lo, hi = float(d.min()), float(d.max())
+    if not (np.isfinite(lo) and np.isfinite(hi)) or hi <= lo:
+        return np.full(d.shape, 1.0 - eps)
+    o = (hi - d) / (hi - lo) - eps
+    o[o < o_thresh] = eps
+    return o
+
+
+def column_quality(e: np.ndarray, r_window: int) -> float:
+    """Quality of one column (paper section III-D): ``max(E) / max(E outside +-R of argmax)``.
+
+    Values are logs (<= 0), so a SMALL ratio means a distinctive best match. Returns 1.0 when
+    nothing lies outside the window.
+    """
+    return ratio_at(e, int(np.argmax(e)), r_window)
+
+
+def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
+    """``e[k] / max(e outside [k - R, k + R])``; 1.0 if that outside set is empty."""
+    n = e.shape[0]
+    lo, hi = max(0, k - r_window), min(n, k + r_window + 1)
+    outside = -np.inf
+    if lo > 0:
+        outside = float(e[:lo].max())
+    if hi < n:
+        outside = max(outside, float(e[hi:].max()))
+    if not np.isfinite(outside) or outside == 0.0:
+        return 1.0
+    return float(e[k] / outside)
+
+
+def viterbi_step(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """One max-plus step with the banded transition of eq. 3, in O(N * v_max).
+
+    ``best[k] = max(max_{j in [k - v_max, k]} prev[j], max_j prev[j] + log_eps)`` and the
+    argmax ``j`` (the smallest index among ties, exactly as the dense form's ``argmax``).
+    """
+    n = prev.shape[0]
+    best = prev.copy()
+    idx = np.arange(n)
+    arg = idx.copy()
+    for d in range(1, min(v_max, n - 1) + 1):
+        better = prev[:-d] >= best[d:]
+        np.copyto(best[d:], prev[:-d], where=better)
+        np.copyto(arg[d:], idx[:-d], where=better)
+    g = int(np.argmax(prev))
+    jump = prev[g] + log_eps
+    take = jump > best
+    tie = jump == best
+    arg = np.where(take | (tie & (g < arg)), g, arg)
+    best = np.where(take, jump, best)
+    return best, arg
+
+
+def viterbi_step_dense(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np.ndarray, np.ndarray]:
+    """The same step with the dense ``(N, N)`` transition matrix (the authors' form; tests)."""
+    n = prev.shape[0]
+    j = np.arange(n)[:, None]
+    k = np.arange(n)[None, :]
+    t = np.where((k - j >= 0) & (k - j <= v_max), 0.0, log_eps)
+    m = prev[:, None] + t
+    return m.max(axis=0), m.argmax(axis=0)
+
+
+def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Viterbi without a prior over ``emissions`` ``(tau, N)`` (oldest first).
+
+    Returns ``(path, scores)``: ``path`` ``(tau,)`` template indices (``path[-1]`` is the match
+    of the newest frame), ``scores`` ``(tau, N)`` accumulated log scores.
+    """
+    tau, n = emissions.shape
+    log_eps = float(np.log(eps))
+    step = viterbi_step_dense if dense else viterbi_step
+    scores = np.empty((tau, n))
+    back = np.empty((max(tau - 1, 0), n), dtype=np.int64)
+    scores[0] = emissions[0]
+    for i in range(1, tau):
+        best, arg = step(scores[i - 1], v_max, log_eps)
+        scores[i] = best + emissions[i]
+        back[i - 1] = arg
+    path = np.empty(tau, dtype=np.int64)
+    path[-1] = int(np.argmax(scores[-1]))
+    for i in range(tau - 1, 0, -1):
+        path[i - 1] = back[i - 1, path[i]]
+    return path, scores

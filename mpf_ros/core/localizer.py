@@ -1,0 +1,96 @@
+"""The whole per-frame pipeline over a loaded map: image -> descriptors -> distances -> match.
+
+This is what the ROS node wraps; it is also what ``evaluate`` runs, so the two agree.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Mapping
+
+import numpy as np
+
+from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.engine import MatchResult, MPFEngine, build_matchers
+from mpf_ros.core.errors import MapCompatibilityError
+from mpf_ros.core.extractor import Descriptors, FeatureExtractor
+from mpf_ros.core.seqslam import SeqSLAMConfig, SeqSLAMEngine
+from mpf_ros.core.store import TemplateStore
+
+
+class Localizer:
+    """Matches query frames against a ``TemplateStore``.
+
+    Parameters
+    ----------
+    store : the reference map.
+    config : engine parameters; ``config.methods`` must be held by the map.
+    device : ``'cpu'`` or ``'cuda'`` for the CNN (the map's own value otherwise).
+    extractor : an existing extractor to share (it is checked against the map).
+    baseline : ``'seqslam'`` runs the SeqSLAM baseline instead of MPF.
+    hog_storage : ``'int8'`` (fast, default) or ``'float32'`` (exact) HOG matching.
+    load_extractor : build the feature extractor (the CNN) now; with False it is built on the
+        first ``process`` call (descriptor-only use, as ``evaluate`` on stored descriptors).
+    """
+
+    def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,
+                 extractor: FeatureExtractor | None = None, baseline: str | None = None,
+                 hog_storage: str = 'int8', load_extractor: bool = True) -> None:
+        self.store = store
+        self.config = config
+        methods = ('sad',) if baseline == 'seqslam' else config.methods
+        missing = [m for m in methods if m not in store.descriptors]
+        if missing:
+            raise MapCompatibilityError(
+                f'the map holds methods {list(store.methods)}, but {missing} were requested')
+        self.methods = methods
+        self._device = device
+        self.extractor = None
+        if extractor is not None or load_extractor:
+            self.load_extractor(extractor)
+        self.matchers = build_matchers(store.descriptors, methods, store.cnnd_grid, hog_storage)
+        if baseline == 'seqslam':
+            self.engine = SeqSLAMEngine(store.n_templates, SeqSLAMConfig())
+        elif baseline:
+            raise MapCompatibilityError(f"baseline: expected 'seqslam', got {baseline!r}")
+        else:
+            self.engine = MPFEngine(store.n_templates, config)
+        self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}
+
+    def load_extractor(self, extractor: FeatureExtractor | None = None) -> FeatureExtractor:
+        """Build (or adopt) the feature extractor and check it against the map."""
+        if extractor is None:
+            ecfg = dataclasses.replace(self.store.extractor, methods=self.methods)
+            if self._device:
+                ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn,
+                                                                         device=self._device))
+            extractor = FeatureExtractor(ecfg)
+        self.store.check_compatible(extractor.config, extractor.network_identity() or None,
+                                    self.methods)
+        self.extractor = extractor
+        return extractor
+
+    def reset(self) -> None:
+        """Start a new traverse: empty the sequence buffer and the CNN running statistics."""
+        self.engine.reset()
+        for m in self.matchers.values():
+            m.reset()
+
+    def distances(self, desc: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return {m: self.matchers[m].distances(desc[m]) for m in self.methods}
+
+    def process_descriptors(self, desc: Descriptors) -> MatchResult:
+        t0 = time.perf_counter()
+        result = self.engine.step(self.distances(desc))
+        self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
+        return result
+
+    def process(self, rgb: np.ndarray) -> MatchResult:
+        """One RGB frame ``(H, W, 3)`` uint8 -> its ``MatchResult``."""
+        if self.extractor is None:
+            self.load_extractor()
+        t0 = time.perf_counter()
+        desc = self.extractor.extract(rgb)
+        self.timing['extract_ms'] = (time.perf_counter() - t0) * 1000.0
+        return self.process_descriptors(desc)

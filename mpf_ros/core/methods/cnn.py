@@ -1,0 +1,118 @@
+"""CNN and CNN-D: two descriptors from one convolutional feature map.
+
+CNN: per channel 5 values, the global maximum and the maximum of each quadrant (quadrants
+overlap on the middle row/column when a side is odd) -> ``(5 * C,)`` float32, ordered channel
+major ``[c0: all, tl, tr, bl, br, c1: ...]``. Compared by cosine after standardisation
+(paper section III-B; see ``CNNMatcher``).
+
+CNN-D: per channel the (row, col) of the first maximum activation in row-major order ->
+``(C, 2)`` int16. Distance: mean over channels of the Euclidean distance between the two
+positions (paper eq. 1).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sparse
+
+
+def pooled_max(fmap: np.ndarray) -> np.ndarray:
+    """``fmap``: ``(C, H, W)`` -> ``(5 * C,)`` float32 (global max + 4 quadrant maxima)."""
+    _, h, w = fmap.shape
+    h0, h1 = (h + 1) // 2, h // 2
+    w0, w1 = (w + 1) // 2, w // 2
+    out = np.stack([
+        fmap.max(axis=(1, 2)),
+        fmap[:, :h0, :w0].max(axis=(1, 2)),
+        fmap[:, :h0, w1:].max(axis=(1, 2)),
+        fmap[:, h1:, :w0].max(axis=(1, 2)),
+        fmap[:, h1:, w1:].max(axis=(1, 2)),
+    ], axis=1)
+    return out.astype(np.float32).ravel()
+
+
+def argmax_coordinates(fmap: np.ndarray) -> np.ndarray:
+    """``fmap``: ``(C, H, W)`` -> ``(C, 2)`` int16 (row, col) of each channel's first maximum."""
+    c, h, w = fmap.shape
+    flat = fmap.reshape(c, h * w).argmax(axis=1)
+    return np.stack([flat // w, flat % w], axis=1).astype(np.int16)
+
+
+def _standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray:
+    safe = np.where(std > 0, std, 1.0)
+    return np.where(std > 0, (x - mean) / safe, 0.0)
+
+
+def _unit_rows(x: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.where(norm > 0, x / np.where(norm > 0, norm, 1.0), 0.0)
+
+
+class CNNMatcher:
+    """Cosine distance between standardised pooled CNN descriptors.
+
+    Standardisation as the authors' code does it (REFERENCE.md section 1): the reference map is
+    z-scored per dimension over the whole reference traverse; each query frame is z-scored with
+    the running mean and (population) standard deviation over all query frames so far, the
+    current one included. A dimension with std 0 becomes 0, so the first query frame is all
+    zeros: its distances are flat, which the normalisation treats as uninformative.
+    """
+
+    name = 'cnn'
+
+    def __init__(self, templates: np.ndarray) -> None:
+        ref = np.asarray(templates, dtype=np.float64)
+        z = _standardise(ref, ref.mean(axis=0), ref.std(axis=0))
+        self.templates = np.ascontiguousarray(_unit_rows(z), dtype=np.float32)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget the running query statistics (call at the start of a new traverse)."""
+        d = self.templates.shape[1]
+        self._count = 0
+        self._mean = np.zeros(d)
+        self._m2 = np.zeros(d)
+
+    def distances(self, desc: np.ndarray) -> np.ndarray:
+        """``desc``: ``(5C,)`` raw pooled values -> ``(N,)`` float64 cosine distances."""
+        x = np.asarray(desc, dtype=np.float64)
+        self._count += 1
+        delta = x - self._mean
+        self._mean += delta / self._count
+        self._m2 += delta * (x - self._mean)
+        std = np.sqrt(np.maximum(self._m2, 0.0) / self._count)
+        q = _unit_rows(_standardise(x, self._mean, std)).astype(np.float32)
+        return 1.0 - (self.templates @ q).astype(np.float64)
+
+
+class CNNDMatcher:
+    """Mean Euclidean distance between per-channel argmax positions (paper eq. 1).
+
+    Positions live on the ``H x W`` feature-map grid, so the distance of one channel is a
+    lookup in an ``(HW, HW)`` table; the mean over channels is then one sparse product of the
+    templates' one-hot position matrix ``(N, C * HW)`` with the query's looked-up rows. Exact.
+    """
+
+    name = 'cnnd'
+
+    def __init__(self, templates: np.ndarray, grid: tuple[int, int]) -> None:
+        pos = np.asarray(templates, dtype=np.int64)
+        n, c, _ = pos.shape
+        h, w = grid
+        self.grid = (h, w)
+        self.channels = c
+        rr, cc = np.divmod(np.arange(h * w), w)
+        self._lut = np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) / c
+        flat = (pos[:, :, 0] * w + pos[:, :, 1]) + np.arange(c)[None, :] * (h * w)
+        self._onehot = sparse.csr_matrix(
+            (np.ones(n * c), flat.ravel(), np.arange(0, n * c + 1, c)), shape=(n, c * h * w))
+
+    def reset(self) -> None:
+        """CNN-D keeps no per-traverse state."""
+
+    def distances(self, desc: np.ndarray) -> np.ndarray:
+        """``desc``: ``(C, 2)`` (row, col) positions -> ``(N,)`` float64 mean distances."""
+        pos = np.asarray(desc, dtype=np.int64)
+        h, w = self.grid
+        rows = self._lut[pos[:, 0] * w + pos[:, 1]]
+        return self._onehot @ rows.ravel()

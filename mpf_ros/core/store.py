@@ -1,0 +1,287 @@
+"""The template store: a reference map on disk.
+
+File format (``FORMAT_VERSION`` 1): an uncompressed NumPy ``.npz`` (a zip archive, every member
+CRC-checked by zip) written with ``allow_pickle=False`` and read the same way. Members:
+
+* ``header``: UTF-8 JSON as a uint8 array: ``format``, ``format_version``, ``n_templates``,
+  ``methods``, ``extractor`` (the full ``ExtractorConfig``), ``network`` (identity, weights
+  SHA-256, channels, grid), ``names``, ``position_kind``, ``source``, ``created``, and for each
+  other member its shape, dtype and SHA-256.
+* ``desc_<method>``: the descriptors, ``(N, ...)``: sad ``(N, 2048)`` uint8, hog ``(N, 6156)``
+  float32, cnn ``(N, 5C)`` float32 (raw, unstandardised), cnnd ``(N, C, 2)`` int16.
+* ``timestamps`` ``(N,)`` float64 seconds (NaN when unknown), ``positions`` ``(N, 2)`` float64
+  (x, y in metres or lat, lon in degrees; NaN when unknown).
+
+Writes go to a temporary file in the same folder, are fsynced, then renamed over the target, so
+a crash never leaves a partial file under the map's name.
+"""
+
+from __future__ import annotations
+
+import csv
+import hashlib
+import io
+import json
+import os
+import tempfile
+import time
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
+from mpf_ros.core.errors import MapCompatibilityError, MapFormatError
+
+FORMAT_NAME = 'mpf_ros.template_store'
+FORMAT_VERSION = 1
+_DTYPES = {'sad': np.uint8, 'hog': np.float32, 'cnn': np.float32, 'cnnd': np.int16}
+
+
+def _sha(a: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+@dataclass
+class TemplateStore:
+    """A reference map: per-method descriptors of N templates plus their metadata."""
+
+    extractor: ExtractorConfig
+    network: dict[str, Any]
+    descriptors: dict[str, np.ndarray]
+    names: list[str]
+    timestamps: np.ndarray
+    positions: np.ndarray | None = None
+    position_kind: str = ''
+    source: str = ''
+    created: float = field(default_factory=time.time)
+    stats: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_templates(self) -> int:
+        return len(self.names)
+
+    @property
+    def methods(self) -> tuple[str, ...]:
+        return tuple(m for m in ALL_METHODS if m in self.descriptors)
+
+    @property
+    def cnnd_grid(self) -> tuple[int, int] | None:
+        grid = self.network.get('grid')
+        return (int(grid[0]), int(grid[1])) if grid else None
+
+    def bytes_per_template(self) -> float:
+        total = sum(a.nbytes for a in self.descriptors.values())
+        return total / max(self.n_templates, 1)
+
+    def validate(self) -> None:
+        """Check internal consistency; raises ``MapFormatError``."""
+        n = self.n_templates
+        if n < 1:
+            raise MapFormatError('the map holds no templates')
+        cfg = self.extractor
+        expected = {'sad': (n, cfg.sad.width * cfg.sad.height), 'hog': (n, cfg.hog.length)}
+        channels = self.network.get('channels')
+        if channels:
+            expected['cnn'] = (n, 5 * int(channels))
+            expected['cnnd'] = (n, int(channels), 2)
+        for m, a in self.descriptors.items():
+            if m not in _DTYPES:
+                raise MapFormatError(f'unknown method {m!r} in map')
+            if a.dtype != _DTYPES[m]:
+                raise MapFormatError(f'{m}: expected dtype {np.dtype(_DTYPES[m])}, found {a.dtype}')
+            if m in expected and a.shape != expected[m]:
+                raise MapFormatError(f'{m}: expected descriptors of shape {expected[m]}, found '
+                                     f'{a.shape}')
+        if self.timestamps.shape != (n,):
+            raise MapFormatError(f'timestamps: expected shape ({n},), found '
+                                 f'{self.timestamps.shape}')
+        if self.positions is not None and self.positions.shape != (n, 2):
+            raise MapFormatError(f'positions: expected shape ({n}, 2), found '
+                                 f'{self.positions.shape}')
+
+    def check_compatible(self, extractor: ExtractorConfig, network: Mapping[str, Any] | None,
+                         methods: Sequence[str]) -> None:
+        """Refuse a query configuration that would compare unlike descriptors."""
+        missing = [m for m in methods if m not in self.descriptors]
+        if missing:
+            raise MapCompatibilityError(
+                f'the map holds methods {list(self.methods)}, but {missing} were requested')
+        mine, theirs = self.extractor.descriptor_dict(), extractor.descriptor_dict()
+        if any(m in ('cnn', 'cnnd') for m in methods):
+            keys = ['cnn', 'resize', 'crop_bottom']
+        else:
+            keys = ['resize', 'crop_bottom']
+        keys += [m for m in ('sad', 'hog') if m in methods]
+        diffs = [f'{k}: map {mine[k]} vs query {theirs[k]}' for k in keys if mine[k] != theirs[k]]
+        if diffs:
+            raise MapCompatibilityError('the map was built with other settings: ' +
+                                        '; '.join(diffs))
+        if network is not None and any(m in ('cnn', 'cnnd') for m in methods):
+            for key in ('identity', 'weights_sha256', 'channels', 'grid'):
+                if self.network.get(key) != network.get(key):
+                    raise MapCompatibilityError(
+                        f'the map was built with another network: {key} is '
+                        f'{self.network.get(key)!r} in the map, {network.get(key)!r} now')
+
+    def save(self, path: Path) -> None:
+        """Write atomically (temp file + fsync + rename)."""
+        self.validate()
+        path = Path(path)
+        arrays: dict[str, np.ndarray] = {f'desc_{m}': np.ascontiguousarray(a)
+                                         for m, a in self.descriptors.items()}
+        arrays['timestamps'] = np.asarray(self.timestamps, dtype=np.float64)
+        if self.positions is not None:
+            arrays['positions'] = np.asarray(self.positions, dtype=np.float64)
+        header = {
+            'format': FORMAT_NAME, 'format_version': FORMAT_VERSION,
+            'n_templates': self.n_templates, 'methods': list(self.methods),
+            'extractor': self.extractor.to_dict(), 'network': dict(self.network),
+            'names': list(self.names), 'position_kind': self.position_kind,
+            'source': self.source, 'created': self.created, 'stats': dict(self.stats),
+            'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
+                       for k, a in arrays.items()},
+        }
+        arrays['header'] = np.frombuffer(json.dumps(header).encode('utf-8'), dtype=np.uint8)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
+        try:
+            with os.fdopen(fd, 'wb') as f:
+                np.savez(f, allow_pickle=False, **arrays)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, path)
+        except BaseException:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+            raise
+        try:
+            dfd = os.open(path.parent, os.O_RDONLY)
+            try:
+                os.fsync(dfd)
+            finally:
+                os.close(dfd)
+        except OSError:
+            pass
+
+    @classmethod
+    def load(cls, path: Path) -> 'TemplateStore':
+        """Read and verify a map; raises ``MapFormatError`` saying what is wrong."""
+        path = Path(path)
+        if not path.is_file():
+            raise MapFormatError(f'map file {path} does not exist')
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                if 'header' not in z.files:
+                    raise MapFormatError(f'{path}: not an mpf_ros map (no header)')
+                header = json.loads(bytes(z['header']).decode('utf-8'))
+                arrays = {k: z[k] for k in z.files if k != 'header'}
+        except MapFormatError:
+            raise
+        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError,
+                UnicodeDecodeError, zipfile.LargeZipFile) as err:
+            raise MapFormatError(f'{path}: unreadable or truncated map file ({err})') from err
+        if not isinstance(header, dict) or header.get('format') != FORMAT_NAME:
+            raise MapFormatError(f'{path}: not an mpf_ros map (format {header.get("format")!r})'
+                                 if isinstance(header, dict) else f'{path}: bad header')
+        version = header.get('format_version')
+        if version != FORMAT_VERSION:
+            raise MapCompatibilityError(
+                f'{path}: map format version {version}, this mpf_ros reads version '
+                f'{FORMAT_VERSION}; rebuild the map with build-map')
+        meta = header.get('arrays', {})
+        for k, info in meta.items():
+            if k not in arrays:
+                raise MapFormatError(f'{path}: member {k!r} is missing')
+            a = arrays[k]
+            if list(a.shape) != info['shape'] or str(a.dtype) != info['dtype']:
+                raise MapFormatError(f'{path}: member {k!r} has shape {a.shape} {a.dtype}, '
+                                     f'header says {info["shape"]} {info["dtype"]}')
+            if _sha(a) != info['sha256']:
+                raise MapFormatError(f'{path}: member {k!r} is corrupted (checksum mismatch)')
+        try:
+            store = cls(
+                extractor=ExtractorConfig.from_dict(header['extractor']),
+                network=dict(header.get('network', {})),
+                descriptors={k[5:]: v for k, v in arrays.items() if k.startswith('desc_')},
+                names=list(header['names']), timestamps=arrays['timestamps'],
+                positions=arrays.get('positions'),
+                position_kind=header.get('position_kind', ''),
+                source=header.get('source', ''), created=float(header.get('created', 0.0)),
+                stats=dict(header.get('stats', {})))
+        except (KeyError, TypeError, ValueError) as err:
+            raise MapFormatError(f'{path}: inconsistent header ({err})') from err
+        store.validate()
+        return store
+
+
+def read_metadata_csv(path: Path, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray | None,
+                                                                  str]:
+    """Per-frame metadata: columns ``timestamp``, and ``x,y`` or ``lat,lon`` (all optional).
+
+    Rows match frames by a ``name``/``filename`` column when present, else by order.
+    Returns ``(timestamps (N,), positions (N, 2) or None, position_kind)``.
+    """
+    with open(path, newline='') as f:
+        rows = list(csv.DictReader(f))
+    if not rows:
+        raise MapFormatError(f'{path}: metadata CSV has no rows')
+    cols = {c.strip().lower(): c for c in rows[0].keys()}
+    key = cols.get('name') or cols.get('filename')
+    if key:
+        by_name = {Path(r[key]).name: r for r in rows}
+        try:
+            ordered = [by_name[Path(n).name] for n in names]
+        except KeyError as err:
+            raise MapFormatError(f'{path}: no metadata row for image {err}') from err
+    else:
+        if len(rows) != len(names):
+            raise MapFormatError(f'{path}: {len(rows)} metadata rows for {len(names)} images')
+        ordered = rows
+    n = len(names)
+    ts = np.full(n, np.nan)
+    if 'timestamp' in cols:
+        ts = np.array([float(r[cols['timestamp']]) for r in ordered])
+    kind = 'xy' if 'x' in cols and 'y' in cols else 'latlon' if 'lat' in cols and 'lon' in cols \
+        else ''
+    pos = None
+    if kind:
+        a, b = ('x', 'y') if kind == 'xy' else ('lat', 'lon')
+        pos = np.array([[float(r[cols[a]]), float(r[cols[b]])] for r in ordered])
+    return ts, pos, kind
+
+
+def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
+                timestamps: np.ndarray | None = None, positions: np.ndarray | None = None,
+                position_kind: str = '', source: str = '', progress=None) -> TemplateStore:
+    """Extract every frame of a reference traverse into a ``TemplateStore``."""
+    per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
+    spent = 0.0
+    for i, rgb in enumerate(frames):
+        t0 = time.perf_counter()
+        desc = extractor.extract(rgb)
+        spent += time.perf_counter() - t0
+        for m in per_method:
+            per_method[m].append(desc[m])
+        if progress is not None:
+            progress(i + 1)
+    n = len(per_method[extractor.config.methods[0]])
+    if n != len(names):
+        raise MapFormatError(f'{n} frames but {len(names)} names')
+    store = TemplateStore(
+        extractor=extractor.config, network=extractor.network_identity(),
+        descriptors={m: np.stack(v) for m, v in per_method.items()}, names=list(names),
+        timestamps=np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, float),
+        positions=positions, position_kind=position_kind, source=source,
+        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)})
+    store.validate()
+    return store
+
+
+def header_of(path: Path) -> dict[str, Any]:
+    """The JSON header of a map, without loading the descriptors (for ``info``-style tools)."""
+    with zipfile.ZipFile(path) as zf:
+        with zf.open('header.npy') as f:
+            return json.loads(bytes(np.load(io.BytesIO(f.read()), allow_pickle=False)))

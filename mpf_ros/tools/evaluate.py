@@ -1,0 +1,174 @@
+"""``python -m mpf_ros evaluate``: run a query traverse against a map and score it."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.engine import MatchResult
+from mpf_ros.core.errors import MPFError
+from mpf_ros.core.localizer import Localizer
+from mpf_ros.core.metrics import GroundTruth, read_positions_csv, summarise
+from mpf_ros.core.store import TemplateStore
+
+log = logging.getLogger('mpf_ros')
+
+
+@dataclass
+class RunOutput:
+    results: list[MatchResult]
+    match_ms: float
+    extract_ms: float
+
+
+def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineConfig,
+                       baseline: str | None = None, hog_storage: str = 'int8') -> RunOutput:
+    """Stream every query frame's stored descriptors through a ``Localizer``."""
+    loc = Localizer(ref, config, baseline=baseline, hog_storage=hog_storage,
+                    load_extractor=False)
+    ref.check_compatible(query.extractor, query.network or None, loc.methods)
+    results = []
+    t0 = time.perf_counter()
+    for i in range(query.n_templates):
+        results.append(loc.process_descriptors({m: query.descriptors[m][i] for m in loc.methods}))
+    match_ms = (time.perf_counter() - t0) * 1000.0 / max(query.n_templates, 1)
+    return RunOutput(results, match_ms, float(query.stats.get('extract_ms_mean', float('nan'))))
+
+
+def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundTruth:
+    n_q, n_r = query.n_templates, ref.n_templates
+    if args.tolerance is not None:
+        return GroundTruth.from_tolerance(n_q, n_r, args.tolerance)
+    if args.gt is None:
+        raise MPFError('give --gt FILE (query_index,reference_indices CSV or a positions CSV '
+                       'with --radius) or --tolerance N')
+    with open(args.gt) as f:
+        head = f.readline().strip().lower()
+    if head.startswith('query_index'):
+        return GroundTruth.from_csv(args.gt, n_q)
+    if args.radius is None:
+        raise MPFError(f'{args.gt} looks like a positions CSV ({head}); give --radius METRES')
+    q_pos, kind = read_positions_csv(args.gt)
+    if args.ref_positions is not None:
+        r_pos, _ = read_positions_csv(args.ref_positions)
+    elif ref.positions is not None:
+        r_pos = ref.positions
+    else:
+        raise MPFError('positions ground truth needs reference positions: --ref-positions FILE '
+                       'or a map built with --metadata')
+    return GroundTruth.from_positions(r_pos, q_pos, args.radius, kind)
+
+
+def report(results: Sequence[MatchResult], gt: GroundTruth, convention: str) -> dict:
+    templates = [r.template for r in results]
+    quality = [r.quality if r.localized else float('nan') for r in results]
+    return summarise(templates, quality, gt, convention)
+
+
+def plot_pr(curves: dict[str, dict], path: Path, title: str) -> None:
+    """A precision-recall figure (one line per run) fit for a paper."""
+    import matplotlib
+    matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+    fig, ax = plt.subplots(figsize=(4.8, 4.0), dpi=150)
+    styles = ['-', '--', '-.', ':']
+    for i, (label, summary) in enumerate(curves.items()):
+        pts = summary['pr_points']
+        r = [0.0] + [p['recall'] for p in pts]
+        p = [pts[0]['precision'] if pts else 1.0] + [p['precision'] for p in pts]
+        ax.plot(r, p, styles[i % 4], lw=1.6,
+                label=f'{label} (AUC {summary["auc"]:.2f}, F1 {summary["max_f1"]:.2f})')
+    ax.set_xlim(0, 1)
+    ax.set_ylim(0, 1.02)
+    ax.set_xlabel('Recall')
+    ax.set_ylabel('Precision')
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc='lower left')
+    fig.tight_layout()
+    fig.savefig(path)
+    plt.close(fig)
+
+
+def main(args) -> int:
+    from mpf_ros.tools.traverse import extractor_config, load_or_build
+    from mpf_ros.core.config import engine_config_from_preset
+    cfg = engine_config_from_preset(
+        args.preset, methods=args.methods, fusion=args.fusion, r_window=args.r_window,
+        s_min=args.s_min, s_max=args.s_max, q_t=args.q_t, v_max=args.v_max,
+        accept_threshold=args.accept_threshold, dynamic_rule=args.dynamic_rule,
+        quality_source=args.quality_source)
+    ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
+                            layer=args.layer, device=args.device, resize=args.resize,
+                            crop_bottom=args.crop_bottom)
+    cache = Path(args.cache) if args.cache else None
+    ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
+    query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query')
+    gt = load_ground_truth(args, ref, query)
+    out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
+    summary = report(out.results, gt, args.recall)
+    label = 'seqslam' if args.baseline else f'{",".join(cfg.methods)} fusion={cfg.fusion}'
+    summary.update({
+        'label': label, 'reference': str(args.reference), 'query': str(args.query),
+        'methods': list(cfg.methods) if not args.baseline else ['sad'],
+        'fusion': cfg.fusion, 'baseline': args.baseline, 'preset': args.preset,
+        'engine': cfg.to_dict(), 'extractor': ref.extractor.to_dict(),
+        'network': ref.network, 'hog_storage': args.hog_storage,
+        'matching_ms_per_frame': out.match_ms, 'extraction_ms_per_frame': out.extract_ms,
+        'ms_per_frame': out.match_ms + (out.extract_ms if np.isfinite(out.extract_ms) else 0.0),
+        'n_templates': ref.n_templates,
+        'matches': [{'frame': r.frame, 'template': r.template,
+                     'quality': r.quality if r.localized else None, 'accepted': r.accepted,
+                     'sequence_length': r.sequence_length, 'status': r.status}
+                    for r in out.results],
+    })
+    print(f'{label}: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  '
+          f'maxF1 {summary["max_f1"]:.3f}  R@100P {summary["recall_at_100p"]:.3f}  '
+          f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    if args.plot:
+        plot_pr({label: summary}, Path(args.plot), f'{Path(args.query).name} vs '
+                f'{Path(args.reference).name}')
+    return 0
+
+
+def add_arguments(p) -> None:
+    p.add_argument('--reference', required=True, help='reference image folder, bag or map file')
+    p.add_argument('--query', required=True, help='query image folder, bag or descriptor file')
+    p.add_argument('--gt', type=Path, help='ground truth CSV: query_index,reference_indices; '
+                   'or a positions CSV (x,y or lat,lon) with --radius')
+    p.add_argument('--tolerance', type=int, help='frame-aligned ground truth, +-N frames')
+    p.add_argument('--radius', type=float, help='metres, for a positions ground truth')
+    p.add_argument('--ref-positions', type=Path, help='reference positions CSV (x,y or lat,lon)')
+    p.add_argument('--methods', default='sad,hog,cnn,cnnd', help='comma separated subset of '
+                   'sad,hog,cnn,cnnd')
+    p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code'], default=None,
+                   help='none: sum all methods; mpf: paper rule (default); mpf-code: the '
+                   "authors' later code rule")
+    p.add_argument('--baseline', choices=['seqslam'], help='run the SeqSLAM baseline instead')
+    p.add_argument('--preset', default='paper', help='named engine preset (default paper)')
+    p.add_argument('--recall', choices=['standard', 'code'], default='standard',
+                   help='recall convention (REFERENCE.md section 5)')
+    p.add_argument('--json', type=Path, help='write the metrics as JSON')
+    p.add_argument('--plot', type=Path, help='write a precision-recall figure (PNG)')
+    p.add_argument('--topic', help='image topic when a traverse is a bag')
+    p.add_argument('--cache', help='folder to cache extracted descriptors in')
+    p.add_argument('--device', choices=['cpu', 'cuda'], help='CNN device')
+    p.add_argument('--layer', type=int, help='EfficientNet-Lite0 block for CNN/CNN-D')
+    p.add_argument('--resize', choices=['pil-lanczos', 'area'])
+    p.add_argument('--crop-bottom', type=int, help='rows removed from the bottom of each frame')
+    p.add_argument('--hog-storage', choices=['int8', 'float32'], default='int8')
+    for name, typ in (('--r-window', int), ('--s-min', int), ('--s-max', int), ('--q-t', float),
+                      ('--v-max', int), ('--accept-threshold', float)):
+        p.add_argument(name, type=typ)
+    p.add_argument('--dynamic-rule', choices=['drop', 'abs'])
+    p.add_argument('--quality-source', choices=['emission', 'viterbi'])
