@@ -55,19 +55,21 @@ def viterbi_step(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np.ndarr
     argmax ``j`` (the smallest index among ties, exactly as the dense form's ``argmax``).
     """
     n = prev.shape[0]
+    w = min(v_max, n - 1)
     best = prev.copy()
-    idx = np.arange(n)
-    arg = idx.copy()
-    for d in range(1, min(v_max, n - 1) + 1):
-        better = prev[:-d] >= best[d:]
-        np.copyto(best[d:], prev[:-d], where=better)
-        np.copyto(arg[d:], idx[:-d], where=better)
+    for d in range(1, w + 1):
+        np.maximum(best[d:], prev[:-d], out=best[d:])
+    offset = np.zeros(n, dtype=np.int64)
+    for d in range(1, w + 1):  # a larger d (smaller j) overrides: first maximum, as argmax
+        offset[d:][prev[:-d] == best[d:]] = d
+    arg = np.arange(n) - offset
     g = int(np.argmax(prev))
     jump = prev[g] + log_eps
-    take = jump > best
-    tie = jump == best
-    arg = np.where(take | (tie & (g < arg)), g, arg)
-    best = np.where(take, jump, best)
+    reach = jump >= best
+    if reach.any():
+        take = jump > best
+        arg = np.where(take | (reach & (g < arg)), g, arg)
+        best = np.where(take, jump, best)
     return best, arg
 
 

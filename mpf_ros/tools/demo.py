@@ -1,0 +1,102 @@
+"""``python -m mpf_ros demo``: the whole pipeline on the built-in demo route (no dataset needed).
+
+Builds a map from the route's reference traverse, streams the query traverse through the
+localizer frame by frame, prints a live line per second and a final summary scored against the
+route's ground truth. ``--reference/--query/--gt`` run the same on a dataset instead.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
+from mpf_ros.core.demo_route import make_demo_route
+from mpf_ros.core.extractor import FeatureExtractor
+from mpf_ros.core.localizer import Localizer
+from mpf_ros.core.metrics import GroundTruth, summarise
+from mpf_ros.core.store import build_store
+
+log = logging.getLogger('mpf_ros')
+
+
+def _frames_from_args(args):
+    if args.reference is None:
+        route = make_demo_route(args.places)
+        names_r = [f'ref{i:05d}' for i in range(len(route.reference))]
+        return route.reference, route.query, GroundTruth(route.ground_truth), names_r, 'demo'
+    from mpf_ros.tools.traverse import iter_frames
+    names_r, ref_frames, _ = iter_frames(Path(args.reference))
+    _, q_frames, _ = iter_frames(Path(args.query))
+    q_frames = list(q_frames)
+    gt = GroundTruth.from_csv(args.gt, len(q_frames)) if args.gt else \
+        GroundTruth.from_tolerance(len(q_frames), len(names_r), args.tolerance)
+    return ref_frames, q_frames, gt, names_r, str(args.query)
+
+
+def main(args) -> int:
+    cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
+    ecfg = ExtractorConfig(methods=cfg.methods)
+    t0 = time.perf_counter()
+    extractor = FeatureExtractor(ecfg)
+    ref_frames, q_frames, gt, names, label = _frames_from_args(args)
+    store = build_store(ref_frames, extractor, names, source=label)
+    if args.map:
+        store.save(Path(args.map))
+    log.info('map: %d templates (%s) built in %.1f s', store.n_templates,
+             ','.join(store.methods), time.perf_counter() - t0)
+    loc = Localizer(store, cfg, extractor=extractor)
+    results, latency = [], []
+    last_print = time.perf_counter()
+    for i, frame in enumerate(q_frames):
+        t1 = time.perf_counter()
+        r = loc.process(frame)
+        latency.append((time.perf_counter() - t1) * 1000.0)
+        results.append(r)
+        now = time.perf_counter()
+        if now - last_print >= 1.0:
+            last_print = now
+            ok = 'correct' if gt.correct(i, r.template) else 'wrong'
+            print(f'frame {i:4d}: template {r.template:4d} ({ok}) quality {r.quality:.3f} '
+                  f'{"accepted" if r.accepted else "rejected"}  seq {r.sequence_length:2d}  '
+                  f'{latency[-1]:.0f} ms', flush=True)
+    s = summarise([r.template for r in results],
+                  [r.quality if r.localized else float('nan') for r in results], gt)
+    accepted = [i for i, r in enumerate(results) if r.accepted]
+    correct_acc = sum(gt.correct(i, results[i].template) for i in accepted)
+    precision = correct_acc / len(accepted) if accepted else float('nan')
+    recall = correct_acc / max(s['n_with_match'], 1)
+    summary = {
+        'frames': len(results), 'localized': sum(r.localized for r in results),
+        'accepted': len(accepted), 'precision': precision, 'recall': recall,
+        'accept_threshold': cfg.accept_threshold, 'recall_at_1': s['recall_at_1'],
+        'auc': s['auc'], 'max_f1': s['max_f1'], 'recall_at_100p': s['recall_at_100p'],
+        'latency_ms_median': float(np.median(latency)),
+        'latency_ms_p95': float(np.percentile(latency, 95)),
+        'methods': list(cfg.methods), 'fusion': cfg.fusion,
+    }
+    print(f'summary: {summary["frames"]} frames, {summary["accepted"]} accepted matches, '
+          f'precision {precision:.3f}, recall {recall:.3f} at quality <= '
+          f'{cfg.accept_threshold}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
+          f'R@100%P {s["recall_at_100p"]:.3f}; latency median {summary["latency_ms_median"]:.1f}'
+          f' ms, p95 {summary["latency_ms_p95"]:.1f} ms')
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+def add_arguments(p) -> None:
+    p.add_argument('--places', type=int, default=240, help='length of the demo route')
+    p.add_argument('--methods', default='sad,hog,cnn,cnnd')
+    p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code'])
+    p.add_argument('--preset', default='paper')
+    p.add_argument('--reference', type=Path, help='run on a dataset: reference image folder')
+    p.add_argument('--query', type=Path, help='query image folder')
+    p.add_argument('--gt', type=Path, help='ground truth CSV for --query')
+    p.add_argument('--tolerance', type=int, default=2)
+    p.add_argument('--map', type=Path, help='also save the map built here')
+    p.add_argument('--json', type=Path, help='write the summary as JSON')

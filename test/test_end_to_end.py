@@ -1,0 +1,93 @@
+"""The whole core pipeline on the built-in demo route, the CLI, and real data when present."""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.localizer import Localizer
+from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.tools.evaluate import report, run_on_descriptors
+
+from conftest import DATA
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _score(demo_route, demo_stores, **cfg):
+    ref, query = demo_stores
+    out = run_on_descriptors(ref, query, EngineConfig(**cfg))
+    return report(out.results, GroundTruth(demo_route.ground_truth), 'standard')
+
+
+def test_core_imports_without_ros():
+    code = ('import sys, mpf_ros.core, mpf_ros.core.localizer, mpf_ros.tools.evaluate; '
+            'bad = [m for m in sys.modules if m.startswith("rclpy") or m.endswith("_msgs")]; '
+            'print(bad); sys.exit(1 if bad else 0)')
+    subprocess.run([sys.executable, '-c', code], check=True, cwd=ROOT)
+
+
+def test_fusion_beats_every_single_method_on_demo_route(demo_route, demo_stores):
+    singles = {m: _score(demo_route, demo_stores, methods=m, fusion='none')
+               for m in ('sad', 'hog', 'cnn', 'cnnd')}
+    fused = _score(demo_route, demo_stores, fusion='none')
+    mpf = _score(demo_route, demo_stores, fusion='mpf')
+    for key in ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p'):
+        assert fused[key] > max(s[key] for s in singles.values()), key
+    assert mpf['recall_at_1'] >= 0.85
+    assert mpf['auc'] > max(s['auc'] for s in singles.values())
+    assert mpf['recall_at_100p'] > 2 * max(s['recall_at_100p'] for s in singles.values())
+
+
+def test_streaming_images_equals_stored_descriptors(demo_route, demo_stores, extractor):
+    ref, query = demo_stores
+    cfg = EngineConfig(fusion='mpf')
+    offline = run_on_descriptors(ref, query, cfg).results[:40]
+    loc = Localizer(ref, cfg, extractor=extractor)
+    live = [loc.process(img) for img in demo_route.query[:40]]
+    assert [(r.template, r.quality) for r in live] == [(r.template, r.quality) for r in offline]
+    assert live[3].status == 'not_localized' and live[4].localized
+
+
+def test_evaluate_cli_json_contract(tmp_path, demo_route):
+    import cv2
+    for name, frames in (('ref', demo_route.reference[:80]), ('query', demo_route.query[:80])):
+        (tmp_path / name).mkdir()
+        for i, f in enumerate(frames):
+            cv2.imwrite(str(tmp_path / name / f'{i:04d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    gt = tmp_path / 'gt.csv'
+    gt.write_text('query_index,reference_indices\n' + ''.join(
+        f'{i},{" ".join(map(str, sorted(s)))}\n' for i, s in enumerate(demo_route.ground_truth[:80])))
+    run = [sys.executable, '-m', 'mpf_ros']
+    subprocess.run(run + ['build-map', str(tmp_path / 'ref'), '-o', str(tmp_path / 'map.npz'),
+                          '--methods', 'sad,hog'], check=True, cwd=ROOT)
+    subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
+                          str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
+                          '--fusion', 'none', '--json', str(tmp_path / 'out.json'),
+                          '--plot', str(tmp_path / 'pr.png')], check=True, cwd=ROOT)
+    out = json.loads((tmp_path / 'out.json').read_text())
+    for key in ('recall_at_100p', 'auc', 'max_f1', 'recall_at_1', 'n_queries', 'ms_per_frame',
+                'pr_points'):
+        assert key in out
+    assert out['n_queries'] == 80 and out['recall_at_1'] > 0.5
+    assert (tmp_path / 'pr.png').stat().st_size > 1000
+    bad = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'nope'), '--query',
+                                str(tmp_path / 'query'), '--tolerance', '2'],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert bad.returncode == 2 and 'does not exist' in bad.stderr
+
+
+@pytest.mark.skipif(not (DATA / 'corridor').is_dir(),
+                    reason=f'real data not found at {DATA} (shared/data is not beside the repo)')
+def test_corridor_real_data(extractor):
+    from mpf_ros.tools.traverse import build_from_source
+    ref = build_from_source(DATA / 'corridor' / 'ref', extractor.config, extractor)
+    query = build_from_source(DATA / 'corridor' / 'query', extractor.config, extractor)
+    gt = GroundTruth.from_csv(DATA / 'corridor' / 'ground_truth.csv', query.n_templates)
+    s = report(run_on_descriptors(ref, query, EngineConfig(fusion='mpf')).results, gt,
+               'standard')
+    assert s['recall_at_1'] >= 0.65

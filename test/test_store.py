@@ -1,0 +1,123 @@
+"""Template store: round trip, atomic writes and every corruption / incompatibility case."""
+
+import dataclasses
+import json
+import zipfile
+
+import numpy as np
+import pytest
+
+from mpf_ros.core.config import ExtractorConfig
+from mpf_ros.core.errors import MapCompatibilityError, MapFormatError
+from mpf_ros.core.store import TemplateStore
+
+
+def _store(n=12, channels=16):
+    rng = np.random.default_rng(0)
+    return TemplateStore(
+        extractor=ExtractorConfig(),
+        network={'identity': 'efficientnet-lite0/block10', 'weights_sha256': 'ab' * 32,
+                 'channels': channels, 'grid': [14, 14]},
+        descriptors={
+            'sad': rng.integers(0, 256, (n, 2048), dtype=np.uint8),
+            'hog': rng.random((n, 6156), dtype=np.float32),
+            'cnn': rng.random((n, 5 * channels), dtype=np.float32),
+            'cnnd': rng.integers(0, 14, (n, channels, 2)).astype(np.int16)},
+        names=[f'img{i}.png' for i in range(n)], timestamps=np.arange(n) * 0.5,
+        positions=rng.random((n, 2)), position_kind='xy', source='unit test')
+
+
+def test_round_trip(tmp_path):
+    s = _store()
+    s.save(tmp_path / 'map.npz')
+    t = TemplateStore.load(tmp_path / 'map.npz')
+    assert t.names == s.names and t.methods == s.methods and t.network == s.network
+    for m in s.descriptors:
+        np.testing.assert_array_equal(t.descriptors[m], s.descriptors[m])
+    np.testing.assert_array_equal(t.positions, s.positions)
+    assert t.extractor == s.extractor
+    assert list(tmp_path.iterdir()) == [tmp_path / 'map.npz']  # no temp file left
+
+
+def test_truncated_file_is_refused(tmp_path):
+    p = tmp_path / 'map.npz'
+    _store().save(p)
+    data = p.read_bytes()
+    for cut in (10, len(data) // 2, len(data) - 30):
+        p.write_bytes(data[:cut])
+        with pytest.raises(MapFormatError, match='truncated|unreadable|missing|corrupt'):
+            TemplateStore.load(p)
+
+
+def test_flipped_byte_is_detected(tmp_path):
+    p = tmp_path / 'map.npz'
+    _store().save(p)
+    data = bytearray(p.read_bytes())
+    data[len(data) // 3] ^= 0xFF  # inside a descriptor member
+    p.write_bytes(bytes(data))
+    with pytest.raises(MapFormatError):
+        TemplateStore.load(p)
+
+
+def test_not_a_map_and_missing_file(tmp_path):
+    with pytest.raises(MapFormatError, match='does not exist'):
+        TemplateStore.load(tmp_path / 'nope.npz')
+    p = tmp_path / 'other.npz'
+    np.savez(p, x=np.zeros(3))
+    with pytest.raises(MapFormatError, match='no header'):
+        TemplateStore.load(p)
+    p.write_text('hello')
+    with pytest.raises(MapFormatError):
+        TemplateStore.load(p)
+
+
+def test_other_format_version_is_refused(tmp_path):
+    p = tmp_path / 'map.npz'
+    _store().save(p)
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(bytes(arrays['header']))
+    header['format_version'] = 99
+    arrays['header'] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(p, **arrays)
+    with pytest.raises(MapCompatibilityError, match='version 99'):
+        TemplateStore.load(p)
+
+
+def test_incompatible_query_configuration_is_refused():
+    s = _store()
+    net = dict(s.network)
+    s.check_compatible(s.extractor, net, ('sad', 'cnn'))
+    with pytest.raises(MapCompatibilityError, match='weights_sha256'):
+        s.check_compatible(s.extractor, dict(net, weights_sha256='cd' * 32), ('cnn',))
+    other = dataclasses.replace(s.extractor, hog=dataclasses.replace(s.extractor.hog, cell=16))
+    with pytest.raises(MapCompatibilityError, match='hog'):
+        s.check_compatible(other, net, ('hog',))
+    s.check_compatible(other, net, ('sad',))  # HOG settings do not matter for SAD alone
+    s.descriptors.pop('hog')
+    with pytest.raises(MapCompatibilityError, match='requested'):
+        s.check_compatible(s.extractor, net, ('hog',))
+
+
+def test_inconsistent_shapes_are_refused(tmp_path):
+    s = _store()
+    s.descriptors['sad'] = s.descriptors['sad'][:, :100]
+    with pytest.raises(MapFormatError, match='sad'):
+        s.save(tmp_path / 'bad.npz')
+    assert not list(tmp_path.iterdir())
+
+
+def test_failed_save_keeps_previous_map(tmp_path, monkeypatch):
+    p = tmp_path / 'map.npz'
+    _store().save(p)
+    before = p.read_bytes()
+
+    def boom(*a, **k):
+        raise OSError('disk full')
+    monkeypatch.setattr(np, 'savez', boom)
+    with pytest.raises(OSError):
+        _store(n=5).save(p)
+    assert p.read_bytes() == before
+    assert list(tmp_path.iterdir()) == [p]
+    with zipfile.ZipFile(p) as zf:
+        assert zf.testzip() is None
