@@ -69,6 +69,11 @@ def build_parser() -> argparse.ArgumentParser:
     bench_args(p)
     p.set_defaults(func=_bench)
 
+    from mpf_ros.tools.table import add_arguments as table_args
+    p = sub.add_parser('table', help="the paper's Table I rows on one dataset (Markdown)")
+    table_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
+
     from mpf_ros.tools.demo import add_arguments as demo_args
     p = sub.add_parser('demo', help='run the whole pipeline on the built-in demo route')
     demo_args(p)
