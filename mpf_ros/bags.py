@@ -1,0 +1,178 @@
+"""rosbag2 tools without a ROS install (``rosbags``): make-bag, reading images and matches.
+
+``python -m mpf_ros make-bag FOLDER -o BAG`` converts an image traverse into a rosbag2 of
+sensor_msgs/Image (rgb8) that ``ros2 bag play`` on Jazzy accepts (mcap by default, sqlite3 with
+``--storage sqlite3``). ``play-bag`` (needs rclpy) publishes it; ``build-map`` and ``evaluate``
+read a bag wherever they read a folder.
+"""
+
+from __future__ import annotations
+
+import csv
+import logging
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from mpf_ros.core.errors import MPFError
+from mpf_ros.core.imageops import list_images, load_rgb
+
+log = logging.getLogger('mpf_ros')
+
+IMAGE_TYPES = ('sensor_msgs/msg/Image', 'sensor_msgs/msg/CompressedImage')
+MATCH_TYPE = 'mpf_ros_msgs/msg/Match'
+
+
+def match_msg_definition() -> str:
+    """The text of Match.msg: from the installed mpf_ros_msgs share folder or the source tree."""
+    candidates = [Path(__file__).resolve().parents[1] / 'msg_defs' / 'msg' / 'Match.msg']
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.insert(0, Path(get_package_share_directory('mpf_ros_msgs')) / 'msg' /
+                          'Match.msg')
+    except Exception:  # noqa: BLE001 - no ROS index: fall back to the source tree
+        pass
+    for c in candidates:
+        if c.is_file():
+            return c.read_text()
+    raise MPFError('Match.msg not found (install mpf_ros_msgs or run from the source tree)')
+
+
+def typestore():
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+    store = get_typestore(Stores.ROS2_JAZZY)
+    store.register(get_types_from_msg(match_msg_definition(), MATCH_TYPE))
+    return store
+
+
+def _read_stamps(path: Path, n: int) -> np.ndarray:
+    with open(path, newline='') as f:
+        rows = list(csv.DictReader(f))
+    if len(rows) != n:
+        raise MPFError(f'{path}: {len(rows)} rows for {n} images')
+    key = next((k for k in rows[0] if k.strip().lower() in ('timestamp', 'stamp', 'time')), None)
+    if key is None:
+        raise MPFError(f'{path}: expected a timestamp column, found {list(rows[0])}')
+    return np.array([float(r[key]) for r in rows])
+
+
+def make_bag(folder: Path, output: Path, topic: str = '/camera/image_raw', rate: float = 10.0,
+             timestamps: Path | None = None, storage: str = 'mcap', frame_id: str = 'camera',
+             start: float = 1_700_000_000.0) -> int:
+    """Write every image of ``folder`` (sorted names) as sensor_msgs/Image rgb8. Returns count."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    files = list_images(folder)
+    if rate <= 0:
+        raise MPFError(f'--rate must be > 0, got {rate}')
+    stamps = _read_stamps(timestamps, len(files)) if timestamps else \
+        start + np.arange(len(files)) / rate
+    if np.any(np.diff(stamps) < 0):
+        raise MPFError('timestamps must not decrease')
+    if output.exists():
+        raise MPFError(f'{output} exists already; choose a new bag path')
+    plugin = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}[storage]
+    ts = typestore()
+    Image = ts.types['sensor_msgs/msg/Image']
+    Header = ts.types['std_msgs/msg/Header']
+    Time = ts.types['builtin_interfaces/msg/Time']
+    with Writer(output, version=9, storage_plugin=plugin) as writer:
+        conn = writer.add_connection(topic, Image.__msgtype__, typestore=ts)
+        for f, t in zip(files, stamps):
+            rgb = load_rgb(f)
+            sec, nsec = int(t), int(round((t - int(t)) * 1e9))
+            if nsec >= 1_000_000_000:
+                sec, nsec = sec + 1, nsec - 1_000_000_000
+            msg = Image(header=Header(stamp=Time(sec=sec, nanosec=nsec), frame_id=frame_id),
+                        height=rgb.shape[0], width=rgb.shape[1], encoding='rgb8',
+                        is_bigendian=0, step=rgb.shape[1] * 3,
+                        data=np.ascontiguousarray(rgb).ravel())
+            writer.write(conn, sec * 1_000_000_000 + nsec,
+                         ts.serialize_cdr(msg, Image.__msgtype__))
+    log.info('wrote %s: %d images on %s (%s)', output, len(files), topic, storage)
+    return len(files)
+
+
+def image_connections(reader, topic: str | None):
+    conns = [c for c in reader.connections if c.msgtype in IMAGE_TYPES]
+    if topic:
+        conns = [c for c in conns if c.topic == topic]
+    if not conns:
+        found = sorted({(c.topic, c.msgtype) for c in reader.connections})
+        raise MPFError(f'no image topic{" " + topic if topic else ""} in the bag; found {found}')
+    topics = {c.topic for c in conns}
+    if len(topics) > 1:
+        raise MPFError(f'several image topics {sorted(topics)}: choose one with --topic')
+    return conns
+
+
+def read_bag_images(path: Path, topic: str | None = None
+                    ) -> tuple[list[str], Iterator[np.ndarray], np.ndarray]:
+    """``(names, frames, stamps)`` of a bag's image topic, in recording order."""
+    from rosbags.rosbag2 import Reader
+    from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb
+    ts = typestore()
+    with Reader(path) as reader:
+        conns = image_connections(reader, topic)
+        meta = []
+        for conn, t, raw in reader.messages(connections=conns):
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            meta.append((conn.msgtype, stamp, t))
+    names = [f'{i:06d}@{s:.6f}' for i, (_, s, _) in enumerate(meta)]
+    stamps = np.array([s for _, s, _ in meta])
+
+    def frames() -> Iterator[np.ndarray]:
+        with Reader(path) as reader:
+            for conn, _, raw in reader.messages(connections=image_connections(reader, topic)):
+                msg = ts.deserialize_cdr(raw, conn.msgtype)
+                yield image_to_rgb(msg) if conn.msgtype.endswith('/Image') else \
+                    compressed_to_rgb(msg)
+    return names, frames(), stamps
+
+
+def read_match_messages(path: Path, topic: str = '/mpf/match') -> list:
+    """Recorded mpf_ros_msgs/Match messages of a bag, in recording order."""
+    from rosbags.rosbag2 import Reader
+    ts = typestore()
+    with Reader(path) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            raise MPFError(f'no {topic} in {path}; found {[c.topic for c in reader.connections]}')
+        return [ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in
+                reader.messages(connections=conns)]
+
+
+def _make_bag_cmd(args) -> int:
+    make_bag(Path(args.folder), Path(args.output), args.topic, args.rate, args.timestamps,
+             args.storage, args.frame_id)
+    return 0
+
+
+def _play_bag_cmd(args) -> int:
+    from mpf_ros.ros.play import main
+    return main(args)
+
+
+def add_commands(sub) -> None:
+    p = sub.add_parser('make-bag', help='convert an image folder into a rosbag2 of '
+                       'sensor_msgs/Image')
+    p.add_argument('folder', type=Path)
+    p.add_argument('-o', '--output', type=Path, required=True, help='bag folder to create')
+    p.add_argument('--topic', default='/camera/image_raw')
+    p.add_argument('--rate', type=float, default=10.0, help='frames per second (default 10)')
+    p.add_argument('--timestamps', type=Path, help='CSV with a timestamp column (seconds)')
+    p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap')
+    p.add_argument('--frame-id', default='camera')
+    p.set_defaults(func=_make_bag_cmd)
+
+    p = sub.add_parser('play-bag', help="publish a bag's images (like ros2 bag play)")
+    p.add_argument('bag', type=Path)
+    p.add_argument('--topic', help='image topic in the bag (default: the only one)')
+    p.add_argument('--remap', help='publish on this topic instead')
+    p.add_argument('--rate', type=float, default=1.0, help='rate factor (1 = real time)')
+    p.add_argument('--hz', type=float, help='fixed publishing rate instead of the bag timing')
+    p.add_argument('--wait-subscribers', type=int, default=0,
+                   help='wait until this many subscribers are matched (max 30 s)')
+    p.add_argument('--reliability', choices=['reliable', 'best_effort'], default='reliable')
+    p.set_defaults(func=_play_bag_cmd)

@@ -1,0 +1,31 @@
+# One answer of the mpf_ros localizer for one camera image.
+
+# Stamp and frame_id of the image this message answers.
+std_msgs/Header header
+
+# False before S_min frames have been seen since activation (or after a reset):
+# template_index is then -1, quality NaN and accepted false.
+bool localized
+
+# Index of the matched template in the reference map (0-based), -1 when not localized.
+int32 template_index
+# The template's own identifier (its image file name or bag frame) and stamp from the map
+# (zero when the map has no timestamps).
+string template_name
+builtin_interfaces/Time template_stamp
+
+# Sequence quality score: mean over the Viterbi path of (value at the path / largest value
+# outside +-R). LOWER is better; NaN when not localized.
+float32 quality
+# quality <= the node's acceptance threshold.
+bool accepted
+# Number of frames the dynamic-length Viterbi used (S_min .. S_max).
+uint16 sequence_length
+
+# Per method (sad, hog, cnn, cnnd in use), the fraction of the sequence's frames whose
+# emission used that method (MPF drops one method per frame; 1.0 without fusion).
+string[] methods
+float32[] vote_weights
+
+# Number of the processed frame since activation (0-based).
+uint32 frame_index
