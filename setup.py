@@ -12,6 +12,9 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
+        ('share/' + package_name + '/config', ['config/localizer.yaml']),
+        ('lib/' + package_name, ['resource/lib/localizer', 'resource/lib/make_bag',
+                                 'resource/lib/play_bag']),
     ],
     python_requires='>=3.10',
     install_requires=[
@@ -24,5 +27,8 @@ setup(
     maintainer_email='mpf_ros@example.com',
     description='Visual place recognition by Multi-Process Fusion',
     license='Apache-2.0',
-    entry_points={'console_scripts': ['mpf_ros = mpf_ros.cli:main']},
+    entry_points={'console_scripts': [
+        'mpf_ros = mpf_ros.cli:main',
+        'localizer = mpf_ros.ros.localizer_node:main',
+    ]},
 )

@@ -175,4 +175,6 @@ def add_commands(sub) -> None:
     p.add_argument('--wait-subscribers', type=int, default=0,
                    help='wait until this many subscribers are matched (max 30 s)')
     p.add_argument('--reliability', choices=['reliable', 'best_effort'], default='reliable')
+    p.add_argument('--restamp', action='store_true', help='stamp each image with the time '
+                   'it is sent (for latency measurements)')
     p.set_defaults(func=_play_bag_cmd)

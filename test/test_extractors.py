@@ -64,7 +64,7 @@ def test_hog_int8_close_to_float32_and_same_ranking():
     q = t[17] + rng.random(6156, dtype=np.float32) * 0.02
     exact = HOGMatcher(t, 'float32').distances(q)
     fast = HOGMatcher(t, 'int8').distances(q)
-    assert np.abs(exact - fast).max() < 2e-3
+    assert np.abs(exact - fast).max() < 1e-3
     assert np.argmin(exact) == np.argmin(fast) == 17
 
 

@@ -1,0 +1,352 @@
+"""The ``localizer`` lifecycle node: a thin ROS layer over ``mpf_ros.core.localizer``.
+
+Lifecycle: configure loads and validates the map and the models (FAILURE with the reason
+logged; the node stays up), activate subscribes and starts publishing, deactivate stops,
+cleanup releases the map. Invalid transition requests are answered with success=false
+(guard for ros2/rclpy#1209, which otherwise kills the node).
+
+Topics: subscribes ``image_topic`` (sensor_msgs/Image or CompressedImage); publishes
+``/mpf/match`` (mpf_ros_msgs/Match, one per processed frame), ``/mpf/position``
+(geometry_msgs/PointStamped, accepted matches of a map with x/y positions), ``/mpf/fix``
+(sensor_msgs/NavSatFix, for lat/lon maps) and ``/diagnostics`` (1 Hz).
+"""
+
+from __future__ import annotations
+
+import collections
+import dataclasses
+import math
+import threading
+import time
+from typing import Any
+
+import numpy as np
+import rclpy
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
+from geometry_msgs.msg import PointStamped
+from lifecycle_msgs.srv import ChangeState
+from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rclpy.executors import ExternalShutdownException
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
+from sensor_msgs.msg import CompressedImage, Image, NavSatFix
+
+from mpf_ros.core.errors import MPFError
+from mpf_ros.core.localizer import Localizer
+from mpf_ros.core.store import TemplateStore
+from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb
+from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, validate
+
+try:
+    from mpf_ros_msgs.msg import Match
+except ImportError as err:  # pragma: no cover - depends on the install
+    raise ImportError('mpf_ros_msgs is not built: run scripts/setup_venv.sh (or colcon build '
+                      'the msg_defs package)') from err
+
+NODE_NAME = 'mpf_localizer'
+
+
+class LocalizerNode(LifecycleNode):
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(NODE_NAME, **kwargs)
+        for p in PARAMS:
+            self.declare_parameter(p.name, p.default,
+                                   ParameterDescriptor(description=p.description))
+        self.add_on_set_parameters_callback(self._on_set_parameters)
+        self._guard_lifecycle_service()
+        self._localizer: Localizer | None = None
+        self._store: TemplateStore | None = None
+        self._match_pub = self._pos_pub = self._fix_pub = self._diag_pub = None
+        self._sub = None
+        self._diag_timer = None
+        self._queue: collections.deque = collections.deque(maxlen=2)
+        self._cv = threading.Condition()
+        self._worker: threading.Thread | None = None
+        self._running = False
+        self._reset_counters()
+
+    # -- lifecycle service guard (rclpy#1209) ---------------------------------------------
+    def _guard_lifecycle_service(self) -> None:
+        service = getattr(self, '_service_change_state', None)
+        if service is None:
+            return
+        original = service.callback
+
+        def guarded(req: ChangeState.Request, resp: ChangeState.Response):
+            available = self._state_machine.available_transitions
+            ids = {t[0] for t in available}
+            labels = {t[1] for t in available}
+            ok = req.transition.label in labels if req.transition.label else \
+                req.transition.id in ids
+            state = self._state_machine.current_state[1]
+            if not ok:
+                self.get_logger().warning(
+                    f'refused transition {req.transition.label or req.transition.id!r} in state '
+                    f'{state!r}; available: {sorted(labels)}')
+                resp.success = False
+                return resp
+            try:
+                return original(req, resp)
+            except Exception as err:  # noqa: BLE001 - never let a request kill the node
+                self.get_logger().error(f'transition failed: {err}')
+                resp.success = False
+                return resp
+
+        service.callback = guarded
+
+    def _state(self) -> str:
+        return self._state_machine.current_state[1]
+
+    def _values(self) -> dict[str, Any]:
+        return {p.name: self.get_parameter(p.name).value for p in PARAMS}
+
+    def _on_set_parameters(self, params) -> SetParametersResult:
+        values = self._values()
+        for p in params:
+            if p.name not in BY_NAME:
+                continue
+            values[p.name] = p.value
+            if not BY_NAME[p.name].runtime and self._state() in ('inactive', 'active'):
+                return SetParametersResult(
+                    successful=False,
+                    reason=f'{p.name} is read on configure and cannot change while the node is '
+                    f'{self._state()}: deactivate and cleanup first')
+        try:
+            validate(values)
+        except (MPFError, ValueError, TypeError) as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        if self._localizer is not None and any(p.name == 'accept_threshold' for p in params):
+            eng = self._localizer.engine
+            eng.config = dataclasses.replace(eng.config,
+                                             accept_threshold=float(values['accept_threshold']))
+            self.get_logger().info(f'accept_threshold set to {values["accept_threshold"]}')
+        return SetParametersResult(successful=True)
+
+    # -- transitions ----------------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        values = self._values()
+        try:
+            validate(values)
+            if not values['map_path']:
+                raise MPFError('map_path is empty: set it to a map built with '
+                               '`python -m mpf_ros build-map`')
+            t0 = time.perf_counter()
+            store = TemplateStore.load(values['map_path'])
+            loc = Localizer(store, engine_config(values), device=values['device'],
+                            hog_storage=values['hog_storage'])
+        except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
+            self.get_logger().error(f'configure failed: {err}')
+            return TransitionCallbackReturn.FAILURE
+        self._store, self._localizer = store, loc
+        self._match_pub = self.create_lifecycle_publisher(Match, '/mpf/match', 10)
+        if store.positions is not None and store.position_kind == 'xy':
+            self._pos_pub = self.create_lifecycle_publisher(PointStamped, '/mpf/position', 10)
+        elif store.positions is not None and store.position_kind == 'latlon':
+            self._fix_pub = self.create_lifecycle_publisher(NavSatFix, '/mpf/fix', 10)
+        self._diag_pub = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+        self._queue = collections.deque(maxlen=int(values['queue_size']))
+        self.get_logger().info(
+            f'configured: map {values["map_path"]} ({store.n_templates} templates, methods '
+            f'{",".join(loc.methods)}, network {store.network.get("identity", "-")}), fusion '
+            f'{loc.config.fusion}, loaded in {time.perf_counter() - t0:.1f} s')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        values = self._values()
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(values['qos_depth']),
+                         reliability=ReliabilityPolicy.RELIABLE
+                         if values['qos_reliability'] == 'reliable'
+                         else ReliabilityPolicy.BEST_EFFORT)
+        msg_type = CompressedImage if values['compressed'] else Image
+        self._localizer.reset()
+        self._reset_counters()
+        self._running = True
+        self._worker = threading.Thread(target=self._work, name='mpf_worker', daemon=True)
+        self._worker.start()
+        self._sub = self.create_subscription(msg_type, values['image_topic'], self._on_image,
+                                             qos)
+        self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
+        self.get_logger().info(f'active: listening on {values["image_topic"]} '
+                               f'({msg_type.__name__}, {values["qos_reliability"]})')
+        return super().on_activate(state)
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop()
+        self.get_logger().info(f'deactivated after {self._processed} frames '
+                               f'({self._dropped} dropped, {self._rejected} rejected)')
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._release()
+        self.get_logger().info('cleaned up: map released')
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop()
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._stop()
+        self._release()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _stop(self) -> None:
+        if self._sub is not None:
+            self.destroy_subscription(self._sub)
+            self._sub = None
+        if self._diag_timer is not None:
+            self.destroy_timer(self._diag_timer)
+            self._diag_timer = None
+        with self._cv:
+            self._running = False
+            self._cv.notify_all()
+        if self._worker is not None:
+            self._worker.join(timeout=10.0)
+            self._worker = None
+
+    def _release(self) -> None:
+        for name in ('_match_pub', '_pos_pub', '_fix_pub'):
+            pub = getattr(self, name)
+            if pub is not None:
+                self.destroy_lifecycle_publisher(pub)
+                setattr(self, name, None)
+        if self._diag_pub is not None:
+            self.destroy_publisher(self._diag_pub)
+            self._diag_pub = None
+        self._localizer = None
+        self._store = None
+
+    # -- data path ------------------------------------------------------------------------
+    def _reset_counters(self) -> None:
+        self._received = self._processed = self._dropped = self._rejected = 0
+        self._latency_ms: collections.deque = collections.deque(maxlen=200)
+        self._stamp_latency_ms: collections.deque = collections.deque(maxlen=200)
+        self._window_start = time.monotonic()
+        self._window_count = 0
+
+    def _on_image(self, msg) -> None:
+        with self._cv:
+            self._received += 1
+            if len(self._queue) == self._queue.maxlen:
+                self._dropped += 1  # deque drops the oldest on append
+            self._queue.append((msg, time.monotonic()))
+            self._cv.notify()
+
+    def _work(self) -> None:
+        while True:
+            with self._cv:
+                while self._running and not self._queue:
+                    self._cv.wait(0.5)
+                if not self._running:
+                    return
+                msg, t_in = self._queue.popleft()
+            try:
+                self._process(msg, t_in)
+            except Exception as err:  # noqa: BLE001 - one bad frame must not stop the node
+                self._rejected += 1
+                self.get_logger().error(f'frame failed: {err}', throttle_duration_sec=5.0)
+
+    def _process(self, msg, t_in: float) -> None:
+        try:
+            rgb = compressed_to_rgb(msg) if isinstance(msg, CompressedImage) else image_to_rgb(msg)
+        except MPFError as err:
+            self._rejected += 1
+            self.get_logger().warning(f'skipped frame: {err} ({self._rejected} rejected so '
+                                      'far)', throttle_duration_sec=5.0)
+            return
+        loc, store = self._localizer, self._store
+        if loc is None:
+            return
+        result = loc.process(rgb)
+        out = Match()
+        out.header = msg.header
+        out.localized = result.localized
+        out.template_index = result.template
+        out.quality = float(result.quality)
+        out.accepted = bool(result.accepted)
+        out.sequence_length = int(result.sequence_length)
+        out.frame_index = int(result.frame)
+        out.methods = list(loc.methods)
+        out.vote_weights = [float(result.vote_weights.get(m, 0.0)) for m in loc.methods] \
+            if result.localized else [0.0] * len(loc.methods)
+        if result.localized:
+            out.template_name = store.names[result.template]
+            ts = float(store.timestamps[result.template])
+            if math.isfinite(ts):
+                out.template_stamp.sec = int(ts)
+                out.template_stamp.nanosec = int((ts - int(ts)) * 1e9)
+        if self._match_pub is not None:
+            self._match_pub.publish(out)
+        if result.localized and result.accepted and store.positions is not None:
+            x, y = store.positions[result.template]
+            if self._pos_pub is not None and np.isfinite([x, y]).all():
+                p = PointStamped()
+                p.header.stamp = msg.header.stamp
+                p.header.frame_id = str(self.get_parameter('map_frame').value)
+                p.point.x, p.point.y = float(x), float(y)
+                self._pos_pub.publish(p)
+            elif self._fix_pub is not None and np.isfinite([x, y]).all():
+                f = NavSatFix()
+                f.header.stamp = msg.header.stamp
+                f.header.frame_id = str(self.get_parameter('map_frame').value)
+                f.latitude, f.longitude = float(x), float(y)
+                self._fix_pub.publish(f)
+        self._processed += 1
+        self._window_count += 1
+        self._latency_ms.append((time.monotonic() - t_in) * 1000.0)
+        now = self.get_clock().now().nanoseconds * 1e-9
+        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        if stamp > 0:
+            self._stamp_latency_ms.append((now - stamp) * 1000.0)
+
+    def _publish_diagnostics(self) -> None:
+        if self._diag_pub is None:
+            return
+        now = time.monotonic()
+        rate = self._window_count / max(now - self._window_start, 1e-6)
+        self._window_start, self._window_count = now, 0
+        lat = np.array(self._latency_ms) if self._latency_ms else np.array([np.nan])
+        st = DiagnosticStatus()
+        st.name = 'mpf_ros: localizer'
+        st.hardware_id = 'camera'
+        st.level = DiagnosticStatus.OK
+        st.message = 'localizing'
+        if self._dropped:
+            st.level, st.message = DiagnosticStatus.WARN, 'dropping frames (processing slower ' \
+                'than the camera)'
+        values = {
+            'processing_rate_hz': f'{rate:.2f}',
+            'latency_ms_median': f'{np.nanmedian(lat):.1f}',
+            'latency_ms_p95': f'{np.nanpercentile(lat, 95):.1f}',
+            'frames_received': str(self._received), 'frames_processed': str(self._processed),
+            'frames_dropped': str(self._dropped), 'frames_rejected': str(self._rejected),
+            'map_templates': str(self._store.n_templates if self._store else 0),
+        }
+        if self._stamp_latency_ms:
+            values['stamp_to_publish_ms_median'] = f'{np.median(self._stamp_latency_ms):.1f}'
+        st.values = [KeyValue(key=k, value=v) for k, v in values.items()]
+        arr = DiagnosticArray()
+        arr.header.stamp = self.get_clock().now().to_msg()
+        arr.status = [st]
+        self._diag_pub.publish(arr)
+
+
+def main(args=None) -> int:
+    rclpy.init(args=args)
+    node = LocalizerNode()
+    try:
+        if node.get_parameter('autostart').value:
+            if node.trigger_configure() == TransitionCallbackReturn.SUCCESS:
+                node.trigger_activate()
+        rclpy.spin(node)
+    except (KeyboardInterrupt, ExternalShutdownException):
+        pass
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())

@@ -1,0 +1,83 @@
+"""``python -m mpf_ros play-bag BAG``: publish a bag's images in real time or at a rate factor.
+
+There is no ``ros2 bag play`` in a PyPI-wheel ROS; this does the part the localizer needs: the
+recorded CDR bytes of one image topic go out unchanged (or restamped with ``--restamp``), paced
+by the bag's receive times divided by ``--rate``, or at a fixed ``--hz``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+
+log = logging.getLogger('mpf_ros')
+
+
+def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
+         reliability='reliable', restamp=False, node=None) -> int:
+    """Publish every image message of ``bag``; returns the number published."""
+    import rclpy
+    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.serialization import deserialize_message, serialize_message
+    from rosbags.rosbag2 import Reader
+    from sensor_msgs.msg import CompressedImage, Image
+
+    from mpf_ros.bags import image_connections
+
+    if rate <= 0 or (hz is not None and hz <= 0):
+        raise ValueError('--rate and --hz must be > 0')
+    own = node is None
+    if own:
+        rclpy.init()
+        node = rclpy.create_node('mpf_play_bag')
+    try:
+        with Reader(bag) as reader:
+            conns = image_connections(reader, topic)
+            msg_type = Image if conns[0].msgtype.endswith('/Image') else CompressedImage
+            out_topic = remap or conns[0].topic
+            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE
+                             if reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT)
+            pub = node.create_publisher(msg_type, out_topic, qos)
+            deadline = time.monotonic() + 30.0
+            while pub.get_subscription_count() < wait_subscribers:
+                if time.monotonic() > deadline:
+                    raise TimeoutError(f'no {wait_subscribers} subscriber(s) on {out_topic} '
+                                       'within 30 s')
+                time.sleep(0.05)
+            count, t_bag0, t_wall0 = 0, None, time.monotonic()
+            for conn, t_ns, raw in reader.messages(connections=conns):
+                if hz is not None:
+                    due = t_wall0 + count / hz
+                else:
+                    t_bag0 = t_ns if t_bag0 is None else t_bag0
+                    due = t_wall0 + (t_ns - t_bag0) * 1e-9 / rate
+                delay = due - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                if restamp:
+                    msg = deserialize_message(bytes(raw), msg_type)
+                    msg.header.stamp = node.get_clock().now().to_msg()
+                    pub.publish(serialize_message(msg))
+                else:
+                    pub.publish(bytes(raw))
+                count += 1
+            log.info('published %d images on %s', count, out_topic)
+            time.sleep(0.2)  # let the last message leave before the publisher goes
+            return count
+    finally:
+        if own:
+            node.destroy_node()
+            rclpy.try_shutdown()
+
+
+def main(args) -> int:
+    play(args.bag, args.topic, args.remap, args.rate, args.hz, args.wait_subscribers,
+         args.reliability, getattr(args, 'restamp', False))
+    return 0
+
+
+def cli(argv=None) -> int:
+    """Entry point of the ``play_bag`` ROS executable."""
+    import sys
+    from mpf_ros.cli import main as mpf_main
+    return mpf_main(['play-bag'] + list(sys.argv[1:] if argv is None else argv))

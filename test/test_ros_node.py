@@ -1,0 +1,209 @@
+"""End to end through ROS 2, in separate processes: the installed localizer executable, lifecycle
+transitions from this process, a converted query bag played into it, /mpf/match recorded and
+compared frame by frame with what the offline ``evaluate`` computes for the same bag and map."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+rclpy = pytest.importorskip('rclpy', reason='ROS 2 (rclpy) is not installed in this Python')
+pytest.importorskip('mpf_ros_msgs.msg', reason='mpf_ros_msgs is not built (scripts/setup_venv.sh)')
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from mpf_ros_msgs.msg import Match  # noqa: E402
+from rclpy.executors import MultiThreadedExecutor  # noqa: E402
+from sensor_msgs.msg import Image  # noqa: E402
+
+from mpf_ros.ros.client import LifecycleClient  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+N_REF, N_QUERY = 90, 60
+
+
+def _prefix() -> Path:
+    os.environ.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    from ament_index_python.packages import get_package_prefix
+    return Path(get_package_prefix('mpf_ros'))
+
+
+@pytest.fixture(scope='module')
+def ros_env():
+    env = dict(os.environ)
+    env['ROS_AUTOMATIC_DISCOVERY_RANGE'] = 'LOCALHOST'
+    env['ROS_DOMAIN_ID'] = str(random.randint(1, 100))
+    env.setdefault('AMENT_PREFIX_PATH', sys.prefix)
+    os.environ.update({k: env[k] for k in ('ROS_AUTOMATIC_DISCOVERY_RANGE', 'ROS_DOMAIN_ID')})
+    rclpy.init()
+    node = rclpy.create_node('mpf_test_driver')
+    executor = MultiThreadedExecutor(num_threads=2)
+    executor.add_node(node)
+    thread = threading.Thread(target=executor.spin, daemon=True)
+    thread.start()
+    yield env, node
+    executor.shutdown()
+    node.destroy_node()
+    rclpy.try_shutdown()
+
+
+@pytest.fixture(scope='module')
+def data(tmp_path_factory, demo_route, extractor):
+    import cv2
+    from mpf_ros.core.store import build_store
+    from mpf_ros.bags import make_bag
+    tmp = tmp_path_factory.mktemp('ros')
+    store = build_store(demo_route.reference[:N_REF], extractor,
+                        [f'ref{i:03d}.png' for i in range(N_REF)])
+    store.save(tmp / 'map.npz')
+    (tmp / 'query').mkdir()
+    for i, f in enumerate(demo_route.query[:N_QUERY]):
+        cv2.imwrite(str(tmp / 'query' / f'{i:04d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    make_bag(tmp / 'query', tmp / 'query_bag', topic='/test/image', rate=10.0)
+    (tmp / 'corrupt.npz').write_bytes((tmp / 'map.npz').read_bytes()[:5000])
+    return tmp
+
+
+def _start_node(env, params: dict) -> subprocess.Popen:
+    exe = _prefix() / 'lib' / 'mpf_ros' / 'localizer'
+    args = [str(exe), '--ros-args'] + [x for k, v in params.items() for x in ('-p', f'{k}:={v}')]
+    return subprocess.Popen(args, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True)
+
+
+def _stop(proc: subprocess.Popen) -> str:
+    proc.terminate()
+    try:
+        out, _ = proc.communicate(timeout=15)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        out, _ = proc.communicate()
+    return out
+
+
+def test_ament_layout_is_what_ros2_run_executes():
+    prefix = _prefix()
+    assert prefix == Path(sys.prefix)
+    exe = prefix / 'lib' / 'mpf_ros' / 'localizer'
+    assert exe.is_file() and os.access(exe, os.X_OK)
+    assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'mpf_ros').is_file()
+    assert (prefix / 'share' / 'mpf_ros' / 'package.xml').is_file()
+    assert (prefix / 'share' / 'mpf_ros' / 'config' / 'localizer.yaml').is_file()
+    for tool in ('make_bag', 'play_bag'):
+        assert os.access(prefix / 'lib' / 'mpf_ros' / tool, os.X_OK)
+
+
+def test_bag_replay_matches_offline_evaluate(ros_env, data):
+    env, node = ros_env
+    from mpf_ros.ros.play import play
+    offline = data / 'offline.json'
+    subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference',
+                    str(data / 'map.npz'), '--query', str(data / 'query_bag'), '--topic',
+                    '/test/image', '--tolerance', '3', '--fusion', 'mpf', '--json',
+                    str(offline)], check=True, cwd=ROOT, env=env)
+    expected = json.loads(offline.read_text())['matches']
+    assert len(expected) == N_QUERY
+
+    received, diags = [], []
+    sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
+    dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/test/image',
+                             'fusion': 'mpf', 'queue_size': 100})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60), 'localizer services did not appear'
+        assert client.state() == 'unconfigured'
+        assert client.change('configure') and client.state() == 'inactive'
+        assert client.change('activate') and client.state() == 'active'
+        n = play(data / 'query_bag', hz=8.0, wait_subscribers=1, node=node)
+        assert n == N_QUERY
+        deadline = time.monotonic() + 60
+        while len(received) < N_QUERY and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.2)  # one more diagnostics period
+        assert client.change('deactivate') and client.change('cleanup')
+    finally:
+        client.close()
+        out = _stop(proc)
+        node.destroy_subscription(sub)
+        node.destroy_subscription(dsub)
+    assert len(received) == N_QUERY, f'{len(received)} of {N_QUERY} frames answered\n{out}'
+    for msg, exp in zip(received, expected):
+        assert msg.frame_index == exp['frame']
+        assert msg.localized == (exp['status'] == 'localized')
+        assert msg.template_index == exp['template']
+        assert msg.sequence_length == exp['sequence_length']
+        assert msg.accepted == exp['accepted']
+        if msg.localized:
+            assert msg.quality == pytest.approx(exp['quality'], rel=1e-6)
+            assert msg.template_name == f'ref{exp["template"]:03d}.png'
+            assert list(msg.methods) == ['sad', 'hog', 'cnn', 'cnnd']
+            assert abs(sum(msg.vote_weights) - 3.0) < 1e-5  # MPF keeps 3 of 4 per frame
+        else:
+            assert np.isnan(msg.quality)
+    stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
+    assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
+
+
+def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):
+    env, node = ros_env
+    proc = _start_node(env, {'map_path': data / 'corrupt.npz'})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60)
+        assert client.change('configure') is False
+        assert client.state() == 'unconfigured'
+        assert proc.poll() is None
+        # an invalid transition (activate while unconfigured) is refused, not fatal
+        assert client.change('activate') is False
+        assert client.change_label('no_such_transition') is False
+        assert client.state() == 'unconfigured' and proc.poll() is None
+    finally:
+        client.close()
+        out = _stop(proc)
+    assert 'configure failed' in out
+    assert 'truncated' in out or 'corrupt' in out
+
+
+def test_bad_frames_are_skipped_and_counted(ros_env, data):
+    env, node = ros_env
+    received, diags = [], []
+    sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
+    dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    pub = node.create_publisher(Image, '/bad/image', 10)
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/bad/image',
+                             'methods': 'sad,hog', 'autostart': True})
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        good = Image(height=120, width=160, encoding='mono8', step=160,
+                     data=np.full(160 * 120, 90, np.uint8).tobytes())
+        for msg in (Image(height=120, width=160, encoding='yuv422', step=320,
+                          data=bytes(320 * 120)),
+                    Image(height=120, width=160, encoding='rgb8', step=480, data=bytes(1000)),
+                    Image(height=0, width=0, encoding='rgb8', step=0, data=b''),
+                    good):
+            pub.publish(msg)
+            time.sleep(0.2)
+        deadline = time.monotonic() + 10
+        while not received and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.5)
+    finally:
+        out = _stop(proc)
+        node.destroy_subscription(sub)
+        node.destroy_subscription(dsub)
+        node.destroy_publisher(pub)
+    assert len(received) == 1 and received[0].localized is False, out
+    stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
+    assert stats['frames_rejected'] == '3', out
+    assert "unsupported encoding 'yuv422'" in out
