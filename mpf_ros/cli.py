@@ -74,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     table_args(p)
     p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
 
+    from mpf_ros.tools.bench_node import add_arguments as bench_node_args
+    p = sub.add_parser('bench-node', help='latency and throughput of the ROS node at a camera '
+                       'rate (needs ROS)')
+    bench_node_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.bench_node',
+                                             fromlist=['main']).main(a))
+
     from mpf_ros.tools.demo import add_arguments as demo_args
     p = sub.add_parser('demo', help='run the whole pipeline on the built-in demo route')
     demo_args(p)

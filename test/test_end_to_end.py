@@ -91,3 +91,32 @@ def test_corridor_real_data(extractor):
     s = report(run_on_descriptors(ref, query, EngineConfig(fusion='mpf')).results, gt,
                'standard')
     assert s['recall_at_1'] >= 0.65
+
+
+def test_evaluate_scores_recorded_match_messages(tmp_path):
+    pytest.importorskip('rosbags')
+    from mpf_ros.bags import MATCH_TYPE, typestore
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    ts = typestore()
+    Match = ts.types[MATCH_TYPE]
+    Header = ts.types['std_msgs/msg/Header']
+    Time = ts.types['builtin_interfaces/msg/Time']
+    bag = tmp_path / 'matches'
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as w:
+        conn = w.add_connection('/mpf/match', MATCH_TYPE, typestore=ts)
+        for i in range(10):
+            loc = i >= 4
+            m = Match(header=Header(stamp=Time(sec=i, nanosec=0), frame_id='camera'),
+                      localized=loc, template_index=(i if i != 7 else 30) if loc else -1,
+                      template_name='', template_stamp=Time(sec=0, nanosec=0),
+                      quality=0.05 * i if loc else float('nan'), accepted=loc,
+                      sequence_length=5 if loc else 0, methods=['sad'],
+                      vote_weights=np.array([1.0], np.float32), frame_index=i)
+            w.write(conn, i * 10 ** 9, ts.serialize_cdr(m, MATCH_TYPE))
+    out = tmp_path / 'rec.json'
+    subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--matches-bag', str(bag),
+                    '--tolerance', '1', '--n-templates', '40', '--json', str(out)],
+                   check=True, cwd=ROOT)
+    s = json.loads(out.read_text())
+    assert s['n_queries'] == 10 and s['recall_at_1'] == pytest.approx(0.5)  # frames 4-6, 8, 9
+    assert s['recall_at_100p'] == pytest.approx(0.3)  # 4, 5, 6 correct, then 7 wrong

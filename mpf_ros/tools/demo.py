@@ -24,7 +24,7 @@ from mpf_ros.core.store import build_store
 log = logging.getLogger('mpf_ros')
 
 
-def _frames_from_args(args):
+def frames_from_args(args):
     if args.reference is None:
         route = make_demo_route(args.places)
         names_r = [f'ref{i:05d}' for i in range(len(route.reference))]
@@ -38,12 +38,26 @@ def _frames_from_args(args):
     return ref_frames, q_frames, gt, names_r, str(args.query)
 
 
+def ros_available() -> bool:
+    try:
+        import rclpy  # noqa: F401
+        from mpf_ros_msgs.msg import Match  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
 def main(args) -> int:
+    if not args.no_ros:
+        if ros_available():
+            from mpf_ros.tools.demo_ros import main as ros_main
+            return ros_main(args)
+        log.warning('ROS 2 (rclpy + mpf_ros_msgs) not found: running the core pipeline only')
     cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
     ecfg = ExtractorConfig(methods=cfg.methods)
     t0 = time.perf_counter()
     extractor = FeatureExtractor(ecfg)
-    ref_frames, q_frames, gt, names, label = _frames_from_args(args)
+    ref_frames, q_frames, gt, names, label = frames_from_args(args)
     store = build_store(ref_frames, extractor, names, source=label)
     if args.map:
         store.save(Path(args.map))
@@ -100,3 +114,6 @@ def add_arguments(p) -> None:
     p.add_argument('--tolerance', type=int, default=2)
     p.add_argument('--map', type=Path, help='also save the map built here')
     p.add_argument('--json', type=Path, help='write the summary as JSON')
+    p.add_argument('--no-ros', action='store_true', help='run the core pipeline in this '
+                   'process instead of through the ROS node')
+    p.add_argument('--hz', type=float, default=10.0, help='replay rate of the query bag (ROS)')

@@ -97,8 +97,39 @@ def plot_pr(curves: dict[str, dict], path: Path, title: str) -> None:
     plt.close(fig)
 
 
+def evaluate_recorded(args) -> int:
+    """Score /mpf/match messages recorded in a bag (for example by ``ros2 bag record``)."""
+    from mpf_ros.bags import read_match_messages
+    msgs = read_match_messages(Path(args.matches_bag), args.matches_topic)
+    n = len(msgs)
+    if args.tolerance is not None:
+        if args.n_templates is None:
+            raise MPFError('--tolerance with --matches-bag needs --n-templates')
+        gt = GroundTruth.from_tolerance(n, args.n_templates, args.tolerance)
+    elif args.gt is not None:
+        gt = GroundTruth.from_csv(args.gt, n)
+    else:
+        raise MPFError('--matches-bag needs --gt FILE or --tolerance N')
+    templates = [int(m.template_index) for m in msgs]
+    quality = [float(m.quality) if m.localized else float('nan') for m in msgs]
+    summary = summarise(templates, quality, gt, args.recall)
+    summary.update({'label': f'recorded {args.matches_topic}', 'matches_bag': str(
+        args.matches_bag), 'ms_per_frame': float('nan')})
+    print(f'recorded: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  maxF1 '
+          f'{summary["max_f1"]:.3f}  R@100P {summary["recall_at_100p"]:.3f}  ({n} queries)')
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    if args.plot:
+        plot_pr({summary['label']: summary}, Path(args.plot), Path(args.matches_bag).name)
+    return 0
+
+
 def main(args) -> int:
     from mpf_ros.tools.traverse import extractor_config, load_or_build
+    if args.matches_bag:
+        return evaluate_recorded(args)
+    if not args.reference or not args.query:
+        raise MPFError('evaluate needs --reference and --query (or --matches-bag)')
     from mpf_ros.core.config import engine_config_from_preset
     cfg = engine_config_from_preset(
         args.preset, methods=args.methods, fusion=args.fusion, r_window=args.r_window,
@@ -142,8 +173,13 @@ def main(args) -> int:
 
 
 def add_arguments(p) -> None:
-    p.add_argument('--reference', required=True, help='reference image folder, bag or map file')
-    p.add_argument('--query', required=True, help='query image folder, bag or descriptor file')
+    p.add_argument('--reference', help='reference image folder, bag or map file')
+    p.add_argument('--query', help='query image folder, bag or descriptor file')
+    p.add_argument('--matches-bag', type=Path, help='score recorded mpf_ros_msgs/Match '
+                   'messages of this bag instead of running the matcher')
+    p.add_argument('--matches-topic', default='/mpf/match')
+    p.add_argument('--n-templates', type=int, help='map size, for --tolerance with '
+                   '--matches-bag')
     p.add_argument('--gt', type=Path, help='ground truth CSV: query_index,reference_indices; '
                    'or a positions CSV (x,y or lat,lon) with --radius')
     p.add_argument('--tolerance', type=int, help='frame-aligned ground truth, +-N frames')

@@ -1,0 +1,134 @@
+"""The demo through ROS 2: map -> bag -> localizer node (own process) -> replay -> summary.
+
+Builds the map from the reference traverse, converts the query traverse to a rosbag2, starts
+the installed ``localizer`` executable, configures and activates it through its lifecycle
+services, replays the bag into it, prints a live line per second from /mpf/match and a final
+summary against the ground truth.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
+from mpf_ros.core.extractor import FeatureExtractor
+from mpf_ros.core.metrics import summarise
+from mpf_ros.core.store import build_store
+
+log = logging.getLogger('mpf_ros')
+
+
+def _localizer_command() -> list[str]:
+    exe = Path(sys.prefix) / 'lib' / 'mpf_ros' / 'localizer'
+    return [str(exe)] if exe.is_file() else [sys.executable, '-m', 'mpf_ros.ros.localizer_node']
+
+
+def main(args) -> int:
+    from mpf_ros.tools.demo import frames_from_args
+    os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    import rclpy
+    from mpf_ros_msgs.msg import Match
+    from rclpy.executors import SingleThreadedExecutor
+
+    from mpf_ros.bags import make_bag
+    from mpf_ros.ros.client import LifecycleClient
+    from mpf_ros.ros.play import play
+
+    cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
+    work = Path(tempfile.mkdtemp(prefix='mpf_demo_'))
+    t0 = time.perf_counter()
+    ref_frames, q_frames, gt, names, label = frames_from_args(args)
+    extractor = FeatureExtractor(ExtractorConfig(methods=cfg.methods))
+    store = build_store(ref_frames, extractor, names, source=label)
+    map_path = Path(args.map) if args.map else work / 'map.npz'
+    store.save(map_path)
+    log.info('map: %d templates (%s) -> %s in %.1f s', store.n_templates,
+             ','.join(store.methods), map_path, time.perf_counter() - t0)
+    (work / 'query').mkdir()
+    for i, f in enumerate(q_frames):
+        cv2.imwrite(str(work / 'query' / f'{i:05d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    n_query = len(q_frames)
+    bag = work / 'query_bag'
+    make_bag(work / 'query', bag, topic='/demo/image', rate=args.hz)
+
+    params = {'map_path': map_path, 'image_topic': '/demo/image', 'methods': ','.join(cfg.methods),
+              'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100}
+    cmd = _localizer_command() + ['--ros-args'] + \
+        [x for k, v in params.items() for x in ('-p', f'{k}:={v}')]
+    node_proc = subprocess.Popen(cmd, env=dict(os.environ))
+    rclpy.init()
+    node = rclpy.create_node('mpf_demo')
+    executor = SingleThreadedExecutor()
+    executor.add_node(node)
+    spinner = threading.Thread(target=executor.spin, daemon=True)
+    spinner.start()
+    received: list = []
+    arrival: list[float] = []
+    last = [time.monotonic()]
+
+    def on_match(msg) -> None:
+        now = node.get_clock().now().nanoseconds * 1e-9
+        received.append(msg)
+        arrival.append((now - (msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)) * 1e3)
+        if time.monotonic() - last[0] >= 1.0:
+            last[0] = time.monotonic()
+            i = len(received) - 1
+            ok = 'correct' if gt.correct(i, msg.template_index) else 'wrong'
+            print(f'frame {msg.frame_index:4d}: template {msg.template_index:4d} ({ok}) quality '
+                  f'{msg.quality:.3f} {"accepted" if msg.accepted else "rejected"}  seq '
+                  f'{msg.sequence_length:2d}  latency {arrival[-1]:.0f} ms', flush=True)
+
+    node.create_subscription(Match, '/mpf/match', on_match, 100)
+    client = LifecycleClient(node)
+    try:
+        if not client.wait(60):
+            raise RuntimeError('the localizer node did not come up')
+        if not client.change('configure'):
+            raise RuntimeError('configure failed (see the node log above)')
+        client.change('activate')
+        play(bag, hz=args.hz, wait_subscribers=1, node=node, restamp=True)
+        deadline = time.monotonic() + 30
+        while len(received) < n_query and time.monotonic() < deadline:
+            time.sleep(0.05)
+        client.change('deactivate')
+    finally:
+        node_proc.terminate()
+        try:
+            node_proc.wait(10)
+        except subprocess.TimeoutExpired:
+            node_proc.kill()
+        executor.shutdown()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    templates = [m.template_index for m in received]
+    quality = [m.quality if m.localized else float('nan') for m in received]
+    s = summarise(templates, quality, gt)
+    accepted = [i for i, m in enumerate(received) if m.accepted]
+    correct = sum(gt.correct(i, received[i].template_index) for i in accepted)
+    precision = correct / len(accepted) if accepted else float('nan')
+    recall = correct / max(s['n_with_match'], 1)
+    lat = np.array(arrival) if arrival else np.array([np.nan])
+    print(f'summary: {len(received)}/{n_query} frames answered by the node, {len(accepted)} '
+          f'accepted matches, precision {precision:.3f}, recall {recall:.3f} at quality <= '
+          f'{cfg.accept_threshold}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
+          f'R@100%P {s["recall_at_100p"]:.3f}; stamp-to-match latency median '
+          f'{np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms at {args.hz:g} Hz')
+    if args.json:
+        import json
+        Path(args.json).write_text(json.dumps({
+            'frames': n_query, 'answered': len(received), 'accepted': len(accepted),
+            'precision': precision, 'recall': recall, 'recall_at_1': s['recall_at_1'],
+            'auc': s['auc'], 'recall_at_100p': s['recall_at_100p'],
+            'latency_ms_median': float(np.median(lat)),
+            'latency_ms_p95': float(np.percentile(lat, 95))}, indent=1))
+    return 0 if len(received) == n_query else 1
