@@ -96,3 +96,14 @@ def test_engine_rejects_wrong_sized_distances():
     eng = MPFEngine(30, EngineConfig(methods='sad', fusion='none'))
     with pytest.raises(ValueError, match='expected 30 distances'):
         eng.step({'sad': np.zeros(29)})
+
+
+@pytest.mark.parametrize('n', [1, 2, 5, 9, 60])
+def test_viterbi_fast_backtrack_equals_dense_with_ties(n):
+    rng = np.random.default_rng(100 + n)
+    for tau in (1, 2, 7, 20):
+        e = np.round(rng.normal(size=(tau, n)) * 2) / 2  # many ties
+        p1, s1 = viterbi(e, 5, 0.001)
+        p2, s2 = viterbi(e, 5, 0.001, dense=True)
+        np.testing.assert_array_equal(p1, p2)
+        np.testing.assert_array_equal(s1, s2)

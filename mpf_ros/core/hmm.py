@@ -48,29 +48,48 @@ def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
     return float(e[k] / outside)
 
 
-def viterbi_step(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np.ndarray, np.ndarray]:
+def viterbi_step(prev: np.ndarray, v_max: int, log_eps: float,
+                 out: tuple[np.ndarray, np.ndarray] | None = None
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """One max-plus step with the banded transition of eq. 3, in O(N * v_max).
 
     ``best[k] = max(max_{j in [k - v_max, k]} prev[j], max_j prev[j] + log_eps)`` and the
     argmax ``j`` (the smallest index among ties, exactly as the dense form's ``argmax``).
+    ``out`` may give preallocated ``(best float64 (N,), arg int64 (N,))`` arrays.
     """
     n = prev.shape[0]
     w = min(v_max, n - 1)
-    best = prev.copy()
+    if out is None:
+        best, arg = np.empty(n), np.empty(n, dtype=np.int64)
+    else:
+        best, arg = out
+    best[:] = prev
     for d in range(1, w + 1):
         np.maximum(best[d:], prev[:-d], out=best[d:])
-    offset = np.zeros(n, dtype=np.int64)
+    idx = _arange(n)
+    arg[:] = idx
+    eq = np.empty(n, dtype=bool)
     for d in range(1, w + 1):  # a larger d (smaller j) overrides: first maximum, as argmax
-        offset[d:][prev[:-d] == best[d:]] = d
-    arg = np.arange(n) - offset
+        np.equal(prev[:-d], best[d:], out=eq[d:])
+        np.copyto(arg[d:], idx[:-d], where=eq[d:])
     g = int(np.argmax(prev))
     jump = prev[g] + log_eps
     reach = jump >= best
     if reach.any():
         take = jump > best
-        arg = np.where(take | (reach & (g < arg)), g, arg)
-        best = np.where(take, jump, best)
+        np.copyto(arg, g, where=take | (reach & (g < arg)))
+        np.copyto(best, jump, where=take)
     return best, arg
+
+
+_ARANGE = np.arange(0)
+
+
+def _arange(n: int) -> np.ndarray:
+    global _ARANGE
+    if _ARANGE.shape[0] < n:
+        _ARANGE = np.arange(n)
+    return _ARANGE[:n]
 
 
 def viterbi_step_dense(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np.ndarray, np.ndarray]:
@@ -89,19 +108,44 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
 
     Returns ``(path, scores)``: ``path`` ``(tau,)`` template indices (``path[-1]`` is the match
     of the newest frame), ``scores`` ``(tau, N)`` accumulated log scores.
+
+    The forward pass keeps only the scores (the banded max of ``viterbi_step``); backtracking
+    recomputes the argmax at the one state the path visits per step, which is O(v_max)
+    instead of storing an ``(tau, N)`` argmax table. The result, ties included, is that of
+    the dense ``(N, N)`` form (``dense=True``).
     """
     tau, n = emissions.shape
     log_eps = float(np.log(eps))
-    step = viterbi_step_dense if dense else viterbi_step
     scores = np.empty((tau, n))
-    back = np.empty((max(tau - 1, 0), n), dtype=np.int64)
     scores[0] = emissions[0]
-    for i in range(1, tau):
-        best, arg = step(scores[i - 1], v_max, log_eps)
-        scores[i] = best + emissions[i]
-        back[i - 1] = arg
+    w = min(v_max, n - 1)
+    if dense:
+        back = np.empty((max(tau - 1, 0), n), dtype=np.int64)
+        for i in range(1, tau):
+            best, back[i - 1] = viterbi_step_dense(scores[i - 1], v_max, log_eps)
+            scores[i] = best + emissions[i]
+    else:
+        gbest = np.empty(max(tau - 1, 0), dtype=np.int64)
+        for i in range(1, tau):
+            prev, cur = scores[i - 1], scores[i]
+            cur[:] = prev
+            for d in range(1, w + 1):
+                np.maximum(cur[d:], prev[:-d], out=cur[d:])
+            g = int(np.argmax(prev))
+            gbest[i - 1] = g
+            np.maximum(cur, prev[g] + log_eps, out=cur)
+            cur += emissions[i]
     path = np.empty(tau, dtype=np.int64)
     path[-1] = int(np.argmax(scores[-1]))
     for i in range(tau - 1, 0, -1):
-        path[i - 1] = back[i - 1, path[i]]
+        k = int(path[i])
+        if dense:
+            path[i - 1] = back[i - 1, k]
+            continue
+        prev = scores[i - 1]
+        lo = max(0, k - w)
+        j = lo + int(np.argmax(prev[lo:k + 1]))
+        g = int(gbest[i - 1])
+        jump = prev[g] + log_eps
+        path[i - 1] = g if jump > prev[j] or (jump == prev[j] and g < j) else j
     return path, scores

@@ -64,6 +64,11 @@ class CNNMatcher:
         ref = np.asarray(templates, dtype=np.float64)
         z = _standardise(ref, ref.mean(axis=0), ref.std(axis=0))
         self.templates = np.ascontiguousarray(_unit_rows(z), dtype=np.float32)
+        # The product runs in torch, whose thread pool the CNN already uses: NumPy's BLAS
+        # would start a second pool whose spinning threads slow the next CNN forward 3x.
+        import torch
+        self._torch = torch
+        self._t = torch.from_numpy(self.templates)
         self.reset()
 
     def reset(self) -> None:
@@ -82,7 +87,8 @@ class CNNMatcher:
         self._m2 += delta * (x - self._mean)
         std = np.sqrt(np.maximum(self._m2, 0.0) / self._count)
         q = _unit_rows(_standardise(x, self._mean, std)).astype(np.float32)
-        return 1.0 - (self.templates @ q).astype(np.float64)
+        cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
+        return 1.0 - cos.astype(np.float64)
 
 
 class CNNDMatcher:

@@ -74,11 +74,11 @@ class HOGMatcher:
                                     dtype=np.float32)
         self.storage = storage
         self._n = unit.shape[0]
+        import torch  # one thread pool with the CNN (see CNNMatcher)
+        self._torch = torch
         if storage == 'int8':
             import warnings
 
-            import torch
-            self._torch = torch
             peak = np.abs(unit).max(axis=1)
             scales = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
             with warnings.catch_warnings():
@@ -88,7 +88,7 @@ class HOGMatcher:
                                                torch.qint8)
                 self._packed = torch.ops.quantized.linear_prepack(w, None)
         else:
-            self._t = unit
+            self._t = torch.from_numpy(unit)
 
     def reset(self) -> None:
         """HOG keeps no per-traverse state."""
@@ -104,5 +104,5 @@ class HOGMatcher:
             x = self._torch.from_numpy(q)[None]
             cos = self._torch.ops.quantized.linear_dynamic(x, self._packed, True)[0].numpy()
         else:
-            cos = self._t @ q
+            cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
         return 1.0 - cos.astype(np.float64)
