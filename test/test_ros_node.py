@@ -185,6 +185,7 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
+        time.sleep(1.0)  # let discovery finish on the node's side too
         good = Image(height=120, width=160, encoding='mono8', step=160,
                      data=np.full(160 * 120, 90, np.uint8).tobytes())
         for msg in (Image(height=120, width=160, encoding='yuv422', step=320,
@@ -194,16 +195,18 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
                     good):
             pub.publish(msg)
             time.sleep(0.2)
-        deadline = time.monotonic() + 10
-        while not received and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.5)
+        deadline = time.monotonic() + 20
+
+        def stats():
+            return {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
+        while time.monotonic() < deadline and not (
+                received and stats().get('frames_processed') == '1'):
+            time.sleep(0.1)
     finally:
         out = _stop(proc)
         node.destroy_subscription(sub)
         node.destroy_subscription(dsub)
         node.destroy_publisher(pub)
     assert len(received) == 1 and received[0].localized is False, out
-    stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
-    assert stats['frames_rejected'] == '3', out
+    assert stats()['frames_rejected'] == '3', (stats(), out)
     assert "unsupported encoding 'yuv422'" in out
