@@ -26,6 +26,8 @@ mpf_localizer:
     accept_threshold: 0.1
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
+    # Threads of the CNN forward pass. 1 (default) leaves the other cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; 0 = torch default (all cores).
+    cnn_threads: 1
     # int8 (fast) | float32 (exact) HOG matching.
     hog_storage: 'int8'
     # reliable | best_effort, for the image subscription.

@@ -32,11 +32,13 @@ class Localizer:
     hog_storage : ``'int8'`` (fast, default) or ``'float32'`` (exact) HOG matching.
     load_extractor : build the feature extractor (the CNN) now; with False it is built on the
         first ``process`` call (descriptor-only use, as ``evaluate`` on stored descriptors).
+    threads : torch intra-op threads for the CNN (None or 0: torch's default).
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,
                  extractor: FeatureExtractor | None = None, baseline: str | None = None,
-                 hog_storage: str = 'int8', load_extractor: bool = True) -> None:
+                 hog_storage: str = 'int8', load_extractor: bool = True,
+                 threads: int | None = None) -> None:
         self.store = store
         self.config = config
         methods = ('sad',) if baseline == 'seqslam' else config.methods
@@ -46,6 +48,7 @@ class Localizer:
                 f'the map holds methods {list(store.methods)}, but {missing} were requested')
         self.methods = methods
         self._device = device
+        self._threads = threads
         self.extractor = None
         if extractor is not None or load_extractor:
             self.load_extractor(extractor)
@@ -62,9 +65,12 @@ class Localizer:
         """Build (or adopt) the feature extractor and check it against the map."""
         if extractor is None:
             ecfg = dataclasses.replace(self.store.extractor, methods=self.methods)
+            cnn = ecfg.cnn
             if self._device:
-                ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn,
-                                                                         device=self._device))
+                cnn = dataclasses.replace(cnn, device=self._device)
+            if self._threads is not None:
+                cnn = dataclasses.replace(cnn, threads=self._threads)
+            ecfg = dataclasses.replace(ecfg, cnn=cnn)
             extractor = FeatureExtractor(ecfg)
         self.store.check_compatible(extractor.config, extractor.network_identity() or None,
                                     self.methods)

@@ -133,7 +133,8 @@ class LocalizerNode(LifecycleNode):
             t0 = time.perf_counter()
             store = TemplateStore.load(values['map_path'])
             loc = Localizer(store, engine_config(values), device=values['device'],
-                            hog_storage=values['hog_storage'])
+                            hog_storage=values['hog_storage'],
+                            threads=int(values['cnn_threads']))
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')
             return TransitionCallbackReturn.FAILURE

@@ -36,6 +36,9 @@ PARAMS: tuple[Param, ...] = (
     Param('accept_threshold', 0.1, 'A match is accepted when its quality (lower is better) is '
           '<= this value.', runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
+    Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
+          'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
+          '0 = torch default (all cores).'),
     Param('hog_storage', 'int8', 'int8 (fast) | float32 (exact) HOG matching.'),
     Param('qos_reliability', 'reliable', 'reliable | best_effort, for the image subscription.'),
     Param('qos_depth', 10, 'History depth of the image subscription.'),
@@ -72,6 +75,8 @@ def validate(values: Mapping[str, Any]) -> None:
                           f"{values['qos_reliability']!r}")
     if not 1 <= int(values['qos_depth']) <= 1000:
         raise ConfigError(f"qos_depth: expected 1..1000, got {values['qos_depth']}")
+    if not 0 <= int(values['cnn_threads']) <= 256:
+        raise ConfigError(f"cnn_threads: expected 0..256, got {values['cnn_threads']}")
     if not 1 <= int(values['queue_size']) <= 100:
         raise ConfigError(f"queue_size: expected 1..100, got {values['queue_size']}")
     if not str(values['image_topic']):
