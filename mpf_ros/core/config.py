@@ -20,11 +20,13 @@ ALL_METHODS: tuple[str, ...] = ('sad', 'hog', 'cnn', 'cnnd')
 #: Tie-break priority of the authors' later fusion rule (REFERENCE.md section 4).
 CODE_RULE_PRIORITY: tuple[str, ...] = ('cnn', 'cnnd', 'hog', 'sad')
 
-FUSION_RULES = ('none', 'mpf', 'mpf-code')
+FUSION_RULES = ('none', 'mpf', 'mpf-code', 'weighted')
 DYNAMIC_RULES = ('drop', 'abs')
 QUALITY_SOURCES = ('emission', 'viterbi')
 RESIZE_FILTERS = ('pil-lanczos', 'area')
 HOG_STORAGE = ('float32', 'int8')
+NORMALISATIONS = ('minmax', 'robust')
+QUALITY_MEASURES = ('path', 'sequence')
 
 
 def parse_methods(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -202,10 +204,20 @@ class EngineConfig:
     dynamic_rule: str = 'drop'
     quality_source: str = 'emission'
     accept_threshold: float = 0.1
+    contrast_window: int = 0
+    normalisation: str = 'minmax'
+    robust_quantile: float = 0.5
+    quality_measure: str = 'path'
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
         checks = [
+            (0 <= self.contrast_window <= 10000, 'contrast_window: expected 0 (off) .. 10000'),
+            (self.normalisation in NORMALISATIONS,
+             f'normalisation: expected one of {NORMALISATIONS}'),
+            (0.0 < self.robust_quantile < 1.0, 'robust_quantile: expected 0 < q < 1'),
+            (self.quality_measure in QUALITY_MEASURES,
+             f'quality_measure: expected one of {QUALITY_MEASURES}'),
             (self.fusion in FUSION_RULES, f'fusion: expected one of {FUSION_RULES}'),
             (0.0 < self.eps < 0.5, 'eps: expected 0 < eps < 0.5'),
             (0.0 <= self.o_thresh < 1.0, 'o_thresh: expected 0 <= o_thresh < 1'),

@@ -14,7 +14,8 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.fusion import RULES
-from mpf_ros.core.hmm import column_quality, normalise_observation, ratio_at, viterbi
+from mpf_ros.core.hmm import (column_quality, local_contrast, normalise_observation,
+                              normalise_robust, ratio_at, viterbi)
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
@@ -96,7 +97,7 @@ class MPFEngine:
         self.methods = config.methods
         self._rule = RULES[config.fusion]
         self._emissions = np.empty((config.s_max, self.n))
-        self._keep = np.zeros((config.s_max, len(self.methods)), dtype=bool)
+        self._keep = np.zeros((config.s_max, len(self.methods)))
         self._col_quality = np.ones(config.s_max)
         self.reset()
 
@@ -117,9 +118,17 @@ class MPFEngine:
             d = distances[m]
             if d.shape != (self.n,):
                 raise ValueError(f'{m}: expected {self.n} distances, got shape {d.shape}')
-            obs[i] = normalise_observation(d, cfg.eps, cfg.o_thresh)
+            if cfg.contrast_window:
+                d = local_contrast(d, cfg.contrast_window)
+            if cfg.normalisation == 'robust':
+                obs[i] = normalise_robust(d, cfg.eps, cfg.o_thresh, cfg.robust_quantile)
+            else:
+                obs[i] = normalise_observation(d, cfg.eps, cfg.o_thresh)
         keep = self._rule(obs, self.methods, cfg.r_window)
-        emission = np.log(obs[keep]).sum(axis=0)
+        if keep.dtype == bool:
+            emission = np.log(obs[keep]).sum(axis=0)
+        else:  # soft weights
+            emission = keep @ np.log(obs)
         return emission, keep
 
     def step(self, distances: Mapping[str, np.ndarray]) -> MatchResult:
@@ -142,10 +151,15 @@ class MPFEngine:
         start = self.sequence_start(self._col_quality[order])
         em = em[start:]
         path, scores = viterbi(em, cfg.v_max, cfg.eps)
-        values = em if cfg.quality_source == 'emission' else scores
-        quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
-                                 for i in range(len(path))]))
+        if cfg.quality_measure == 'sequence':
+            quality = sequence_quality(scores[-1], int(path[-1]), cfg.r_window)
+        else:
+            values = em if cfg.quality_source == 'emission' else scores
+            quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
+                                     for i in range(len(path))]))
         kept = self._keep[order[start:]].mean(axis=0)
+        if cfg.fusion == 'weighted':
+            kept = kept / len(self.methods)
         return MatchResult(
             frame=self._frame, status=LOCALIZED, template=int(path[-1]), quality=quality,
             accepted=quality <= cfg.accept_threshold, sequence_length=len(path),
@@ -169,6 +183,24 @@ class MPFEngine:
         q_roc = float(dq[i])
         hit = q_roc <= -cfg.q_t if cfg.dynamic_rule == 'drop' else abs(q_roc) >= cfg.q_t
         return i + 1 if hit else 0
+
+
+def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
+    """Sequence-level confidence: how much better the best whole path is than the best path
+    that ends away from it. ``final`` are the accumulated Viterbi scores of the newest column
+    (sums of log observations, <= 0). Returns ``exp(-(best - best outside +-R) / tau-free)``
+    mapped to (0, 1]: the score gap g >= 0 becomes ``exp(-g)``, so LOWER is better as for the
+    paper's quality, and 1.0 means no margin at all."""
+    n = final.shape[0]
+    lo, hi = max(0, match - r_window), min(n, match + r_window + 1)
+    outside = -np.inf
+    if lo > 0:
+        outside = float(final[:lo].max())
+    if hi < n:
+        outside = max(outside, float(final[hi:].max()))
+    if not np.isfinite(outside):
+        return 1.0
+    return float(np.exp(-(final[match] - outside)))
 
 
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:

@@ -51,7 +51,23 @@ def vote_within_window(obs: np.ndarray, methods: tuple[str, ...], r_window: int)
     return keep
 
 
+def distinctiveness_weights(obs: np.ndarray, methods: tuple[str, ...], r_window: int
+                            ) -> np.ndarray:
+    """Soft fusion (beyond the paper): each method is weighted by how distinctive its own
+    single-frame peak is, ``w_m = 1 - Q_m`` with ``Q_m`` the quality ratio of ``log O_m``
+    (max over the largest value outside +-R; 1 = no distinct peak). The weights are scaled to
+    sum to the number of methods, so the emission keeps the scale of the plain sum. Returns
+    float weights ``(M,)``."""
+    from mpf_ros.core.hmm import column_quality
+    logs = np.log(obs)
+    w = np.array([max(0.0, 1.0 - column_quality(row, r_window)) for row in logs])
+    if w.sum() <= 0:
+        return np.ones(obs.shape[0])
+    return w * (obs.shape[0] / w.sum())
+
+
 RULES = {
+    'weighted': distinctiveness_weights,
     'none': keep_all,
     'mpf': drop_furthest_from_mean,
     'mpf-code': vote_within_window,

@@ -25,6 +25,41 @@ def normalise_observation(d: np.ndarray, eps: float = 0.001, o_thresh: float = 0
     return o
 
 
+def local_contrast(d: np.ndarray, window: int) -> np.ndarray:
+    """SeqSLAM's local contrast enhancement of a distance vector: ``(D(k) - mean) / std`` over
+    the templates ``k - window/2 .. k + window/2`` (cumulative sums, O(N)). A flat
+    neighbourhood gives 0."""
+    d = np.asarray(d, dtype=np.float64)
+    n = d.shape[0]
+    half = window // 2
+    c1 = np.concatenate(([0.0], np.cumsum(d)))
+    c2 = np.concatenate(([0.0], np.cumsum(d * d)))
+    k = np.arange(n)
+    lo = np.maximum(k - half, 0)
+    hi = np.minimum(k + half + 1, n)
+    cnt = hi - lo
+    mean = (c1[hi] - c1[lo]) / cnt
+    std = np.sqrt(np.maximum((c2[hi] - c2[lo]) / cnt - mean * mean, 0.0))
+    return np.where(std > 1e-12, (d - mean) / np.where(std > 1e-12, std, 1.0), 0.0)
+
+
+def normalise_robust(d: np.ndarray, eps: float = 0.001, o_thresh: float = 0.5,
+                     quantile: float = 0.5) -> np.ndarray:
+    """Like eq. 2 but scaled between min(D) and the ``quantile`` of D instead of max(D), so a
+    few outlying templates (near-blank frames) cannot squash every other one towards the best
+    value. Templates beyond the quantile get ``eps``."""
+    d = np.asarray(d, dtype=np.float64)
+    if not np.all(np.isfinite(d)):
+        return np.full(d.shape, 1.0 - eps)
+    lo = float(d.min())
+    hi = float(np.partition(d, int(quantile * (d.shape[0] - 1)))[int(quantile * (d.shape[0] - 1))])
+    if hi <= lo:
+        return np.full(d.shape, 1.0 - eps)
+    o = np.minimum((hi - d) / (hi - lo), 1.0) - eps
+    o[o < o_thresh] = eps
+    return o
+
+
 def column_quality(e: np.ndarray, r_window: int) -> float:
     """Quality of one column (paper section III-D): ``max(E) / max(E outside +-R of argmax)``.
 
