@@ -6,24 +6,24 @@ mpf_localizer:
     image_topic: '/camera/image_raw'
     # Subscribe to sensor_msgs/CompressedImage instead of Image.
     compressed: false
-    # Named engine preset; the parameters below override it.
+    # Named engine preset: paper (faithful to the paper) or robust (see the README ablation). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
     preset: 'paper'
     # Comma-separated subset of sad,hog,cnn,cnnd (the map must hold them).
     methods: 'sad,hog,cnn,cnnd'
-    # none | mpf (paper rule) | mpf-code (the authors' later code rule)
-    fusion: 'mpf'
-    # Shortest sequence (frames); no match is published before it.
-    s_min: 5
-    # Longest sequence: size of the emission ring buffer (frames).
-    s_max: 20
-    # Quality-drop threshold that starts a shorter dynamic sequence.
-    q_t: 0.1
-    # Templates excluded around the best one in the quality ratio.
-    r_window: 10
-    # Largest forward step in templates per frame (transition window).
-    v_max: 5
-    # A match is accepted when its quality (lower is better) is <= this value. (changeable at run time)
-    accept_threshold: 0.1
+    # none | mpf (paper rule) | mpf-code (the authors' later code rule) | weighted; '' = the preset's (paper: mpf)
+    fusion: ''
+    # Shortest sequence (frames); no match is published before it. -1 = the preset's (5).
+    s_min: -1
+    # Longest sequence: size of the emission ring buffer. -1 = the preset's (20).
+    s_max: -1
+    # Quality drop that starts a shorter dynamic sequence. -1 = the preset's (0.1).
+    q_t: -1.0
+    # Templates excluded around the best one in the quality ratio. -1 = the preset's (10).
+    r_window: -1
+    # Largest forward step in templates per frame. -1 = the preset's (paper 5, robust 2).
+    v_max: -1
+    # A match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
+    accept_threshold: -1.0
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
     # Threads of the CNN forward pass. 1 (default) leaves the other cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; 0 = torch default (all cores).

@@ -74,6 +74,11 @@ def build_parser() -> argparse.ArgumentParser:
     table_args(p)
     p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
 
+    from mpf_ros.tools.ablation import add_arguments as ablation_args
+    p = sub.add_parser('ablation', help='beyond-the-paper changes alone and together')
+    ablation_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.ablation', fromlist=['main']).main(a))
+
     from mpf_ros.tools.bench_node import add_arguments as bench_node_args
     p = sub.add_parser('bench-node', help='latency and throughput of the ROS node at a camera '
                        'rate (needs ROS)')

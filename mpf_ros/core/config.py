@@ -208,6 +208,15 @@ class EngineConfig:
     normalisation: str = 'minmax'
     robust_quantile: float = 0.5
     quality_measure: str = 'path'
+    template_standardise: bool = False
+    template_prior: float = 10.0
+    """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
+    applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
+    = 'robust'`` scales between min(D) and a quantile instead of max(D);
+    ``quality_measure = 'sequence'`` scores the margin of the best whole path
+    (``engine.sequence_quality``); ``template_standardise`` z-scores each template's distance
+    with its running statistics over the query frames, shrunk towards the current frame's
+    statistics with a prior worth ``template_prior`` frames."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -218,6 +227,7 @@ class EngineConfig:
             (0.0 < self.robust_quantile < 1.0, 'robust_quantile: expected 0 < q < 1'),
             (self.quality_measure in QUALITY_MEASURES,
              f'quality_measure: expected one of {QUALITY_MEASURES}'),
+            (self.template_prior >= 0.0, 'template_prior: expected >= 0'),
             (self.fusion in FUSION_RULES, f'fusion: expected one of {FUSION_RULES}'),
             (0.0 < self.eps < 0.5, 'eps: expected 0 < eps < 0.5'),
             (0.0 <= self.o_thresh < 1.0, 'o_thresh: expected 0 <= o_thresh < 1'),
@@ -243,9 +253,18 @@ class EngineConfig:
         return dataclasses.asdict(self)
 
 
-#: Named presets. ``paper`` is the paper-faithful baseline.
+#: Named presets. ``paper`` is the paper-faithful baseline (every default above).
+#: ``robust`` keeps the changes of the README's ablation that helped on all three development
+#: datasets (or on two at no measurable cost on the third), none fitted on query ground truth.
 PRESETS: dict[str, dict[str, Any]] = {
     'paper': {},
+    'robust': {
+        'o_thresh': 0.0,             # no floor: a disagreeing method lowers, not vetoes, a template
+        'v_max': 2,                  # query speed 0 .. 2x the reference speed
+        'fusion': 'weighted',        # soft per-frame weights instead of dropping one method
+        'template_standardise': True,  # z-score each template over the query frames so far
+        'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
+    },
 }
 
 

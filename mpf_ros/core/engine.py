@@ -105,6 +105,10 @@ class MPFEngine:
         """Empty the ring buffer (a new traverse, or after a long gap)."""
         self._count = 0
         self._frame = -1
+        m = len(self.methods)
+        self._ts_n = 0
+        self._ts_mean = np.zeros((m, self.n))
+        self._ts_m2 = np.zeros((m, self.n))
 
     @property
     def frames_seen(self) -> int:
@@ -114,10 +118,14 @@ class MPFEngine:
         """Distances of one frame -> ``(emission (N,), keep mask (M,))``."""
         cfg = self.config
         obs = np.empty((len(self.methods), self.n))
+        if cfg.template_standardise:
+            self._ts_n += 1
         for i, m in enumerate(self.methods):
-            d = distances[m]
+            d = np.asarray(distances[m], dtype=np.float64)
             if d.shape != (self.n,):
                 raise ValueError(f'{m}: expected {self.n} distances, got shape {d.shape}')
+            if cfg.template_standardise:
+                d = self._standardise_templates(i, d)
             if cfg.contrast_window:
                 d = local_contrast(d, cfg.contrast_window)
             if cfg.normalisation == 'robust':
@@ -130,6 +138,23 @@ class MPFEngine:
         else:  # soft weights
             emission = keep @ np.log(obs)
         return emission, keep
+
+    def _standardise_templates(self, i: int, d: np.ndarray) -> np.ndarray:
+        """Z-score each template's distance with its running mean and std over the query
+        frames so far (current included): a template close to everything (a blank frame, a
+        generic view) stops attracting matches. 0 where the std is still 0."""
+        mean, m2 = self._ts_mean[i], self._ts_m2[i]
+        delta = d - mean
+        mean += delta / self._ts_n
+        m2 += delta * (d - mean)
+        # Shrink towards this frame's statistics over all templates while few frames are in:
+        # a prior worth ``template_prior`` frames.
+        w0, n = self.config.template_prior, self._ts_n
+        mu, var = float(d.mean()), float(d.var())
+        mean_eff = (n * mean + w0 * mu) / (n + w0)
+        var_eff = (m2 + w0 * var) / (n + w0)
+        std = np.sqrt(var_eff)
+        return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
 
     def step(self, distances: Mapping[str, np.ndarray]) -> MatchResult:
         """Add one query frame (its ``(N,)`` distance vector per method) and match it."""
@@ -186,11 +211,11 @@ class MPFEngine:
 
 
 def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
-    """Sequence-level confidence: how much better the best whole path is than the best path
-    that ends away from it. ``final`` are the accumulated Viterbi scores of the newest column
-    (sums of log observations, <= 0). Returns ``exp(-(best - best outside +-R) / tau-free)``
-    mapped to (0, 1]: the score gap g >= 0 becomes ``exp(-g)``, so LOWER is better as for the
-    paper's quality, and 1.0 means no margin at all."""
+    """Sequence-level confidence (beyond the paper): the margin of the best whole path over the
+    best path that ends more than R templates away from it. ``final`` are the accumulated
+    Viterbi scores of the newest column (sums of log observations). The gap ``g >= 0`` is
+    returned as ``exp(-g)`` in (0, 1], so that LOWER is better as for the paper's quality;
+    1.0 means no margin at all."""
     n = final.shape[0]
     lo, hi = max(0, match - r_window), min(n, match + r_window + 1)
     outside = -np.inf

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpf_ros.core.engine import LOCALIZED, NOT_LOCALIZED, MatchResult
-from mpf_ros.core.hmm import ratio_at
+from mpf_ros.core.hmm import local_contrast, ratio_at
 
 
 @dataclass(frozen=True)
@@ -31,18 +31,8 @@ class SeqSLAMConfig:
 
 
 def contrast_enhance(d: np.ndarray, window: int) -> np.ndarray:
-    """``(D(k) - mean) / std`` over templates ``k - w/2 .. k + w/2`` (cumulative sums)."""
-    n = d.shape[0]
-    half = window // 2
-    c1 = np.r_[0.0, np.cumsum(d)]
-    c2 = np.r_[0.0, np.cumsum(d * d)]
-    lo = np.clip(np.arange(n) - half, 0, n)
-    hi = np.clip(np.arange(n) + half + 1, 0, n)
-    cnt = hi - lo
-    mean = (c1[hi] - c1[lo]) / cnt
-    var = np.maximum((c2[hi] - c2[lo]) / cnt - mean * mean, 0.0)
-    std = np.sqrt(var)
-    out = np.where(std > 0, (d - mean) / np.where(std > 0, std, 1.0), 0.0)
+    """SeqSLAM's local contrast enhancement (``hmm.local_contrast``), shifted to be >= 0."""
+    out = local_contrast(d, window)
     return out - out.min()
 
 

@@ -117,9 +117,9 @@ class LocalizerNode(LifecycleNode):
             return SetParametersResult(successful=False, reason=str(err))
         if self._localizer is not None and any(p.name == 'accept_threshold' for p in params):
             eng = self._localizer.engine
-            eng.config = dataclasses.replace(eng.config,
-                                             accept_threshold=float(values['accept_threshold']))
-            self.get_logger().info(f'accept_threshold set to {values["accept_threshold"]}')
+            threshold = engine_config(values).accept_threshold
+            eng.config = dataclasses.replace(eng.config, accept_threshold=threshold)
+            self.get_logger().info(f'accept_threshold set to {threshold}')
         return SetParametersResult(successful=True)
 
     # -- transitions ----------------------------------------------------------------------

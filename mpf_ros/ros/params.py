@@ -24,17 +24,25 @@ PARAMS: tuple[Param, ...] = (
     Param('image_topic', '/camera/image_raw', 'sensor_msgs/Image topic to localize from '
           '(sensor_msgs/CompressedImage with compressed:=true).'),
     Param('compressed', False, 'Subscribe to sensor_msgs/CompressedImage instead of Image.'),
-    Param('preset', 'paper', 'Named engine preset; the parameters below override it.'),
+    Param('preset', 'paper', 'Named engine preset: paper (faithful to the paper) or robust '
+          '(see the README ablation). The parameters below override it; their "unset" values '
+          "('' or -1) keep the preset's value."),
     Param('methods', 'sad,hog,cnn,cnnd', 'Comma-separated subset of sad,hog,cnn,cnnd (the map '
           'must hold them).'),
-    Param('fusion', 'mpf', "none | mpf (paper rule) | mpf-code (the authors' later code rule)"),
-    Param('s_min', 5, 'Shortest sequence (frames); no match is published before it.'),
-    Param('s_max', 20, 'Longest sequence: size of the emission ring buffer (frames).'),
-    Param('q_t', 0.1, 'Quality-drop threshold that starts a shorter dynamic sequence.'),
-    Param('r_window', 10, 'Templates excluded around the best one in the quality ratio.'),
-    Param('v_max', 5, 'Largest forward step in templates per frame (transition window).'),
-    Param('accept_threshold', 0.1, 'A match is accepted when its quality (lower is better) is '
-          '<= this value.', runtime=True),
+    Param('fusion', '', "none | mpf (paper rule) | mpf-code (the authors' later code rule) | "
+          "weighted; '' = the preset's (paper: mpf)"),
+    Param('s_min', -1, 'Shortest sequence (frames); no match is published before it. -1 = the '
+          "preset's (5)."),
+    Param('s_max', -1, "Longest sequence: size of the emission ring buffer. -1 = the preset's "
+          '(20).'),
+    Param('q_t', -1.0, "Quality drop that starts a shorter dynamic sequence. -1 = the preset's "
+          '(0.1).'),
+    Param('r_window', -1, "Templates excluded around the best one in the quality ratio. -1 = "
+          "the preset's (10)."),
+    Param('v_max', -1, "Largest forward step in templates per frame. -1 = the preset's "
+          '(paper 5, robust 2).'),
+    Param('accept_threshold', -1.0, 'A match is accepted when its quality (lower is better) is '
+          "<= this value. -1 = the preset's (0.1).", runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
     Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
@@ -55,11 +63,14 @@ BY_NAME = {p.name: p for p in PARAMS}
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
     """Parameter values -> the core's ``EngineConfig`` (raises ``ConfigError`` with the reason).
     """
+    def given(name, cast):
+        v = values[name]
+        return None if v == '' or (not isinstance(v, str) and v == -1) else cast(v)
     return engine_config_from_preset(
-        str(values['preset']), methods=str(values['methods']), fusion=str(values['fusion']),
-        s_min=int(values['s_min']), s_max=int(values['s_max']), q_t=float(values['q_t']),
-        r_window=int(values['r_window']), v_max=int(values['v_max']),
-        accept_threshold=float(values['accept_threshold']))
+        str(values['preset']), methods=str(values['methods']), fusion=given('fusion', str),
+        s_min=given('s_min', int), s_max=given('s_max', int), q_t=given('q_t', float),
+        r_window=given('r_window', int), v_max=given('v_max', int),
+        accept_threshold=given('accept_threshold', float))
 
 
 def validate(values: Mapping[str, Any]) -> None:

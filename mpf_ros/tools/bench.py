@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpf_ros.core.config import EngineConfig, ExtractorConfig
+from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
 from mpf_ros.core.engine import MPFEngine, build_matchers
 from mpf_ros.core.extractor import FeatureExtractor
 from mpf_ros.core.imageops import resize, to_grey
@@ -53,7 +53,7 @@ def synthetic_descriptors(n: int, channels: int, grid: tuple[int, int], rng) -> 
 def main(args) -> int:
     rng = np.random.default_rng(0)
     ecfg = ExtractorConfig(methods=args.methods)
-    cfg = EngineConfig(methods=args.methods, fusion=args.fusion)
+    cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
     ex = FeatureExtractor(ecfg)
     frame = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
     if args.image:
@@ -84,6 +84,7 @@ def main(args) -> int:
     out = {'machine': {'cpu': platform.processor() or platform.machine(),
                        'cores': os.cpu_count(), 'python': platform.python_version()},
            'methods': list(cfg.methods), 'fusion': cfg.fusion, 'hog_storage': args.hog_storage,
+           'preset': args.preset,
            'extraction_ms': ext, 'matching_ms': {}, 'end_to_end_ms': {}, 'peak_rss_mb': {},
            'matcher_memory_mb': {}, 'map_bytes_per_template': map_bytes}
     print(f'extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
@@ -128,7 +129,9 @@ def add_arguments(p) -> None:
     p.add_argument('--n', type=int, nargs='+', default=[1000, 4000, 20000, 100000],
                    help='map sizes to time')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd')
-    p.add_argument('--fusion', default='mpf', choices=['none', 'mpf', 'mpf-code'])
+    p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code', 'weighted'],
+                   help="default: the preset's")
+    p.add_argument('--preset', default='paper', help='engine preset (paper, robust)')
     p.add_argument('--hog-storage', default='int8', choices=['int8', 'float32'])
     p.add_argument('--repeat', type=int, default=30)
     p.add_argument('--image', type=Path, help='a real image to extract from (else noise)')

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import argparse
 import json
 import logging
 import time
@@ -135,7 +136,10 @@ def main(args) -> int:
         args.preset, methods=args.methods, fusion=args.fusion, r_window=args.r_window,
         s_min=args.s_min, s_max=args.s_max, q_t=args.q_t, v_max=args.v_max,
         accept_threshold=args.accept_threshold, dynamic_rule=args.dynamic_rule,
-        quality_source=args.quality_source)
+        quality_source=args.quality_source, o_thresh=args.o_thresh,
+        contrast_window=args.contrast_window, normalisation=args.normalisation,
+        quality_measure=args.quality_measure, template_standardise=args.template_standardise,
+        template_prior=args.template_prior)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -187,9 +191,9 @@ def add_arguments(p) -> None:
     p.add_argument('--ref-positions', type=Path, help='reference positions CSV (x,y or lat,lon)')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd', help='comma separated subset of '
                    'sad,hog,cnn,cnnd')
-    p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code'], default=None,
+    p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code', 'weighted'], default=None,
                    help='none: sum all methods; mpf: paper rule (default); mpf-code: the '
-                   "authors' later code rule")
+                   "authors' later code rule; weighted: soft distinctiveness weights")
     p.add_argument('--baseline', choices=['seqslam'], help='run the SeqSLAM baseline instead')
     p.add_argument('--preset', default='paper', help='named engine preset (default paper)')
     p.add_argument('--recall', choices=['standard', 'code'], default='standard',
@@ -207,4 +211,12 @@ def add_arguments(p) -> None:
                       ('--v-max', int), ('--accept-threshold', float)):
         p.add_argument(name, type=typ)
     p.add_argument('--dynamic-rule', choices=['drop', 'abs'])
+    p.add_argument('--o-thresh', type=float, help='observation floor threshold (paper 0.5)')
+    p.add_argument('--contrast-window', type=int, help='local contrast enhancement window')
+    p.add_argument('--normalisation', choices=['minmax', 'robust'])
+    p.add_argument('--quality-measure', choices=['path', 'sequence'])
+    p.add_argument('--template-standardise', action=argparse.BooleanOptionalAction, default=None,
+                   help='z-score each template over the query frames so far')
+    p.add_argument('--template-prior', type=float, help='prior of the template statistics, '
+                   'in frames')
     p.add_argument('--quality-source', choices=['emission', 'viterbi'])

@@ -1,0 +1,87 @@
+"""The beyond-the-paper mechanisms (issue 4) on hand-made cases, and the presets."""
+
+import numpy as np
+import pytest
+
+from mpf_ros.core.config import PRESETS, EngineConfig, engine_config_from_preset
+from mpf_ros.core.engine import MPFEngine, run_batch, sequence_quality
+from mpf_ros.core.fusion import distinctiveness_weights
+from mpf_ros.core.hmm import local_contrast, normalise_robust
+
+
+def test_paper_preset_is_exactly_the_defaults():
+    assert engine_config_from_preset('paper') == EngineConfig()
+    assert PRESETS['paper'] == {}
+
+
+def test_robust_preset_values_and_overrides():
+    cfg = engine_config_from_preset('robust')
+    assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise) == \
+        (0.0, 2, 'weighted', True)
+    assert engine_config_from_preset('robust', v_max=5).v_max == 5
+    with pytest.raises(ValueError, match='preset'):
+        engine_config_from_preset('best')
+
+
+def test_local_contrast_removes_a_local_offset():
+    d = np.r_[np.full(20, 10.0), np.full(20, 50.0)]
+    d[5] = 8.0
+    d[30] = 48.0  # the same dip, on a higher plateau
+    e = local_contrast(d, 10)
+    assert e[5] == pytest.approx(e[30])
+    assert e[5] < -2 and abs(e[12]) < 1e-9
+
+
+def test_robust_normalisation_ignores_outlying_templates():
+    d = np.r_[np.linspace(1.0, 2.0, 99), 1000.0]  # one near-blank template far away
+    minmax = (d.max() - d) / (d.max() - d.min())
+    assert minmax[50] > 0.99  # min-max squashes every template next to the best
+    o = normalise_robust(d, 0.001, 0.5, 0.5)
+    assert o[0] == pytest.approx(0.999) and o[-1] == 0.001
+    assert o[40] < 0.25 + 0.001 or o[40] == 0.001
+
+
+def test_distinctiveness_weights_favour_a_sharp_peak():
+    n = 100
+    sharp = np.full(n, 0.2)
+    sharp[40] = 0.999
+    flat = np.full(n, 0.9)
+    flat[70] = 0.91  # barely above the rest
+    w = distinctiveness_weights(np.stack([sharp, flat]), ('sad', 'hog'), 10)
+    assert w[0] > 3 * w[1] and w.sum() == pytest.approx(2.0)
+    w_none = distinctiveness_weights(np.full((2, n), 0.5), ('sad', 'hog'), 10)
+    assert np.all(w_none == 1.0)
+
+
+def test_template_standardisation_silences_a_template_close_to_everything():
+    n, frames = 50, 30
+    rng = np.random.default_rng(0)
+    d = rng.uniform(5, 10, (frames, n))
+    for i in range(frames):
+        d[i, i] = 2.0  # the true template
+        d[i, 45] = 1.5 + 0.01 * rng.random()  # a generic template, closest to every frame
+    paper = run_batch({'sad': d}, EngineConfig(methods='sad', fusion='none'))
+    assert all(r.template == 45 for r in paper[5:])
+    ts = run_batch({'sad': d}, EngineConfig(methods='sad', fusion='none', o_thresh=0.0,
+                                            template_standardise=True, template_prior=5.0))
+    assert sum(r.template == r.frame for r in ts[10:]) >= 18
+
+
+def test_sequence_quality_is_margin_of_best_path():
+    final = np.full(40, -20.0)
+    final[10] = -5.0
+    assert sequence_quality(final, 10, 5) == pytest.approx(np.exp(-15.0))
+    final[30] = -5.0  # an equally good path elsewhere: no margin
+    assert sequence_quality(final, 10, 5) == 1.0
+    assert sequence_quality(final[:5], 2, 10) == 1.0
+
+
+def test_robust_engine_streams_like_batch():
+    rng = np.random.default_rng(1)
+    d = {m: rng.random((30, 60)) for m in ('sad', 'hog', 'cnn', 'cnnd')}
+    cfg = engine_config_from_preset('robust')
+    eng = MPFEngine(60, cfg)
+    stream = [eng.step({m: d[m][i] for m in d}) for i in range(30)]
+    batch = run_batch(d, cfg)
+    assert [(r.template, r.quality) for r in stream] == [(r.template, r.quality) for r in batch]
+    assert abs(sum(stream[-1].vote_weights.values()) - 1.0) < 1e-9  # weighted: shares
