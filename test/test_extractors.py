@@ -47,7 +47,7 @@ def test_cnnd_distance_is_mean_euclidean():
     q = rng.integers(0, 14, (112, 2)).astype(np.int16)
     d = CNNDMatcher(t, (14, 14)).distances(q)
     brute = np.hypot(*(t.astype(float) - q).transpose(2, 0, 1)).mean(axis=1)
-    np.testing.assert_allclose(d, brute, rtol=1e-12)
+    np.testing.assert_allclose(d, brute, rtol=1e-6)
 
 
 def test_sad_matcher_is_exact_mean_absolute_difference():
@@ -86,7 +86,7 @@ def test_extractor_shapes(extractor):
     assert d['hog'].shape == (6156,) and d['hog'].dtype == np.float32
     c = extractor.backbone.channels
     assert d['cnn'].shape == (5 * c,) and d['cnnd'].shape == (c, 2)
-    assert extractor.network_identity()['identity'] == 'efficientnet-lite0/block10'
+    assert extractor.network_identity()['identity'] == 'efficientnet-lite0/block12'
     assert len(extractor.network_identity()['weights_sha256']) == 64
 
 

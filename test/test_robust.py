@@ -16,8 +16,8 @@ def test_paper_preset_is_exactly_the_defaults():
 
 def test_robust_preset_values_and_overrides():
     cfg = engine_config_from_preset('robust')
-    assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise) == \
-        (0.0, 2, 'weighted', True)
+    assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise,
+            cfg.quality_measure) == (0.0, 2, 'mpf', True, 'sequence')
     assert engine_config_from_preset('robust', v_max=5).v_max == 5
     with pytest.raises(ValueError, match='preset'):
         engine_config_from_preset('best')
@@ -84,4 +84,7 @@ def test_robust_engine_streams_like_batch():
     stream = [eng.step({m: d[m][i] for m in d}) for i in range(30)]
     batch = run_batch(d, cfg)
     assert [(r.template, r.quality) for r in stream] == [(r.template, r.quality) for r in batch]
-    assert abs(sum(stream[-1].vote_weights.values()) - 1.0) < 1e-9  # weighted: shares
+    assert sum(stream[-1].vote_weights.values()) == pytest.approx(3.0)  # MPF keeps 3 of 4
+    weighted = engine_config_from_preset('robust', fusion='weighted')
+    res = run_batch(d, weighted)
+    assert sum(res[-1].vote_weights.values()) == pytest.approx(1.0)  # weighted: shares

@@ -93,7 +93,7 @@ class CNNConfig:
     """
 
     backbone: str = 'efficientnet-lite0'
-    layer: int = 10
+    layer: int = 12
     model_path: str = ''
     input_width: int = 224
     input_height: int = 224
@@ -261,9 +261,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     'robust': {
         'o_thresh': 0.0,             # no floor: a disagreeing method lowers, not vetoes, a template
         'v_max': 2,                  # query speed 0 .. 2x the reference speed
-        'fusion': 'weighted',        # soft per-frame weights instead of dropping one method
         'template_standardise': True,  # z-score each template over the query frames so far
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
+        'quality_measure': 'sequence',  # confidence = margin of the best whole path
     },
 }
 

@@ -104,7 +104,7 @@ def main(args) -> int:
 
         for _ in range(cfg.s_max + 1):
             match()
-        reps = max(3, min(r, int(2e5 // n) + 3))
+        reps = max(10, min(r, int(4e5 // n) + 5))
         t_match = _time(match, reps, warmup=0)
 
         def e2e():

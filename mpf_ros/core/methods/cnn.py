@@ -108,10 +108,13 @@ class CNNDMatcher:
         self.grid = (h, w)
         self.channels = c
         rr, cc = np.divmod(np.arange(h * w), w)
-        self._lut = np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) / c
+        # float32 halves the memory traffic; the sum of C float32 terms is exact to ~1e-6.
+        self._lut = (np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) / c
+                     ).astype(np.float32)
         flat = (pos[:, :, 0] * w + pos[:, :, 1]) + np.arange(c)[None, :] * (h * w)
         self._onehot = sparse.csr_matrix(
-            (np.ones(n * c), flat.ravel(), np.arange(0, n * c + 1, c)), shape=(n, c * h * w))
+            (np.ones(n * c, np.float32), flat.ravel().astype(np.int32),
+             np.arange(0, n * c + 1, c, dtype=np.int32)), shape=(n, c * h * w))
 
     def reset(self) -> None:
         """CNN-D keeps no per-traverse state."""
@@ -121,4 +124,4 @@ class CNNDMatcher:
         pos = np.asarray(desc, dtype=np.int64)
         h, w = self.grid
         rows = self._lut[pos[:, 0] * w + pos[:, 1]]
-        return self._onehot @ rows.ravel()
+        return (self._onehot @ rows.ravel()).astype(np.float64)
