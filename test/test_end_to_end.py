@@ -24,6 +24,13 @@ def _score(demo_route, demo_stores, **cfg):
     return report(out.results, GroundTruth(demo_route.ground_truth), 'standard')
 
 
+def _score_preset(demo_route, demo_stores, preset):
+    from mpf_ros.core.config import engine_config_from_preset
+    ref, query = demo_stores
+    out = run_on_descriptors(ref, query, engine_config_from_preset(preset))
+    return report(out.results, GroundTruth(demo_route.ground_truth), 'standard')
+
+
 def test_core_imports_without_ros():
     code = ('import sys, mpf_ros.core, mpf_ros.core.localizer, mpf_ros.tools.evaluate; '
             'bad = [m for m in sys.modules if m.startswith("rclpy") or m.endswith("_msgs")]; '
@@ -44,6 +51,9 @@ def test_fusion_beats_every_single_method_on_demo_route(demo_route, demo_stores)
     assert mpf['recall_at_100p'] > 2 * best['recall_at_100p']
     assert mpf['recall_at_1'] >= 0.85 and fused['recall_at_1'] >= best['recall_at_1'] - 0.02
     assert singles['hog']['recall_at_1'] < 0.5  # each method has its weak stretches
+    robust = _score_preset(demo_route, demo_stores, 'robust')
+    for key, value in best.items():
+        assert robust[key] > value + 0.02, key  # the robust preset: clearly, on every metric
 
 
 def test_streaming_images_equals_stored_descriptors(demo_route, demo_stores, extractor):
