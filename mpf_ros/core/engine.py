@@ -14,8 +14,8 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.fusion import RULES
-from mpf_ros.core.hmm import (column_quality, local_contrast, normalise_observation,
-                              normalise_robust, ratio_at, viterbi)
+from mpf_ros.core.hmm import (column_quality, local_contrast, max_outside,
+                              normalise_observation, normalise_robust, ratio_at, viterbi)
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
@@ -216,13 +216,7 @@ def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
     Viterbi scores of the newest column (sums of log observations). The gap ``g >= 0`` is
     returned as ``exp(-g)`` in (0, 1], so that LOWER is better as for the paper's quality;
     1.0 means no margin at all."""
-    n = final.shape[0]
-    lo, hi = max(0, match - r_window), min(n, match + r_window + 1)
-    outside = -np.inf
-    if lo > 0:
-        outside = float(final[:lo].max())
-    if hi < n:
-        outside = max(outside, float(final[hi:].max()))
+    outside = max_outside(final, match, r_window)
     if not np.isfinite(outside):
         return 1.0
     return float(np.exp(-(final[match] - outside)))

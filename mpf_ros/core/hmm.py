@@ -69,8 +69,8 @@ def column_quality(e: np.ndarray, r_window: int) -> float:
     return ratio_at(e, int(np.argmax(e)), r_window)
 
 
-def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
-    """``e[k] / max(e outside [k - R, k + R])``; 1.0 if that outside set is empty."""
+def max_outside(e: np.ndarray, k: int, r_window: int) -> float:
+    """``max(e)`` over the indices outside ``[k - R, k + R]``; ``-inf`` if there are none."""
     n = e.shape[0]
     lo, hi = max(0, k - r_window), min(n, k + r_window + 1)
     outside = -np.inf
@@ -78,6 +78,12 @@ def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
         outside = float(e[:lo].max())
     if hi < n:
         outside = max(outside, float(e[hi:].max()))
+    return outside
+
+
+def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
+    """``e[k] / max(e outside [k - R, k + R])``; 1.0 if that outside set is empty."""
+    outside = max_outside(e, k, r_window)
     if not np.isfinite(outside) or outside == 0.0:
         return 1.0
     return float(e[k] / outside)

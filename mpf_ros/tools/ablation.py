@@ -77,10 +77,5 @@ def main(args) -> int:
 
 
 def add_arguments(p) -> None:
-    p.add_argument('--reference', required=True)
-    p.add_argument('--query', required=True)
-    p.add_argument('--gt', type=Path, required=True)
-    p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
-    p.add_argument('--json', type=Path)
-    p.add_argument('--plot', type=Path)
-    p.add_argument('--title')
+    from mpf_ros.tools.table import add_arguments as table_arguments
+    table_arguments(p)
