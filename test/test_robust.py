@@ -17,7 +17,7 @@ def test_paper_preset_is_exactly_the_defaults():
 def test_robust_preset_values_and_overrides():
     cfg = engine_config_from_preset('robust')
     assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise,
-            cfg.quality_measure) == (0.0, 2, 'mpf', True, 'sequence')
+            cfg.quality_measure, cfg.step_penalty) == (0.0, 2, 'mpf', True, 'sequence', 0.5)
     assert engine_config_from_preset('robust', v_max=5).v_max == 5
     with pytest.raises(ValueError, match='preset'):
         engine_config_from_preset('best')
@@ -88,3 +88,28 @@ def test_robust_engine_streams_like_batch():
     weighted = engine_config_from_preset('robust', fusion='weighted')
     res = run_batch(d, weighted)
     assert sum(res[-1].vote_weights.values()) == pytest.approx(1.0)  # weighted: shares
+
+
+def test_step_penalty_prefers_the_reference_speed_and_matches_brute_force():
+    from mpf_ros.core.hmm import viterbi
+    rng = np.random.default_rng(7)
+    n, tau, v_max, eps = 30, 8, 2, 0.001
+    e = np.log(rng.uniform(0.3, 0.6, (tau, n)))
+    steady = 3 + np.arange(tau)          # 1 template per frame
+    fast = 3 + 2 * np.arange(tau) - 2    # starts behind and catches up at 2 per frame
+    e[np.arange(tau), steady] = np.log(0.9)
+    e[np.arange(tau), np.clip(fast, 0, n - 1)] = np.maximum(
+        e[np.arange(tau), np.clip(fast, 0, n - 1)], np.log(0.92))
+    cost = -0.5 * np.abs(np.arange(v_max + 1) - 1.0)
+    path, scores = viterbi(e, v_max, eps, step_cost=cost)
+    np.testing.assert_array_equal(path, steady)
+    # brute force over the dense transition with the same in-window costs
+    t = np.full((n, n), np.log(eps))
+    for j in range(n):
+        for d in range(v_max + 1):
+            if j + d < n:
+                t[j, j + d] = cost[d]
+    s = e[0].copy()
+    for i in range(1, tau):
+        s = (s[:, None] + t).max(axis=0) + e[i]
+    np.testing.assert_allclose(scores[-1], s)

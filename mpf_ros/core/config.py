@@ -210,13 +210,16 @@ class EngineConfig:
     quality_measure: str = 'path'
     template_standardise: bool = False
     template_prior: float = 10.0
+    step_penalty: float = 0.0
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
     ``quality_measure = 'sequence'`` scores the margin of the best whole path
     (``engine.sequence_quality``); ``template_standardise`` z-scores each template's distance
     with its running statistics over the query frames, shrunk towards the current frame's
-    statistics with a prior worth ``template_prior`` frames."""
+    statistics with a prior worth ``template_prior`` frames; ``step_penalty`` > 0 adds a log cost
+    of ``-step_penalty * |d - 1|`` to each in-window transition of d templates per frame (a
+    preference for the reference speed, which the paper's flat window does not have)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -228,6 +231,7 @@ class EngineConfig:
             (self.quality_measure in QUALITY_MEASURES,
              f'quality_measure: expected one of {QUALITY_MEASURES}'),
             (self.template_prior >= 0.0, 'template_prior: expected >= 0'),
+            (self.step_penalty >= 0.0, 'step_penalty: expected >= 0'),
             (self.fusion in FUSION_RULES, f'fusion: expected one of {FUSION_RULES}'),
             (0.0 < self.eps < 0.5, 'eps: expected 0 < eps < 0.5'),
             (0.0 <= self.o_thresh < 1.0, 'o_thresh: expected 0 <= o_thresh < 1'),
@@ -264,6 +268,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         'template_standardise': True,  # z-score each template over the query frames so far
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
+        'step_penalty': 0.5,         # log cost 0.5 per template/frame away from the reference speed
     },
 }
 

@@ -99,6 +99,9 @@ class MPFEngine:
         self._emissions = np.empty((config.s_max, self.n))
         self._keep = np.zeros((config.s_max, len(self.methods)))
         self._col_quality = np.ones(config.s_max)
+        # beyond the paper: a log cost of -step_penalty * |d - 1| per in-window step d
+        self._step_cost = None if config.step_penalty == 0 else \
+            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - 1.0)
         self.reset()
 
     def reset(self) -> None:
@@ -175,7 +178,7 @@ class MPFEngine:
         em = self._emissions[order]
         start = self.sequence_start(self._col_quality[order])
         em = em[start:]
-        path, scores = viterbi(em, cfg.v_max, cfg.eps)
+        path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost)
         if cfg.quality_measure == 'sequence':
             quality = sequence_quality(scores[-1], int(path[-1]), cfg.r_window)
         else:

@@ -143,8 +143,8 @@ def viterbi_step_dense(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np
     return m.max(axis=0), m.argmax(axis=0)
 
 
-def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
-            ) -> tuple[np.ndarray, np.ndarray]:
+def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
+            step_cost: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Viterbi without a prior over ``emissions`` ``(tau, N)`` (oldest first).
 
     Returns ``(path, scores)``: ``path`` ``(tau,)`` template indices (``path[-1]`` is the match
@@ -154,7 +154,12 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
     recomputes the argmax at the one state the path visits per step, which is O(v_max)
     instead of storing an ``(tau, N)`` argmax table. The result, ties included, is that of
     the dense ``(N, N)`` form (``dense=True``).
+
+    ``step_cost`` (beyond the paper, ``(v_max + 1,)``, <= 0) adds a log cost to each in-window
+    step ``d = k - j`` (the paper's window is all zeros); only the fast form supports it.
     """
+    if step_cost is not None and dense:
+        raise ValueError('step_cost is only supported by the O(N) form')
     tau, n = emissions.shape
     log_eps = float(np.log(eps))
     scores = np.empty((tau, n))
@@ -169,9 +174,14 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
         gbest = np.empty(max(tau - 1, 0), dtype=np.int64)
         for i in range(1, tau):
             prev, cur = scores[i - 1], scores[i]
-            cur[:] = prev
-            for d in range(1, w + 1):
-                np.maximum(cur[d:], prev[:-d], out=cur[d:])
+            if step_cost is None:
+                cur[:] = prev
+                for d in range(1, w + 1):
+                    np.maximum(cur[d:], prev[:-d], out=cur[d:])
+            else:
+                cur[:] = prev + step_cost[0]
+                for d in range(1, w + 1):
+                    np.maximum(cur[d:], prev[:-d] + step_cost[d], out=cur[d:])
             g = int(np.argmax(prev))
             gbest[i - 1] = g
             np.maximum(cur, prev[g] + log_eps, out=cur)
@@ -185,8 +195,12 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False
             continue
         prev = scores[i - 1]
         lo = max(0, k - w)
-        j = lo + int(np.argmax(prev[lo:k + 1]))
+        window = prev[lo:k + 1]
+        if step_cost is not None:
+            window = window + step_cost[k - np.arange(lo, k + 1)]
+        jw = int(np.argmax(window))
+        j = lo + jw
         g = int(gbest[i - 1])
         jump = prev[g] + log_eps
-        path[i - 1] = g if jump > prev[j] or (jump == prev[j] and g < j) else j
+        path[i - 1] = g if jump > window[jw] or (jump == window[jw] and g < j) else j
     return path, scores

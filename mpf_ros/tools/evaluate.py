@@ -139,7 +139,7 @@ def main(args) -> int:
         quality_source=args.quality_source, o_thresh=args.o_thresh,
         contrast_window=args.contrast_window, normalisation=args.normalisation,
         quality_measure=args.quality_measure, template_standardise=args.template_standardise,
-        template_prior=args.template_prior)
+        template_prior=args.template_prior, step_penalty=args.step_penalty)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -219,4 +219,6 @@ def add_arguments(p) -> None:
                    help='z-score each template over the query frames so far')
     p.add_argument('--template-prior', type=float, help='prior of the template statistics, '
                    'in frames')
+    p.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
+                   'the reference speed (paper 0)')
     p.add_argument('--quality-source', choices=['emission', 'viterbi'])
