@@ -149,7 +149,8 @@ def main(args) -> int:
     gt = load_ground_truth(args, ref, query)
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
     summary = report(out.results, gt, args.recall)
-    label = 'seqslam' if args.baseline else f'{",".join(cfg.methods)} fusion={cfg.fusion}'
+    label = 'seqslam' if args.baseline else \
+        f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'
     summary.update({
         'label': label, 'reference': str(args.reference), 'query': str(args.query),
         'methods': list(cfg.methods) if not args.baseline else ['sad'],
