@@ -51,6 +51,7 @@ def ros_env():
     thread.start()
     yield env, node
     executor.shutdown()
+    thread.join(5.0)
     node.destroy_node()
     rclpy.try_shutdown()
 
@@ -210,3 +211,14 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
     assert len(received) == 1 and received[0].localized is False, out
     assert stats()['frames_rejected'] == '3', (stats(), out)
     assert "unsupported encoding 'yuv422'" in out
+
+
+def test_readme_main_command_runs_through_the_node_and_exits_cleanly(ros_env):
+    env, _ = ros_env
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'demo', '--places', '60', '--hz', '20'],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    summary = [line for line in out.stdout.splitlines() if line.startswith('summary:')]
+    assert summary and 'frames answered by the node' in summary[0]
+    n = int(summary[0].split()[1].split('/')[0])
+    assert n == int(summary[0].split()[1].split('/')[1])  # every frame answered

@@ -10,9 +10,7 @@ import json
 from pathlib import Path
 
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.evaluate import plot_pr, report, run_on_descriptors
-from mpf_ros.tools.traverse import extractor_config, load_or_build
 
 #: (label, preset, overrides, evaluate flags)
 ROWS: list[tuple[str, str, dict, str]] = [
@@ -44,11 +42,8 @@ ROWS: list[tuple[str, str, dict, str]] = [
 
 
 def main(args) -> int:
-    ecfg = extractor_config()
-    cache = Path(args.cache)
-    ref = load_or_build(Path(args.reference), ecfg, None, cache, label='reference')
-    query = load_or_build(Path(args.query), ecfg, None, cache, label='query')
-    gt = GroundTruth.from_csv(args.gt, query.n_templates)
+    from mpf_ros.tools.table import load_dataset
+    ref, query, gt = load_dataset(args)
     results, curves = {}, {}
     for label, preset, overrides, flags in ROWS:
         cfg = engine_config_from_preset(preset, **overrides)

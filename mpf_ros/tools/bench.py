@@ -87,7 +87,7 @@ def main(args) -> int:
            'preset': args.preset,
            'extraction_ms': ext, 'matching_ms': {}, 'end_to_end_ms': {}, 'peak_rss_mb': {},
            'matcher_memory_mb': {}, 'map_bytes_per_template': map_bytes}
-    print(f'extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
+    print('extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
     for n in args.n:
         base = _rss_mb()
         templates = synthetic_descriptors(n, channels, grid, rng)

@@ -58,7 +58,8 @@ def main(args) -> int:
     node = rclpy.create_node('mpf_bench_node')
     ex_ = SingleThreadedExecutor()
     ex_.add_node(node)
-    threading.Thread(target=ex_.spin, daemon=True).start()
+    spinner = threading.Thread(target=ex_.spin, daemon=True)
+    spinner.start()
     lat, diags = [], []
 
     def on_match(m) -> None:
@@ -92,6 +93,7 @@ def main(args) -> int:
         proc.terminate()
         proc.wait(15)
         ex_.shutdown()
+        spinner.join(5.0)
         node.destroy_node()
         rclpy.try_shutdown()
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}

@@ -38,6 +38,18 @@ def frames_from_args(args):
     return ref_frames, q_frames, gt, names_r, str(args.query)
 
 
+def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int, float, float]:
+    """Metrics of one demo run plus the precision and recall of its accepted matches.
+
+    Returns ``(summarise(...) dict, number accepted, precision, recall)``.
+    """
+    s = summarise(templates, quality, gt)
+    acc = [i for i, a in enumerate(accepted) if a]
+    correct = sum(gt.correct(i, templates[i]) for i in acc)
+    precision = correct / len(acc) if acc else float('nan')
+    return s, len(acc), precision, correct / max(s['n_with_match'], 1)
+
+
 def ros_available() -> bool:
     try:
         import rclpy  # noqa: F401
@@ -78,15 +90,13 @@ def main(args) -> int:
             print(f'frame {i:4d}: template {r.template:4d} ({ok}) quality {r.quality:.3f} '
                   f'{"accepted" if r.accepted else "rejected"}  seq {r.sequence_length:2d}  '
                   f'{latency[-1]:.0f} ms', flush=True)
-    s = summarise([r.template for r in results],
-                  [r.quality if r.localized else float('nan') for r in results], gt)
-    accepted = [i for i, r in enumerate(results) if r.accepted]
-    correct_acc = sum(gt.correct(i, results[i].template) for i in accepted)
-    precision = correct_acc / len(accepted) if accepted else float('nan')
-    recall = correct_acc / max(s['n_with_match'], 1)
+    s, n_accepted, precision, recall = score_run(
+        [r.template for r in results],
+        [r.quality if r.localized else float('nan') for r in results],
+        [r.accepted for r in results], gt)
     summary = {
         'frames': len(results), 'localized': sum(r.localized for r in results),
-        'accepted': len(accepted), 'precision': precision, 'recall': recall,
+        'accepted': n_accepted, 'precision': precision, 'recall': recall,
         'accept_threshold': cfg.accept_threshold, 'recall_at_1': s['recall_at_1'],
         'auc': s['auc'], 'max_f1': s['max_f1'], 'recall_at_100p': s['recall_at_100p'],
         'latency_ms_median': float(np.median(latency)),

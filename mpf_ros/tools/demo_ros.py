@@ -22,7 +22,6 @@ import numpy as np
 
 from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
 from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.metrics import summarise
 from mpf_ros.core.store import build_store
 
 log = logging.getLogger('mpf_ros')
@@ -34,7 +33,7 @@ def _localizer_command() -> list[str]:
 
 
 def main(args) -> int:
-    from mpf_ros.tools.demo import frames_from_args
+    from mpf_ros.tools.demo import frames_from_args, score_run
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     import rclpy
     from mpf_ros_msgs.msg import Match
@@ -108,17 +107,15 @@ def main(args) -> int:
         except subprocess.TimeoutExpired:
             node_proc.kill()
         executor.shutdown()
+        spinner.join(5.0)  # a spinning thread left at exit aborts the interpreter
         node.destroy_node()
         rclpy.try_shutdown()
-    templates = [m.template_index for m in received]
-    quality = [m.quality if m.localized else float('nan') for m in received]
-    s = summarise(templates, quality, gt)
-    accepted = [i for i, m in enumerate(received) if m.accepted]
-    correct = sum(gt.correct(i, received[i].template_index) for i in accepted)
-    precision = correct / len(accepted) if accepted else float('nan')
-    recall = correct / max(s['n_with_match'], 1)
+    s, n_accepted, precision, recall = score_run(
+        [m.template_index for m in received],
+        [m.quality if m.localized else float('nan') for m in received],
+        [m.accepted for m in received], gt)
     lat = np.array(arrival) if arrival else np.array([np.nan])
-    print(f'summary: {len(received)}/{n_query} frames answered by the node, {len(accepted)} '
+    print(f'summary: {len(received)}/{n_query} frames answered by the node, {n_accepted} '
           f'accepted matches, precision {precision:.3f}, recall {recall:.3f} at quality <= '
           f'{cfg.accept_threshold}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; stamp-to-match latency median '
@@ -126,7 +123,7 @@ def main(args) -> int:
     if args.json:
         import json
         Path(args.json).write_text(json.dumps({
-            'frames': n_query, 'answered': len(received), 'accepted': len(accepted),
+            'frames': n_query, 'answered': len(received), 'accepted': n_accepted,
             'precision': precision, 'recall': recall, 'recall_at_1': s['recall_at_1'],
             'auc': s['auc'], 'recall_at_100p': s['recall_at_100p'],
             'latency_ms_median': float(np.median(lat)),

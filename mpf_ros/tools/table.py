@@ -24,12 +24,18 @@ def rows() -> list[tuple[str, str, str | None]]:
     return out
 
 
-def main(args) -> int:
+def load_dataset(args):
+    """``(reference store, query store, ground truth)`` from --reference/--query/--gt, with the
+    default extractor, through the descriptor cache."""
     ecfg = extractor_config()
     cache = Path(args.cache)
     ref = load_or_build(Path(args.reference), ecfg, None, cache, label='reference')
     query = load_or_build(Path(args.query), ecfg, None, cache, label='query')
-    gt = GroundTruth.from_csv(args.gt, query.n_templates)
+    return ref, query, GroundTruth.from_csv(args.gt, query.n_templates)
+
+
+def main(args) -> int:
+    ref, query, gt = load_dataset(args)
     lines = ['| methods | fusion | R@1 | AUC | max F1 | R@100%P | match ms |',
              '|---|---|---|---|---|---|---|']
     curves, dump = {}, {}
