@@ -174,6 +174,9 @@ def add_commands(sub) -> None:
     p.add_argument('--hz', type=float, help='fixed publishing rate instead of the bag timing')
     p.add_argument('--wait-subscribers', type=int, default=0,
                    help='wait until this many subscribers are matched (max 30 s)')
+    p.add_argument('--settle', type=float, default=1.0,
+                   help='with --wait-subscribers: seconds to wait after the match before the '
+                        'first image, so the subscribers have matched this publisher too')
     p.add_argument('--reliability', choices=['reliable', 'best_effort'], default='reliable')
     p.add_argument('--restamp', action='store_true', help='stamp each image with the time '
                    'it is sent (for latency measurements)')

@@ -136,7 +136,9 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data):
         out = _stop(proc)
         node.destroy_subscription(sub)
         node.destroy_subscription(dsub)
-    assert len(received) == N_QUERY, f'{len(received)} of {N_QUERY} frames answered\n{out}'
+    stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in received]
+    assert len(received) == N_QUERY, \
+        f'{len(received)} of {N_QUERY} frames answered (stamps {stamps})\n{out}'
     for msg, exp in zip(received, expected):
         assert msg.frame_index == exp['frame']
         assert msg.localized == (exp['status'] == 'localized')

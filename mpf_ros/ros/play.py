@@ -14,8 +14,13 @@ log = logging.getLogger('mpf_ros')
 
 
 def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
-         reliability='reliable', restamp=False, node=None) -> int:
-    """Publish every image message of ``bag``; returns the number published."""
+         reliability='reliable', restamp=False, node=None, settle=1.0) -> int:
+    """Publish every image message of ``bag``; returns the number published.
+
+    With ``wait_subscribers`` the first message goes out ``settle`` seconds after the publisher
+    has matched that many readers: DDS matches the two sides one at a time, and a volatile reader
+    that has not yet matched this writer silently misses what the writer already sent.
+    """
     import rclpy
     from rclpy.qos import QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message, serialize_message
@@ -26,6 +31,8 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
 
     if rate <= 0 or (hz is not None and hz <= 0):
         raise ValueError('--rate and --hz must be > 0')
+    if settle < 0:
+        raise ValueError(f'--settle must be >= 0 seconds, got {settle}')
     own = node is None
     if own:
         rclpy.init()
@@ -44,6 +51,8 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
                     raise TimeoutError(f'no {wait_subscribers} subscriber(s) on {out_topic} '
                                        'within 30 s')
                 time.sleep(0.05)
+            if wait_subscribers > 0:
+                time.sleep(settle)
             count, t_bag0, t_wall0 = 0, None, time.monotonic()
             for conn, t_ns, raw in reader.messages(connections=conns):
                 if hz is not None:
@@ -72,7 +81,7 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
 
 def main(args) -> int:
     play(args.bag, args.topic, args.remap, args.rate, args.hz, args.wait_subscribers,
-         args.reliability, getattr(args, 'restamp', False))
+         args.reliability, getattr(args, 'restamp', False), settle=args.settle)
     return 0
 
 

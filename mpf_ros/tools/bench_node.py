@@ -76,6 +76,7 @@ def main(args) -> int:
         deadline = time.monotonic() + 30
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
             time.sleep(0.05)
+        time.sleep(1.0)  # the node's side of the match may lag ours (see ros/play.py)
         msg = Image(height=480, width=640, encoding='rgb8', step=640 * 3)
         msg.header.frame_id = 'camera'
         payloads = [f.tobytes() for f in frames]
