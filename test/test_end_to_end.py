@@ -133,3 +133,20 @@ def test_evaluate_scores_recorded_match_messages(tmp_path):
     s = json.loads(out.read_text())
     assert s['n_queries'] == 10 and s['recall_at_1'] == pytest.approx(0.5)  # frames 4-6, 8, 9
     assert s['recall_at_100p'] == pytest.approx(0.3)  # 4, 5, 6 correct, then 7 wrong
+
+
+def test_ablation_rows_give_what_evaluate_gives(demo_stores):
+    """The ablation replays precomputed distances through an engine per row; each row must be
+    exactly what ``evaluate`` (a Localizer on stored descriptors) computes with its flags."""
+    from mpf_ros.core.config import engine_config_from_preset
+    from mpf_ros.tools.ablation import query_distances, run_engine
+    from mpf_ros.tools.evaluate import run_on_descriptors
+    ref, query = demo_stores
+    distances = query_distances(ref, query)
+    for preset, overrides in (('paper', {}), ('robust', {}),
+                              ('robust', {'stationary_discount': 0.0})):
+        cfg = engine_config_from_preset(preset, **overrides)
+        replay, _ = run_engine(distances, cfg)
+        direct = run_on_descriptors(ref, query, cfg).results
+        assert [(r.template, r.quality, r.accepted, r.sequence_length) for r in replay] == \
+            [(r.template, r.quality, r.accepted, r.sequence_length) for r in direct]

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.config import PRESETS, EngineConfig, engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine, run_batch, sequence_quality
+from mpf_ros.core.engine import MPFEngine, discount_stationary, run_batch, sequence_quality
 from mpf_ros.core.fusion import distinctiveness_weights
 from mpf_ros.core.hmm import local_contrast, normalise_robust
 
@@ -17,7 +17,11 @@ def test_paper_preset_is_exactly_the_defaults():
 def test_robust_preset_values_and_overrides():
     cfg = engine_config_from_preset('robust')
     assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise,
-            cfg.quality_measure, cfg.step_penalty) == (0.0, 2, 'mpf', True, 'sequence', 0.5)
+            cfg.quality_measure, cfg.step_penalty, cfg.stationary_discount) == \
+        (0.0, 2, 'mpf', True, 'sequence', 0.5, 0.5)
+    assert engine_config_from_preset('paper').stationary_discount == 0.0
+    with pytest.raises(ValueError, match='stationary_discount'):
+        EngineConfig(stationary_discount=1.5)
     assert engine_config_from_preset('robust', v_max=5).v_max == 5
     with pytest.raises(ValueError, match='preset'):
         engine_config_from_preset('best')
@@ -113,3 +117,41 @@ def test_step_penalty_prefers_the_reference_speed_and_matches_brute_force():
     for i in range(1, tau):
         s = (s[:, None] + t).max(axis=0) + e[i]
     np.testing.assert_allclose(scores[-1], s)
+
+
+def test_stationary_discount_counts_distinct_templates():
+    q = 1e-6
+    assert discount_stationary(q, (7,) * 20, 0.5) == pytest.approx(q ** 0.1)  # k=1 of tau/2=10
+    assert discount_stationary(q, tuple(range(20)), 0.5) == q  # moving: unchanged
+    assert discount_stationary(q, tuple(i // 2 for i in range(20)), 0.5) == q  # half speed
+    assert discount_stationary(q, tuple(i // 4 for i in range(20)), 0.5) == \
+        pytest.approx(q ** 0.5)  # quarter speed: 5 distinct of 10
+    assert discount_stationary(1.0, (7,) * 20, 0.5) == 1.0  # no margin stays no margin
+
+
+def test_stationary_discount_lowers_confidence_only_while_standing_still():
+    # The query moves along templates 0..29, then stands still at template 30 for 30 frames
+    # (a station stop); template 50, a place further on, looks even more like the stop's view
+    # than the true one does (Nordland's station stop at frames 3255-3305 fails like this).
+    rng = np.random.default_rng(3)
+    n, moving, stopped = 60, 30, 30
+    true = np.r_[np.arange(moving), np.full(stopped, moving)]
+    d = rng.uniform(5, 10, (moving + stopped, n))
+    d[np.arange(len(true)), true] = 2.0
+    d[moving:, 50] = 1.0
+    base = engine_config_from_preset('robust', stationary_discount=0.0)
+    base = base.replace(methods='sad', fusion='none')
+    plain = run_batch({'sad': d}, base)[5:]
+    disc = run_batch({'sad': d}, base.replace(stationary_discount=0.5))[5:]
+    assert [r.template for r in disc] == [r.template for r in plain]  # the same matches
+    assert all(r.template == true[r.frame] for r in disc[:moving - 5])
+    for p, r in zip(plain, disc):
+        f = min(1.0, len(set(r.path)) / (0.5 * len(r.path)))
+        assert r.quality == pytest.approx(p.quality ** f)
+        if f == 1.0:
+            assert r.quality == p.quality  # a moving path is not touched
+    # standing on the look-alike for the whole buffer is one observation repeated, and the
+    # discounted confidence says so: next to "no margin at all", where it was a clear margin
+    wrong = [i for i, r in enumerate(disc) if r.template == 50 and len(set(r.path)) == 1]
+    assert len(wrong) >= 8
+    assert all(plain[i].quality < 0.4 and disc[i].quality > 0.8 for i in wrong)

@@ -211,6 +211,7 @@ class EngineConfig:
     template_standardise: bool = False
     template_prior: float = 10.0
     step_penalty: float = 0.0
+    stationary_discount: float = 0.0
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -219,7 +220,11 @@ class EngineConfig:
     with its running statistics over the query frames, shrunk towards the current frame's
     statistics with a prior worth ``template_prior`` frames; ``step_penalty`` > 0 adds a log cost
     of ``-step_penalty * |d - 1|`` to each in-window transition of d templates per frame (a
-    preference for the reference speed, which the paper's flat window does not have)."""
+    preference for the reference speed, which the paper's flat window does not have);
+    ``stationary_discount = c`` > 0 counts a sequence's evidence by the distinct templates k
+    on its path: a path over fewer than ``c * tau`` of them (the robot stood still or crawled
+    while the reference moved on) has its confidence scaled down, ``quality ** (k / (c * tau))``
+    (``engine.discount_stationary``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -232,6 +237,8 @@ class EngineConfig:
              f'quality_measure: expected one of {QUALITY_MEASURES}'),
             (self.template_prior >= 0.0, 'template_prior: expected >= 0'),
             (self.step_penalty >= 0.0, 'step_penalty: expected >= 0'),
+            (0.0 <= self.stationary_discount <= 1.0,
+             'stationary_discount: expected 0 (off) .. 1'),
             (self.fusion in FUSION_RULES, f'fusion: expected one of {FUSION_RULES}'),
             (0.0 < self.eps < 0.5, 'eps: expected 0 < eps < 0.5'),
             (0.0 <= self.o_thresh < 1.0, 'o_thresh: expected 0 <= o_thresh < 1'),
@@ -269,6 +276,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
         'step_penalty': 0.5,         # log cost 0.5 per template/frame away from the reference speed
+        'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
     },
 }
 

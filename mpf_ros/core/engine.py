@@ -185,6 +185,8 @@ class MPFEngine:
             values = em if cfg.quality_source == 'emission' else scores
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
+        if cfg.stationary_discount > 0:
+            quality = discount_stationary(quality, path, cfg.stationary_discount)
         kept = self._keep[order[start:]].mean(axis=0)
         if cfg.fusion == 'weighted':
             kept = kept / len(self.methods)
@@ -223,6 +225,23 @@ def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
     if not np.isfinite(outside):
         return 1.0
     return float(np.exp(-(final[match] - outside)))
+
+
+def discount_stationary(quality: float, path, c: float) -> float:
+    """Confidence of a sequence by the places it saw (beyond the paper).
+
+    A sequence of tau frames whose path stays on one template (the robot stood at a station
+    or a traffic light while the reference traverse moved on) is one observation repeated
+    tau times, not tau independent ones, yet its margin grows with tau as if it were. With k
+    distinct templates on the path, the evidence is counted as ``f = min(1, k / (c * tau))``
+    of the sequence: ``quality ** f`` (for the sequence measure, ``exp(-f * margin)``), so a
+    path that moves at ``c`` templates per frame or faster is unchanged. Qualities >= 1 (no
+    margin) are left as they are."""
+    tau = len(path)
+    if tau == 0 or not 0.0 < quality < 1.0:
+        return quality
+    f = min(1.0, len(set(int(p) for p in path)) / (c * tau))
+    return float(quality ** f)
 
 
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:

@@ -1,15 +1,22 @@
 """``python -m mpf_ros ablation``: each beyond-the-paper change alone and together, per dataset.
 
-Every row is also an ``evaluate`` command line (printed in the table), run here on descriptors
-extracted once per dataset (``--cache``), through the same code path.
+Every row is also an ``evaluate`` command line (printed in the table). Here the distance
+vectors of every query frame are computed once per dataset (the same matchers ``evaluate``
+uses), and each row streams them through its own ``MPFEngine``: the results are those of
+``evaluate`` with the row's flags, and a row costs only the engine's time.
 """
 
 from __future__ import annotations
 
 import json
+import time
 from pathlib import Path
 
-from mpf_ros.core.config import engine_config_from_preset
+import numpy as np
+
+from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
+from mpf_ros.core.engine import MPFEngine
+from mpf_ros.core.localizer import Localizer
 from mpf_ros.tools.evaluate import plot_pr, report, run_on_descriptors
 
 #: (label, preset, overrides, evaluate flags)
@@ -23,11 +30,13 @@ ROWS: list[tuple[str, str, dict, str]] = [
     ('+ sequence quality', 'paper', {'quality_measure': 'sequence'},
      '--quality-measure sequence'),
     ('+ step penalty 0.5', 'paper', {'step_penalty': 0.5}, '--step-penalty 0.5'),
+    ('+ stationary discount 0.5', 'paper', {'stationary_discount': 0.5},
+     '--stationary-discount 0.5'),
     ('+ weighted fusion (not kept)', 'paper', {'fusion': 'weighted'}, '--fusion weighted'),
     ('+ local contrast 10 (not kept)', 'paper', {'contrast_window': 10}, '--contrast-window 10'),
     ('+ robust normalisation (not kept)', 'paper', {'normalisation': 'robust'},
      '--normalisation robust'),
-    ('**robust preset** (the five kept)', 'robust', {}, '--preset robust'),
+    ('**robust preset** (the six kept)', 'robust', {}, '--preset robust'),
     ('robust without no-floor', 'robust', {'o_thresh': 0.5}, '--preset robust --o-thresh 0.5'),
     ('robust without V_max 2', 'robust', {'v_max': 5}, '--preset robust --v-max 5'),
     ('robust without template standardisation', 'robust', {'template_standardise': False},
@@ -36,24 +45,45 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --quality-measure path'),
     ('robust without step penalty', 'robust', {'step_penalty': 0.0},
      '--preset robust --step-penalty 0'),
+    ('robust without stationary discount', 'robust', {'stationary_discount': 0.0},
+     '--preset robust --stationary-discount 0'),
     ('robust + weighted fusion', 'robust', {'fusion': 'weighted'},
      '--preset robust --fusion weighted'),
 ]
+
+
+def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
+    """``(n_query, N)`` distances per method, from the matchers every engine run uses."""
+    loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
+                    load_extractor=False)
+    ref.check_compatible(query.extractor, query.network or None, loc.methods)
+    return {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
+                         for i in range(query.n_templates)]) for m in loc.methods}
+
+
+def run_engine(distances, cfg):
+    """Stream precomputed distances through a fresh engine; ``(results, ms per frame)``."""
+    n_frames, n = distances[cfg.methods[0]].shape
+    engine = MPFEngine(n, cfg)
+    t0 = time.perf_counter()
+    results = [engine.step({m: distances[m][i] for m in cfg.methods}) for i in range(n_frames)]
+    return results, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
 
 def main(args) -> int:
     from mpf_ros.tools.table import load_dataset
     ref, query, gt = load_dataset(args)
     results, curves = {}, {}
+    distances = query_distances(ref, query)
     for label, preset, overrides, flags in ROWS:
         cfg = engine_config_from_preset(preset, **overrides)
-        out = run_on_descriptors(ref, query, cfg)
-        s = report(out.results, gt, 'standard')
-        results[label] = {'flags': flags, 'match_ms': out.match_ms,
+        res, engine_ms = run_engine(distances, cfg)
+        s = report(res, gt, 'standard')
+        results[label] = {'flags': flags, 'engine_ms': engine_ms,
                           **{k: s[k] for k in ('recall_at_1', 'auc', 'max_f1',
                                                'recall_at_100p')}}
         print(f'{label:45s} {s["recall_at_1"]:.2f} / {s["auc"]:.2f} / {s["max_f1"]:.2f} / '
-              f'{s["recall_at_100p"]:.2f}   {out.match_ms:.1f} ms', flush=True)
+              f'{s["recall_at_100p"]:.2f}   engine {engine_ms:.2f} ms', flush=True)
         if label.startswith('paper'):
             curves['MPF, paper preset'] = s
         if preset == 'robust' and not overrides:

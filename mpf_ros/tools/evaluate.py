@@ -139,7 +139,8 @@ def main(args) -> int:
         quality_source=args.quality_source, o_thresh=args.o_thresh,
         contrast_window=args.contrast_window, normalisation=args.normalisation,
         quality_measure=args.quality_measure, template_standardise=args.template_standardise,
-        template_prior=args.template_prior, step_penalty=args.step_penalty)
+        template_prior=args.template_prior, step_penalty=args.step_penalty,
+        stationary_discount=args.stationary_discount)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -222,4 +223,7 @@ def add_arguments(p) -> None:
                    'in frames')
     p.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
                    'the reference speed (paper 0)')
+    p.add_argument('--stationary-discount', type=float, help='trust a sequence by its '
+                   'distinct templates: a path over fewer than this x tau of them is '
+                   'discounted (0 = off, paper; robust 0.5)')
     p.add_argument('--quality-source', choices=['emission', 'viterbi'])
