@@ -20,7 +20,7 @@ mpf_localizer:
     q_t: -1.0
     # Templates excluded around the best one in the quality ratio. -1 = the preset's (10).
     r_window: -1
-    # Largest forward step in templates per frame. -1 = the preset's (paper 5, robust 2).
+    # Largest forward step in templates per frame. -1 = the preset's (5).
     v_max: -1
     # A match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
     accept_threshold: -1.0

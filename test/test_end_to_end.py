@@ -150,3 +150,10 @@ def test_ablation_rows_give_what_evaluate_gives(demo_stores):
         direct = run_on_descriptors(ref, query, cfg).results
         assert [(r.template, r.quality, r.accepted, r.sequence_length) for r in replay] == \
             [(r.template, r.quality, r.accepted, r.sequence_length) for r in direct]
+
+
+def test_shipped_parameter_file_lists_the_node_defaults():
+    """config/localizer.yaml is what users copy; it must say what the node declares."""
+    from mpf_ros.ros.params import yaml_text
+    shipped = (Path(__file__).resolve().parents[1] / 'config' / 'localizer.yaml').read_text()
+    assert shipped == yaml_text(), 'regenerate config/localizer.yaml from mpf_ros.ros.params'

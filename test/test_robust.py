@@ -18,11 +18,11 @@ def test_robust_preset_values_and_overrides():
     cfg = engine_config_from_preset('robust')
     assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise,
             cfg.quality_measure, cfg.step_penalty, cfg.stationary_discount) == \
-        (0.0, 2, 'mpf', True, 'sequence', 0.5, 0.5)
+        (0.0, 5, 'mpf', True, 'sequence', 0.5, 0.5)
     assert engine_config_from_preset('paper').stationary_discount == 0.0
     with pytest.raises(ValueError, match='stationary_discount'):
         EngineConfig(stationary_discount=1.5)
-    assert engine_config_from_preset('robust', v_max=5).v_max == 5
+    assert engine_config_from_preset('robust', v_max=2).v_max == 2
     with pytest.raises(ValueError, match='preset'):
         engine_config_from_preset('best')
 

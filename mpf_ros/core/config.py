@@ -271,7 +271,6 @@ PRESETS: dict[str, dict[str, Any]] = {
     'paper': {},
     'robust': {
         'o_thresh': 0.0,             # no floor: a disagreeing method lowers, not vetoes, a template
-        'v_max': 2,                  # query speed 0 .. 2x the reference speed
         'template_standardise': True,  # z-score each template over the query frames so far
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
         'quality_measure': 'sequence',  # confidence = margin of the best whole path

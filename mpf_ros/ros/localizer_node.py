@@ -307,7 +307,8 @@ class LocalizerNode(LifecycleNode):
         now = time.monotonic()
         rate = self._window_count / max(now - self._window_start, 1e-6)
         self._window_start, self._window_count = now, 0
-        lat = np.array(self._latency_ms) if self._latency_ms else np.array([np.nan])
+        lat = np.array(self._latency_ms, dtype=float)
+        lat = lat[np.isfinite(lat)]
         st = DiagnosticStatus()
         st.name = 'mpf_ros: localizer'
         st.hardware_id = 'camera'
@@ -318,8 +319,8 @@ class LocalizerNode(LifecycleNode):
                 'than the camera)'
         values = {
             'processing_rate_hz': f'{rate:.2f}',
-            'latency_ms_median': f'{np.nanmedian(lat):.1f}',
-            'latency_ms_p95': f'{np.nanpercentile(lat, 95):.1f}',
+            'latency_ms_median': f'{np.median(lat):.1f}' if lat.size else 'nan',
+            'latency_ms_p95': f'{np.percentile(lat, 95):.1f}' if lat.size else 'nan',
             'frames_received': str(self._received), 'frames_processed': str(self._processed),
             'frames_dropped': str(self._dropped), 'frames_rejected': str(self._rejected),
             'map_templates': str(self._store.n_templates if self._store else 0),

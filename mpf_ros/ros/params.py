@@ -40,7 +40,7 @@ PARAMS: tuple[Param, ...] = (
     Param('r_window', -1, "Templates excluded around the best one in the quality ratio. -1 = "
           "the preset's (10)."),
     Param('v_max', -1, "Largest forward step in templates per frame. -1 = the preset's "
-          '(paper 5, robust 2).'),
+          '(5).'),
     Param('accept_threshold', -1.0, 'A match is accepted when its quality (lower is better) is '
           "<= this value. -1 = the preset's (0.1).", runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),

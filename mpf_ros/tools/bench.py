@@ -85,7 +85,8 @@ def main(args) -> int:
                        'cores': os.cpu_count(), 'python': platform.python_version()},
            'methods': list(cfg.methods), 'fusion': cfg.fusion, 'hog_storage': args.hog_storage,
            'preset': args.preset,
-           'extraction_ms': ext, 'matching_ms': {}, 'end_to_end_ms': {}, 'peak_rss_mb': {},
+           'extraction_ms': ext, 'matching_ms': {}, 'engine_ms': {}, 'engine_ms_by_preset': {},
+           'end_to_end_ms': {}, 'peak_rss_mb': {},
            'matcher_memory_mb': {}, 'map_bytes_per_template': map_bytes}
     print('extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
     for n in args.n:
@@ -106,6 +107,23 @@ def main(args) -> int:
             match()
         reps = max(10, min(r, int(4e5 // n) + 5))
         t_match = _time(match, reps, warmup=0)
+        # The engine alone (normalisation, fusion, Viterbi, quality) on precomputed distances,
+        # for this preset and the paper preset in turn (interleaved rounds, best round each):
+        # the one part of a frame where presets differ, timed so that host noise hits both.
+        dists = [{m: matchers[m].distances(q[m][0]) for m in cfg.methods} for q in queries]
+        engines = {name: MPFEngine(n, engine_config_from_preset(
+            name, methods=args.methods, fusion=args.fusion)) for name in dict.fromkeys(
+                ['paper', args.preset])}
+        best = {name: float('inf') for name in engines}
+        for _ in range(5):
+            for name, eng in engines.items():
+                def engine_only(i=[0], eng=eng):
+                    eng.step(dists[i[0] % 4])
+                    i[0] += 1
+                best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
+        t_engine = best[args.preset]
+        for name, t in best.items():
+            out['engine_ms_by_preset'].setdefault(name, {})[str(n)] = t
 
         def e2e():
             d = ex.extract(frame)
@@ -113,12 +131,15 @@ def main(args) -> int:
                          for m in cfg.methods})
         t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
         out['matching_ms'][str(n)] = t_match
+        out['engine_ms'][str(n)] = t_engine
         out['end_to_end_ms'][str(n)] = t_e2e
         out['matcher_memory_mb'][str(n)] = mem
         out['peak_rss_mb'][str(n)] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
         print(f'N={n:6d}: matching {t_match:7.2f} ms, end to end {t_e2e:7.2f} ms, matcher '
               f'memory {mem:7.1f} MB, peak RSS {out["peak_rss_mb"][str(n)]:7.0f} MB', flush=True)
-        del matchers, engine
+        print('          engine alone (best of 5 interleaved rounds): ' + ', '.join(
+            f'{name} {t:.2f} ms' for name, t in best.items()), flush=True)
+        del matchers, engine, engines
     print(f'map bytes per template: {map_bytes}')
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
