@@ -176,6 +176,36 @@ def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):
     assert 'truncated' in out or 'corrupt' in out
 
 
+def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
+    env, node = ros_env
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'v_max': 0, 'methods': 'sad,hog'})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60)
+        # an out-of-range start-up value: configure fails with the reason, the node stays up
+        assert client.change('configure') is False
+        assert client.state() == 'unconfigured' and proc.poll() is None
+        ok, reason = client.set_parameter('s_min', 0)
+        assert not ok and 's_min' in reason
+        assert client.set_parameter('v_max', 3) == (True, '')
+        assert client.change('configure') and client.state() == 'inactive'
+        # read on configure: refused while configured, with what to do instead
+        ok, reason = client.set_parameter('s_max', 30)
+        assert not ok and 'cleanup' in reason
+        # runtime-changeable, but out of range
+        ok, reason = client.set_parameter('accept_threshold', -2.0)
+        assert not ok and 'accept_threshold' in reason
+        assert client.set_parameter('accept_threshold', 0.5) == (True, '')
+        ok, reason = client.set_parameter('accept_threshold', 'high')
+        assert not ok
+        assert proc.poll() is None and client.state() == 'inactive'
+    finally:
+        client.close()
+        out = _stop(proc)
+    assert 'configure failed' in out and 'v_max: expected 1..1000' in out
+    assert 'accept_threshold set to 0.5' in out
+
+
 def test_bad_frames_are_skipped_and_counted(ros_env, data):
     env, node = ros_env
     received, diags = [], []

@@ -6,6 +6,7 @@ import time
 
 from lifecycle_msgs.msg import Transition
 from lifecycle_msgs.srv import ChangeState, GetState
+from rcl_interfaces.srv import SetParameters
 
 TRANSITIONS = {'configure': Transition.TRANSITION_CONFIGURE,
                'activate': Transition.TRANSITION_ACTIVATE,
@@ -14,12 +15,14 @@ TRANSITIONS = {'configure': Transition.TRANSITION_CONFIGURE,
 
 
 class LifecycleClient:
-    """Calls ``<node>/change_state`` and ``<node>/get_state`` of a lifecycle node."""
+    """Calls ``<node>/change_state``, ``<node>/get_state`` and ``<node>/set_parameters`` of a
+    lifecycle node."""
 
     def __init__(self, node, target: str = 'mpf_localizer') -> None:
         self.node = node
         self._change = node.create_client(ChangeState, f'/{target}/change_state')
         self._get = node.create_client(GetState, f'/{target}/get_state')
+        self._set = node.create_client(SetParameters, f'/{target}/set_parameters')
 
     def wait(self, timeout: float = 30.0) -> bool:
         """Wait until the node answers get_state (a request sent before the service is matched
@@ -39,6 +42,7 @@ class LifecycleClient:
     def close(self) -> None:
         self.node.destroy_client(self._change)
         self.node.destroy_client(self._get)
+        self.node.destroy_client(self._set)
 
     def _call(self, client, request, timeout: float):
         future = client.call_async(request)
@@ -61,3 +65,13 @@ class LifecycleClient:
 
     def state(self, timeout: float = 10.0) -> str:
         return self._call(self._get, GetState.Request(), timeout).current_state.label
+
+    def set_parameter(self, name: str, value, timeout: float = 10.0) -> tuple[bool, str]:
+        """Set one parameter; ``(successful, reason)`` as the node answered."""
+        from rclpy.parameter import Parameter
+        if not self._set.wait_for_service(timeout_sec=timeout):
+            raise TimeoutError(f'{self._set.srv_name} is not available')
+        req = SetParameters.Request()
+        req.parameters = [Parameter(name, value=value).to_parameter_msg()]
+        result = self._call(self._set, req, timeout).results[0]
+        return bool(result.successful), str(result.reason)
