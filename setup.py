@@ -12,7 +12,8 @@ setup(
     data_files=[
         ('share/ament_index/resource_index/packages', ['resource/' + package_name]),
         ('share/' + package_name, ['package.xml']),
-        ('share/' + package_name + '/config', ['config/localizer.yaml']),
+        ('share/' + package_name + '/config', ['config/localizer.yaml',
+                                               'config/fastdds_localhost.xml']),
         ('lib/' + package_name, ['resource/lib/localizer', 'resource/lib/make_bag',
                                  'resource/lib/play_bag']),
     ],

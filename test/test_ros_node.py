@@ -98,6 +98,16 @@ def test_ament_layout_is_what_ros2_run_executes():
     assert (prefix / 'share' / 'ament_index' / 'resource_index' / 'packages' / 'mpf_ros').is_file()
     assert (prefix / 'share' / 'mpf_ros' / 'package.xml').is_file()
     assert (prefix / 'share' / 'mpf_ros' / 'config' / 'localizer.yaml').is_file()
+    # the shipped Fast DDS profile: installed, well formed, a segment that holds a full HD frame
+    import xml.etree.ElementTree as ET
+    from mpf_ros.tools.bench_node import shipped_dds_profile
+    profile = shipped_dds_profile()
+    assert profile == prefix / 'share' / 'mpf_ros' / 'config' / 'fastdds_localhost.xml'
+    ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}
+    root = ET.parse(profile).getroot()
+    assert int(root.find('.//f:segment_size', ns).text) >= 2 * 1920 * 1080 * 3
+    assert [a.text for a in root.findall('.//f:interfaceWhiteList/f:address', ns)] == \
+        ['127.0.0.1']
     for tool in ('make_bag', 'play_bag'):
         assert os.access(prefix / 'lib' / 'mpf_ros' / tool, os.X_OK)
 

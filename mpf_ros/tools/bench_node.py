@@ -27,8 +27,32 @@ from mpf_ros.core.store import TemplateStore
 from mpf_ros.tools.bench import synthetic_descriptors
 
 
+def shipped_dds_profile() -> Path:
+    """``config/fastdds_localhost.xml`` as installed (share/mpf_ros/config) or in a checkout."""
+    import sys
+    candidates = []
+    try:
+        from ament_index_python.packages import get_package_share_directory
+        candidates.append(Path(get_package_share_directory('mpf_ros')))
+    except (ImportError, LookupError, ValueError, OSError):  # no ament index in the env
+        pass
+    candidates += [Path(sys.prefix) / 'share' / 'mpf_ros', Path(__file__).resolve().parents[2]]
+    for base in candidates:
+        if (base / 'config' / 'fastdds_localhost.xml').is_file():
+            return base / 'config' / 'fastdds_localhost.xml'
+    return candidates[-1] / 'config' / 'fastdds_localhost.xml'
+
+
 def main(args) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
+    if args.dds_profile:
+        profile = shipped_dds_profile() if args.dds_profile == 'shipped' else \
+            Path(args.dds_profile)
+        if not profile.is_file():
+            raise FileNotFoundError(f'--dds-profile: no such file {profile}')
+        # read by Fast DDS when this process and the node create their participants
+        os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profile)
+        print(f'DDS profile: {profile}')
     import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from mpf_ros_msgs.msg import Match
@@ -36,7 +60,7 @@ def main(args) -> int:
     from sensor_msgs.msg import Image
 
     from mpf_ros.ros.client import LifecycleClient
-    from mpf_ros.tools.demo_ros import _localizer_command
+    from mpf_ros.tools.demo_ros import start_localizer
 
     work = Path(tempfile.mkdtemp(prefix='mpf_bench_node_'))
     ex = FeatureExtractor(ExtractorConfig())
@@ -50,10 +74,8 @@ def main(args) -> int:
     frames = [cv2.resize(f, (640, 480), interpolation=cv2.INTER_LINEAR)
               for f in make_demo_route(80).query[:60]]
 
-    cmd = _localizer_command() + ['--ros-args', '-p', f'map_path:={work / "map.npz"}', '-p',
-                                  'image_topic:=/bench/image', '-p',
-                                  f'queue_size:={args.queue_size}']
-    proc = subprocess.Popen(cmd, env=dict(os.environ), stdout=subprocess.DEVNULL)
+    proc = start_localizer({'map_path': work / 'map.npz', 'image_topic': '/bench/image',
+                            'queue_size': args.queue_size}, stdout=subprocess.DEVNULL)
     rclpy.init()
     node = rclpy.create_node('mpf_bench_node')
     ex_ = SingleThreadedExecutor()
@@ -104,7 +126,8 @@ def main(args) -> int:
            'latency_ms_median': float(np.median(a)), 'latency_ms_p95': float(np.percentile(a, 95)),
            'throughput_hz': len(lat) / max(sent_s, 1e-9),
            'frames_dropped': int(stats.get('frames_dropped', -1)),
-           'queue_size': args.queue_size}
+           'queue_size': args.queue_size,
+           'dds_profile': os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', '')}
     print(f'{args.frames} frames 640x480 rgb8 at {args.hz:g} Hz, map N={args.n}: '
           f'{len(lat)} answered ({out["frames_dropped"]} dropped by design, queue '
           f'{args.queue_size}); stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
@@ -119,4 +142,7 @@ def add_arguments(p) -> None:
     p.add_argument('--hz', type=float, default=20.0)
     p.add_argument('--frames', type=int, default=400)
     p.add_argument('--queue-size', type=int, default=2)
+    p.add_argument('--dds-profile', help="Fast DDS XML profile for the node and this process: "
+                   "'shipped' (config/fastdds_localhost.xml) or a path; default: Fast DDS's own "
+                   "defaults (or FASTRTPS_DEFAULT_PROFILES_FILE if set)")
     p.add_argument('--json', type=Path)

@@ -32,6 +32,36 @@ def _localizer_command() -> list[str]:
     return [str(exe)] if exe.is_file() else [sys.executable, '-m', 'mpf_ros.ros.localizer_node']
 
 
+def _pdeathsig_setter():
+    """Linux: a function for the child (between fork and exec) that asks the kernel to SIGTERM
+    it when its parent dies. Resolved here, in the parent, so the child only makes the call."""
+    try:
+        import ctypes
+        prctl = ctypes.CDLL(None, use_errno=True).prctl
+    except (OSError, AttributeError):
+        return None
+    return lambda: prctl(1, 15)  # PR_SET_PDEATHSIG, SIGTERM
+
+
+def start_localizer(params: dict, **popen_kwargs) -> subprocess.Popen:
+    """Start the installed localizer node with ``params`` in its own process, tied to this
+    one: it is terminated when this process exits (also on SIGTERM, e.g. from ``timeout``),
+    never left running as an orphan."""
+    import signal
+    if threading.current_thread() is threading.main_thread() and \
+            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
+        # let SIGTERM unwind through the callers' finally blocks, which stop the node
+        signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
+    cmd = _localizer_command() + ['--ros-args'] + \
+        [x for k, v in params.items() for x in ('-p', f'{k}:={v}')]
+    kwargs = {'env': dict(os.environ)}
+    setter = _pdeathsig_setter() if sys.platform.startswith('linux') else None
+    if setter is not None:
+        kwargs['preexec_fn'] = setter
+    kwargs.update(popen_kwargs)
+    return subprocess.Popen(cmd, **kwargs)
+
+
 def main(args) -> int:
     from mpf_ros.tools.demo import frames_from_args, score_run
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
@@ -62,9 +92,7 @@ def main(args) -> int:
 
     params = {'map_path': map_path, 'image_topic': '/demo/image', 'methods': ','.join(cfg.methods),
               'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100}
-    cmd = _localizer_command() + ['--ros-args'] + \
-        [x for k, v in params.items() for x in ('-p', f'{k}:={v}')]
-    node_proc = subprocess.Popen(cmd, env=dict(os.environ))
+    node_proc = start_localizer(params)
     rclpy.init()
     node = rclpy.create_node('mpf_demo')
     executor = SingleThreadedExecutor()
