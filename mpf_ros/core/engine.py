@@ -35,7 +35,10 @@ class MatchResult:
         (then ``template`` is -1 and ``quality`` is NaN).
     template : matched template index, the Viterbi state of the newest frame.
     quality : sequence quality (REFERENCE.md section 3): the mean over the path of
-        ``value at the path / largest value outside +-R``; LOWER is better.
+        ``value at the path / largest value outside +-R``; LOWER is better. With
+        ``quality_measure='sequence'`` it is ``exp(-margin)`` of the best whole path
+        (``sequence_quality``), and with ``stationary_discount`` > 0 it is then raised to the
+        share of distinct templates on the path (``discount_stationary``).
     accepted : ``quality <= accept_threshold``.
     sequence_length : tau, the number of frames the Viterbi ran over.
     vote_weights : per method, the fraction of the tau frames of the sequence whose emission
