@@ -30,6 +30,8 @@ mpf_localizer:
     cnn_threads: 1
     # int8 (fast) | float32 (exact) HOG matching.
     hog_storage: 'int8'
+    # Skip (and count as rejected) frames whose aspect ratio differs from the map's reference frames by more than 5 % (another camera, crop or rotation); any resolution at the same aspect is fine.
+    check_frame_aspect: true
     # reliable | best_effort, for the image subscription.
     qos_reliability: 'reliable'
     # History depth of the image subscription.

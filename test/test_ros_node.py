@@ -235,6 +235,9 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
                           data=bytes(320 * 120)),
                     Image(height=120, width=160, encoding='rgb8', step=480, data=bytes(1000)),
                     Image(height=0, width=0, encoding='rgb8', step=0, data=b''),
+                    # a valid image, but of another camera geometry than the map's 160x120
+                    Image(height=120, width=320, encoding='mono8', step=320,
+                          data=np.full(320 * 120, 90, np.uint8).tobytes()),
                     good):
             pub.publish(msg)
             time.sleep(0.2)
@@ -251,8 +254,9 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
         node.destroy_subscription(dsub)
         node.destroy_publisher(pub)
     assert len(received) == 1 and received[0].localized is False, out
-    assert stats()['frames_rejected'] == '3', (stats(), out)
+    assert stats()['frames_rejected'] == '4', (stats(), out)
     assert "unsupported encoding 'yuv422'" in out
+    assert 'frame of 320x120 (aspect 2.667) does not match the map' in out
 
 
 def test_readme_main_command_runs_through_the_node_and_exits_cleanly(ros_env):

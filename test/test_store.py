@@ -121,3 +121,38 @@ def test_failed_save_keeps_previous_map(tmp_path, monkeypatch):
     assert list(tmp_path.iterdir()) == [p]
     with zipfile.ZipFile(p) as zf:
         assert zf.testzip() is None
+
+
+def test_frame_geometry_is_recorded_and_checked(tmp_path):
+    from mpf_ros.core.errors import ImageError
+    s = dataclasses.replace(_store(), frame_size=(960, 540))
+    s.save(tmp_path / 'map.npz')
+    t = TemplateStore.load(tmp_path / 'map.npz')
+    assert t.frame_size == (960, 540)
+    t.check_frame(640, 360)   # same camera, another resolution: fine
+    t.check_frame(960, 520)   # a few rows cropped: within 5 %
+    with pytest.raises(ImageError, match=r'640x480 .*960x540'):
+        t.check_frame(640, 480)  # 4:3 against the map's 16:9
+    with pytest.raises(MapCompatibilityError, match='query traverse'):
+        t.check_compatible(t.extractor, t.network, ['sad'], frame_size=(480, 640))  # rotated
+    # maps written before the field existed load without it and are not checked
+    dataclasses.replace(s, frame_size=None).save(tmp_path / 'old.npz')
+    old = TemplateStore.load(tmp_path / 'old.npz')
+    assert old.frame_size is None
+    old.check_frame(640, 480)
+
+
+def test_a_map_needs_one_camera_geometry(extractor_sad_only):
+    from mpf_ros.core.store import build_store
+    frames = [np.full((120, 160, 3), 100, np.uint8), np.full((90, 120, 3), 120, np.uint8),
+              np.full((120, 240, 3), 80, np.uint8)]
+    with pytest.raises(MapFormatError, match=r'c\.png is 240x120 .*160x120'):
+        build_store(frames, extractor_sad_only, ['a.png', 'b.png', 'c.png'])
+    store = build_store(frames[:2], extractor_sad_only, ['a.png', 'b.png'])
+    assert store.frame_size == (160, 120)
+
+
+@pytest.fixture(scope='module')
+def extractor_sad_only():
+    from mpf_ros.core.extractor import FeatureExtractor
+    return FeatureExtractor(ExtractorConfig(methods='sad'))

@@ -33,13 +33,16 @@ class Localizer:
     load_extractor : build the feature extractor (the CNN) now; with False it is built on the
         first ``process`` call (descriptor-only use, as ``evaluate`` on stored descriptors).
     threads : torch intra-op threads for the CNN (None or 0: torch's default).
+    check_frame_aspect : refuse frames whose aspect ratio is not the map's reference frames'
+        (``TemplateStore.check_frame``, raises ``ImageError``); on by default.
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,
                  extractor: FeatureExtractor | None = None, baseline: str | None = None,
                  hog_storage: str = 'int8', load_extractor: bool = True,
-                 threads: int | None = None) -> None:
+                 threads: int | None = None, check_frame_aspect: bool = True) -> None:
         self.store = store
+        self.check_frame_aspect = check_frame_aspect
         self.config = config
         methods = ('sad',) if baseline == 'seqslam' else config.methods
         missing = [m for m in methods if m not in store.descriptors]
@@ -96,6 +99,8 @@ class Localizer:
         """One RGB frame ``(H, W, 3)`` uint8 -> its ``MatchResult``."""
         if self.extractor is None:
             self.load_extractor()
+        if self.check_frame_aspect:
+            self.store.check_frame(rgb.shape[1], rgb.shape[0])
         t0 = time.perf_counter()
         desc = self.extractor.extract(rgb)
         self.timing['extract_ms'] = (time.perf_counter() - t0) * 1000.0

@@ -5,8 +5,9 @@ CRC-checked by zip) written with ``allow_pickle=False`` and read the same way. M
 
 * ``header``: UTF-8 JSON as a uint8 array: ``format``, ``format_version``, ``n_templates``,
   ``methods``, ``extractor`` (the full ``ExtractorConfig``), ``network`` (identity, weights
-  SHA-256, channels, grid), ``names``, ``position_kind``, ``source``, ``created``, and for each
-  other member its shape, dtype and SHA-256.
+  SHA-256, channels, grid), ``names``, ``position_kind``, ``source``, ``created``,
+  ``frame_size`` (width, height of the reference frames; optional, absent in older maps), and
+  for each other member its shape, dtype and SHA-256.
 * ``desc_<method>``: the descriptors, ``(N, ...)``: sad ``(N, 2048)`` uint8, hog ``(N, 6156)``
   float32, cnn ``(N, 5C)`` float32 (raw, unstandardised), cnnd ``(N, C, 2)`` int16.
 * ``timestamps`` ``(N,)`` float64 seconds (NaN when unknown), ``positions`` ``(N, 2)`` float64
@@ -33,10 +34,13 @@ from typing import Any, Iterable, Mapping, Sequence
 import numpy as np
 
 from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
-from mpf_ros.core.errors import MapCompatibilityError, MapFormatError
+from mpf_ros.core.errors import ImageError, MapCompatibilityError, MapFormatError
 
 FORMAT_NAME = 'mpf_ros.template_store'
 FORMAT_VERSION = 1
+#: Largest relative difference of aspect ratio between a frame and the map's frames (5 %: a
+#: few rows of cropping or letterboxing pass, 4:3 against 16:9 does not).
+ASPECT_TOLERANCE = 0.05
 _DTYPES = {'sad': np.uint8, 'hog': np.float32, 'cnn': np.float32, 'cnnd': np.int16}
 
 
@@ -58,6 +62,22 @@ class TemplateStore:
     source: str = ''
     created: float = field(default_factory=time.time)
     stats: dict[str, Any] = field(default_factory=dict)
+    frame_size: tuple[int, int] | None = None  # (width, height) of the reference frames
+
+    def check_frame(self, width: int, height: int, tolerance: float = ASPECT_TOLERANCE) -> None:
+        """Refuse a frame whose aspect ratio is not the reference camera's (a frame of another
+        camera, or cropped or rotated differently, would be squeezed into the descriptor grid
+        and matched anyway, silently wrong). Another resolution at the same aspect is fine:
+        every method resizes to its own fixed size. No check for maps without a frame size."""
+        if self.frame_size is None or tolerance < 0:
+            return
+        mw, mh = self.frame_size
+        ratio = (width / height) / (mw / mh)
+        if abs(ratio - 1.0) > tolerance:
+            raise ImageError(
+                f'frame of {width}x{height} (aspect {width / height:.3f}) does not match the '
+                f'map, built from {mw}x{mh} frames (aspect {mw / mh:.3f}): expected frames of the '
+                'same camera geometry (any resolution at the same aspect ratio)')
 
     @property
     def n_templates(self) -> int:
@@ -103,8 +123,15 @@ class TemplateStore:
                                  f'{self.positions.shape}')
 
     def check_compatible(self, extractor: ExtractorConfig, network: Mapping[str, Any] | None,
-                         methods: Sequence[str]) -> None:
-        """Refuse a query configuration that would compare unlike descriptors."""
+                         methods: Sequence[str],
+                         frame_size: tuple[int, int] | None = None) -> None:
+        """Refuse a query configuration that would compare unlike descriptors (and, with
+        ``frame_size``, a query traverse of another camera geometry)."""
+        if frame_size is not None:
+            try:
+                self.check_frame(*frame_size)
+            except ImageError as err:
+                raise MapCompatibilityError(f'the query traverse: {err}') from err
         missing = [m for m in methods if m not in self.descriptors]
         if missing:
             raise MapCompatibilityError(
@@ -141,6 +168,7 @@ class TemplateStore:
             'extractor': self.extractor.to_dict(), 'network': dict(self.network),
             'names': list(self.names), 'position_kind': self.position_kind,
             'source': self.source, 'created': self.created, 'stats': dict(self.stats),
+            'frame_size': list(self.frame_size) if self.frame_size else None,
             'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
                        for k, a in arrays.items()},
         }
@@ -210,7 +238,9 @@ class TemplateStore:
                 positions=arrays.get('positions'),
                 position_kind=header.get('position_kind', ''),
                 source=header.get('source', ''), created=float(header.get('created', 0.0)),
-                stats=dict(header.get('stats', {})))
+                stats=dict(header.get('stats', {})),
+                frame_size=tuple(int(v) for v in header['frame_size'])
+                if header.get('frame_size') else None)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         store.validate()
@@ -259,7 +289,16 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
     """Extract every frame of a reference traverse into a ``TemplateStore``."""
     per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
     spent = 0.0
+    frame_size = None
     for i, rgb in enumerate(frames):
+        h, w = np.asarray(rgb).shape[:2]
+        if frame_size is None:
+            frame_size = (int(w), int(h))
+        elif abs((w / h) / (frame_size[0] / frame_size[1]) - 1.0) > ASPECT_TOLERANCE:
+            names_i = names[i] if i < len(names) else f'#{i}'
+            raise MapFormatError(
+                f'frame {names_i} is {w}x{h} but the traverse started with '
+                f'{frame_size[0]}x{frame_size[1]} frames: one map needs one camera geometry')
         t0 = time.perf_counter()
         desc = extractor.extract(rgb)
         spent += time.perf_counter() - t0
@@ -275,7 +314,7 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
         descriptors={m: np.stack(v) for m, v in per_method.items()}, names=list(names),
         timestamps=np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, float),
         positions=positions, position_kind=position_kind, source=source,
-        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)})
+        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size)
     store.validate()
     return store
 

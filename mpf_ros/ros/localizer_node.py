@@ -134,7 +134,8 @@ class LocalizerNode(LifecycleNode):
             store = TemplateStore.load(values['map_path'])
             loc = Localizer(store, engine_config(values), device=values['device'],
                             hog_storage=values['hog_storage'],
-                            threads=int(values['cnn_threads']))
+                            threads=int(values['cnn_threads']),
+                            check_frame_aspect=bool(values['check_frame_aspect']))
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')
             return TransitionCallbackReturn.FAILURE
@@ -259,7 +260,13 @@ class LocalizerNode(LifecycleNode):
         loc, store = self._localizer, self._store
         if loc is None:
             return
-        result = loc.process(rgb)
+        try:
+            result = loc.process(rgb)
+        except MPFError as err:  # e.g. a frame of another camera geometry than the map's
+            self._rejected += 1
+            self.get_logger().warning(f'skipped frame: {err} ({self._rejected} rejected so '
+                                      'far)', throttle_duration_sec=5.0)
+            return
         out = Match()
         out.header = msg.header
         out.localized = result.localized

@@ -48,6 +48,9 @@ PARAMS: tuple[Param, ...] = (
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
           '0 = torch default (all cores).'),
     Param('hog_storage', 'int8', 'int8 (fast) | float32 (exact) HOG matching.'),
+    Param('check_frame_aspect', True, "Skip (and count as rejected) frames whose aspect ratio "
+          "differs from the map's reference frames by more than 5 % (another camera, crop or "
+          'rotation); any resolution at the same aspect is fine.'),
     Param('qos_reliability', 'reliable', 'reliable | best_effort, for the image subscription.'),
     Param('qos_depth', 10, 'History depth of the image subscription.'),
     Param('queue_size', 2, 'Frames waiting for processing; when full the oldest is dropped '

@@ -56,7 +56,8 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     """``(n_query, N)`` distances per method, from the matchers every engine run uses."""
     loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
                     load_extractor=False)
-    ref.check_compatible(query.extractor, query.network or None, loc.methods)
+    ref.check_compatible(query.extractor, query.network or None, loc.methods,
+                         query.frame_size)
     return {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
                          for i in range(query.n_templates)]) for m in loc.methods}
 

@@ -34,7 +34,8 @@ def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineC
     """Stream every query frame's stored descriptors through a ``Localizer``."""
     loc = Localizer(ref, config, baseline=baseline, hog_storage=hog_storage,
                     load_extractor=False)
-    ref.check_compatible(query.extractor, query.network or None, loc.methods)
+    ref.check_compatible(query.extractor, query.network or None, loc.methods,
+                         query.frame_size)
     results = []
     t0 = time.perf_counter()
     for i in range(query.n_templates):
