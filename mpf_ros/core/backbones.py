@@ -12,6 +12,7 @@ template store records so that a map is never matched with features of another n
 from __future__ import annotations
 
 import hashlib
+import warnings
 from pathlib import Path
 from typing import Protocol
 
@@ -62,9 +63,13 @@ class _TorchBackbone:
         self.weights_sha256 = sha
         module = module.eval().to(self._device)
         example = torch.zeros(1, 3, cfg.input_height, cfg.input_width, device=self._device)
-        with torch.inference_mode():
+        with torch.inference_mode(), warnings.catch_warnings():
+            # TorchScript is marked deprecated in torch 2.13 (pinned) but works, and is what
+            # makes the forward pass fast here; its warnings would only be noise.
+            warnings.simplefilter('ignore', DeprecationWarning)
             try:
-                traced = torch.jit.trace(module, example, check_trace=False)
+                traced = module if isinstance(module, torch.jit.ScriptModule) else \
+                    torch.jit.trace(module, example, check_trace=False)
                 module = torch.jit.optimize_for_inference(torch.jit.freeze(traced))
             except Exception:  # noqa: BLE001 - scripted user models may not re-trace
                 pass
@@ -121,7 +126,9 @@ def _torchscript(cfg: CNNConfig) -> _TorchBackbone:
     if not path.is_file():
         raise ModelError(f'cnn.model_path: TorchScript file {path} does not exist')
     try:
-        module = torch.jit.load(str(path), map_location='cpu')
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore', DeprecationWarning)  # see _TorchBackbone
+            module = torch.jit.load(str(path), map_location='cpu')
     except Exception as err:  # noqa: BLE001 - torch raises many types here
         raise ModelError(f'cannot load TorchScript model {path}: {err}') from err
     return _TorchBackbone(module, cfg, f'torchscript/{path.name}', file_sha256(path))
