@@ -22,6 +22,8 @@ mpf_localizer:
     r_window: -1
     # Largest forward step in templates per frame. -1 = the preset's (5).
     v_max: -1
+    # Templates per camera frame at the usual speed (robust preset: the centre of its step penalty); 2 when the camera runs at half the frame rate of the map's recording or the robot drives twice as fast. -1 = the preset's (1).
+    reference_speed: -1.0
     # A match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
     accept_threshold: -1.0
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).

@@ -88,6 +88,16 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
         assert key in out
     assert out['n_queries'] == 80 and out['recall_at_1'] > 0.5
     assert (tmp_path / 'pr.png').stat().st_size > 1000
+    # every 2nd query frame: half the queries, each scored against its own ground truth
+    subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
+                          str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
+                          '--fusion', 'none', '--query-stride', '2', '--json',
+                          str(tmp_path / 'fast.json')], check=True, cwd=ROOT)
+    fast = json.loads((tmp_path / 'fast.json').read_text())
+    assert fast['n_queries'] == 40 and fast['query_stride'] == 2
+    strided_gt = demo_route.ground_truth[:80:2]
+    hits = [m['template'] in strided_gt[m['frame']] for m in fast['matches'] if m['quality']]
+    assert fast['recall_at_1'] == pytest.approx(sum(hits) / 40)
     bad = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'nope'), '--query',
                                 str(tmp_path / 'query'), '--tolerance', '2'],
                          cwd=ROOT, capture_output=True, text=True)

@@ -155,3 +155,26 @@ def test_stationary_discount_lowers_confidence_only_while_standing_still():
     wrong = [i for i, r in enumerate(disc) if r.template == 50 and len(set(r.path)) == 1]
     assert len(wrong) >= 8
     assert all(plain[i].quality < 0.4 and disc[i].quality > 0.8 for i in wrong)
+
+
+def test_reference_speed_moves_the_step_penalty_centre():
+    from mpf_ros.core.hmm import viterbi
+    rng = np.random.default_rng(11)
+    n, tau, v_max = 60, 10, 5
+    e = np.log(rng.uniform(0.3, 0.5, (tau, n)))
+    twice = 4 + 2 * np.arange(tau)        # the query moves 2 templates per frame
+    once = 4 + np.arange(tau)             # a look-alike at 1 per frame, slightly weaker
+    e[np.arange(tau), twice] = np.log(0.9)
+    e[np.arange(tau), once] = np.maximum(e[np.arange(tau), once], np.log(0.8))
+    one = engine_config_from_preset('robust')
+    two = engine_config_from_preset('robust', reference_speed=2.0)
+    path1, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, one)._step_cost)
+    path2, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, two)._step_cost)
+    np.testing.assert_array_equal(path1, once)    # centred on 1: the 2x path pays 0.5 a frame
+    np.testing.assert_array_equal(path2, twice)   # centred on 2: it is the free one
+    np.testing.assert_allclose(MPFEngine(n, two)._step_cost,
+                               -0.5 * np.abs(np.arange(v_max + 1) - 2.0))
+    with pytest.raises(ValueError, match='reference_speed'):
+        engine_config_from_preset('robust', reference_speed=0.0)
+    with pytest.raises(ValueError, match='reference_speed'):
+        engine_config_from_preset('robust', reference_speed=6.0)

@@ -211,6 +211,7 @@ class EngineConfig:
     template_standardise: bool = False
     template_prior: float = 10.0
     step_penalty: float = 0.0
+    reference_speed: float = 1.0
     stationary_discount: float = 0.0
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
@@ -219,8 +220,10 @@ class EngineConfig:
     (``engine.sequence_quality``); ``template_standardise`` z-scores each template's distance
     with its running statistics over the query frames, shrunk towards the current frame's
     statistics with a prior worth ``template_prior`` frames; ``step_penalty`` > 0 adds a log cost
-    of ``-step_penalty * |d - 1|`` to each in-window transition of d templates per frame (a
-    preference for the reference speed, which the paper's flat window does not have);
+    of ``-step_penalty * |d - reference_speed|`` to each in-window transition of d templates per
+    frame (a preference for the usual speed, which the paper's flat window does not have;
+    ``reference_speed`` is in templates per query frame, 1 when the robot drives as fast, and
+    films as often, as when the map was recorded);
     ``stationary_discount = c`` > 0 counts a sequence's evidence by the distinct templates k
     on its path: a path over fewer than ``c * tau`` of them (the robot stood still or crawled
     while the reference moved on) has its confidence scaled down, ``quality ** (k / (c * tau))``
@@ -244,6 +247,8 @@ class EngineConfig:
             (0.0 <= self.o_thresh < 1.0, 'o_thresh: expected 0 <= o_thresh < 1'),
             (self.v_min == 0, 'v_min: only 0 is supported (the robot never reverses)'),
             (1 <= self.v_max <= 1000, 'v_max: expected 1..1000'),
+            (0.0 < self.reference_speed <= self.v_max,
+             'reference_speed: expected 0 < templates per frame <= v_max'),
             (1 <= self.s_min <= self.s_max, 's_min: expected 1 <= s_min <= s_max'),
             (self.s_max <= 1000, 's_max: expected <= 1000'),
             (self.q_t >= 0.0, 'q_t: expected >= 0'),

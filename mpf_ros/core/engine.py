@@ -102,9 +102,9 @@ class MPFEngine:
         self._emissions = np.empty((config.s_max, self.n))
         self._keep = np.zeros((config.s_max, len(self.methods)))
         self._col_quality = np.ones(config.s_max)
-        # beyond the paper: a log cost of -step_penalty * |d - 1| per in-window step d
+        # beyond the paper: a log cost of -step_penalty * |d - v_ref| per in-window step d
         self._step_cost = None if config.step_penalty == 0 else \
-            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - 1.0)
+            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
         self.reset()
 
     def reset(self) -> None:

@@ -20,6 +20,7 @@ a crash never leaves a partial file under the map's name.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import io
 import json
@@ -91,6 +92,15 @@ class TemplateStore:
     def cnnd_grid(self) -> tuple[int, int] | None:
         grid = self.network.get('grid')
         return (int(grid[0]), int(grid[1])) if grid else None
+
+    def subset(self, index) -> 'TemplateStore':
+        """The templates ``index`` (a slice or index array) selects, as a new store."""
+        names = np.asarray(self.names, dtype=object)[index]
+        return dataclasses.replace(
+            self, descriptors={m: np.ascontiguousarray(a[index])
+                               for m, a in self.descriptors.items()},
+            names=[str(n) for n in names], timestamps=np.asarray(self.timestamps)[index],
+            positions=None if self.positions is None else np.asarray(self.positions)[index])
 
     def bytes_per_template(self) -> float:
         total = sum(a.nbytes for a in self.descriptors.values())

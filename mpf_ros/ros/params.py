@@ -41,6 +41,9 @@ PARAMS: tuple[Param, ...] = (
           "the preset's (10)."),
     Param('v_max', -1, "Largest forward step in templates per frame. -1 = the preset's "
           '(5).'),
+    Param('reference_speed', -1.0, 'Templates per camera frame at the usual speed (robust '
+          'preset: the centre of its step penalty); 2 when the camera runs at half the frame '
+          "rate of the map's recording or the robot drives twice as fast. -1 = the preset's (1)."),
     Param('accept_threshold', -1.0, 'A match is accepted when its quality (lower is better) is '
           "<= this value. -1 = the preset's (0.1).", runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
@@ -73,6 +76,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         str(values['preset']), methods=str(values['methods']), fusion=given('fusion', str),
         s_min=given('s_min', int), s_max=given('s_max', int), q_t=given('q_t', float),
         r_window=given('r_window', int), v_max=given('v_max', int),
+        reference_speed=given('reference_speed', float),
         accept_threshold=given('accept_threshold', float))
 
 

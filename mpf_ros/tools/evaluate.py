@@ -141,6 +141,7 @@ def main(args) -> int:
         contrast_window=args.contrast_window, normalisation=args.normalisation,
         quality_measure=args.quality_measure, template_standardise=args.template_standardise,
         template_prior=args.template_prior, step_penalty=args.step_penalty,
+        reference_speed=args.reference_speed,
         stationary_discount=args.stationary_discount)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
@@ -149,6 +150,11 @@ def main(args) -> int:
     ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
     query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query')
     gt = load_ground_truth(args, ref, query)
+    if args.query_stride < 1:
+        raise MPFError(f'--query-stride: expected >= 1, got {args.query_stride}')
+    if args.query_stride > 1:  # a robot K times faster than the map's (or K x fewer frames)
+        query, gt = query.subset(slice(None, None, args.query_stride)), \
+            GroundTruth(gt.sets[::args.query_stride])
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
     summary = report(out.results, gt, args.recall)
     label = 'seqslam' if args.baseline else \
@@ -161,7 +167,7 @@ def main(args) -> int:
         'network': ref.network, 'hog_storage': args.hog_storage,
         'matching_ms_per_frame': out.match_ms, 'extraction_ms_per_frame': out.extract_ms,
         'ms_per_frame': out.match_ms + (out.extract_ms if np.isfinite(out.extract_ms) else 0.0),
-        'n_templates': ref.n_templates,
+        'n_templates': ref.n_templates, 'query_stride': args.query_stride,
         'matches': [{'frame': r.frame, 'template': r.template,
                      'quality': r.quality if r.localized else None, 'accepted': r.accepted,
                      'sequence_length': r.sequence_length, 'status': r.status}
@@ -190,6 +196,9 @@ def add_arguments(p) -> None:
     p.add_argument('--gt', type=Path, help='ground truth CSV: query_index,reference_indices; '
                    'or a positions CSV (x,y or lat,lon) with --radius')
     p.add_argument('--tolerance', type=int, help='frame-aligned ground truth, +-N frames')
+    p.add_argument('--query-stride', type=int, default=1, help='use every K-th query frame '
+                   '(a robot K times faster than during mapping, or a camera at 1/K the rate); '
+                   "'matches' frames are then indices into the strided traverse")
     p.add_argument('--radius', type=float, help='metres, for a positions ground truth')
     p.add_argument('--ref-positions', type=Path, help='reference positions CSV (x,y or lat,lon)')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd', help='comma separated subset of '
@@ -224,6 +233,8 @@ def add_arguments(p) -> None:
                    'in frames')
     p.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
                    'the reference speed (paper 0)')
+    p.add_argument('--reference-speed', type=float, help='templates per query frame at the usual '
+                   'speed, the centre of the step penalty (default 1)')
     p.add_argument('--stationary-discount', type=float, help='trust a sequence by its '
                    'distinct templates: a path over fewer than this x tau of them is '
                    'discounted (0 = off, paper; robust 0.5)')
