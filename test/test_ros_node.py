@@ -100,7 +100,7 @@ def test_ament_layout_is_what_ros2_run_executes():
     assert (prefix / 'share' / 'mpf_ros' / 'config' / 'localizer.yaml').is_file()
     # the shipped Fast DDS profile: installed, well formed, a segment that holds a full HD frame
     import xml.etree.ElementTree as ET
-    from mpf_ros.tools.bench_node import shipped_dds_profile
+    from mpf_ros.ros.launch import shipped_dds_profile
     profile = shipped_dds_profile()
     assert profile == prefix / 'share' / 'mpf_ros' / 'config' / 'fastdds_localhost.xml'
     ns = {'f': 'http://www.eprosima.com/XMLSchemas/fastRTPS_Profiles'}

@@ -13,6 +13,21 @@ import time
 log = logging.getLogger('mpf_ros')
 
 
+def wait_for_subscribers(pub, count: int, timeout: float = 30.0, settle: float = 1.0) -> bool:
+    """Wait until ``pub`` has matched ``count`` readers, then ``settle`` seconds more: DDS
+    matches the two sides one at a time, and a volatile reader that has not yet matched this
+    writer silently misses what the writer already sent. False on timeout."""
+    if count <= 0:
+        return True
+    deadline = time.monotonic() + timeout
+    while pub.get_subscription_count() < count:
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.05)
+    time.sleep(settle)
+    return True
+
+
 def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
          reliability='reliable', restamp=False, node=None, settle=1.0) -> int:
     """Publish every image message of ``bag``; returns the number published.
@@ -45,14 +60,9 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
             qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE
                              if reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT)
             pub = node.create_publisher(msg_type, out_topic, qos)
-            deadline = time.monotonic() + 30.0
-            while pub.get_subscription_count() < wait_subscribers:
-                if time.monotonic() > deadline:
-                    raise TimeoutError(f'no {wait_subscribers} subscriber(s) on {out_topic} '
-                                       'within 30 s')
-                time.sleep(0.05)
-            if wait_subscribers > 0:
-                time.sleep(settle)
+            if not wait_for_subscribers(pub, wait_subscribers, 30.0, settle):
+                raise TimeoutError(f'no {wait_subscribers} subscriber(s) on {out_topic} '
+                                   'within 30 s')
             count, t_bag0, t_wall0 = 0, None, time.monotonic()
             for conn, t_ns, raw in reader.messages(connections=conns):
                 if hz is not None:

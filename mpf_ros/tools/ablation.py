@@ -71,6 +71,15 @@ def run_engine(distances, cfg):
     return results, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
 
+METRICS = ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p')
+
+
+def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> None:
+    """Record one row's four metrics (and what else it carries) and print it."""
+    results[label] = {**timing, **{k: s[k] for k in METRICS}}
+    print(f'{label:45s} ' + ' / '.join(f'{s[k]:.2f}' for k in METRICS) + note, flush=True)
+
+
 def main(args) -> int:
     from mpf_ros.tools.table import load_dataset
     ref, query, gt = load_dataset(args)
@@ -80,11 +89,8 @@ def main(args) -> int:
         cfg = engine_config_from_preset(preset, **overrides)
         res, engine_ms = run_engine(distances, cfg)
         s = report(res, gt, 'standard')
-        results[label] = {'flags': flags, 'engine_ms': engine_ms,
-                          **{k: s[k] for k in ('recall_at_1', 'auc', 'max_f1',
-                                               'recall_at_100p')}}
-        print(f'{label:45s} {s["recall_at_1"]:.2f} / {s["auc"]:.2f} / {s["max_f1"]:.2f} / '
-              f'{s["recall_at_100p"]:.2f}   engine {engine_ms:.2f} ms', flush=True)
+        _row(results, label, s, {'flags': flags, 'engine_ms': engine_ms},
+             f'   engine {engine_ms:.2f} ms')
         if label.startswith('paper'):
             curves['MPF, paper preset'] = s
         if preset == 'robust' and not overrides:
@@ -93,11 +99,7 @@ def main(args) -> int:
                               baseline='seqslam')
     s = report(base.results, gt, 'standard')
     curves['SeqSLAM'] = s
-    results['SeqSLAM'] = {'flags': '--baseline seqslam', 'match_ms': base.match_ms,
-                          **{k: s[k] for k in ('recall_at_1', 'auc', 'max_f1',
-                                               'recall_at_100p')}}
-    print(f'{"SeqSLAM":45s} {s["recall_at_1"]:.2f} / {s["auc"]:.2f} / {s["max_f1"]:.2f} / '
-          f'{s["recall_at_100p"]:.2f}')
+    _row(results, 'SeqSLAM', s, {'flags': '--baseline seqslam', 'match_ms': base.match_ms})
     if args.json:
         Path(args.json).write_text(json.dumps(results, indent=1))
     if args.plot:

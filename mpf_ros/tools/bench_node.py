@@ -13,7 +13,6 @@ import json
 import os
 import subprocess
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -27,25 +26,10 @@ from mpf_ros.core.store import TemplateStore
 from mpf_ros.tools.bench import synthetic_descriptors
 
 
-def shipped_dds_profile() -> Path:
-    """``config/fastdds_localhost.xml`` as installed (share/mpf_ros/config) or in a checkout."""
-    import sys
-    candidates = []
-    try:
-        from ament_index_python.packages import get_package_share_directory
-        candidates.append(Path(get_package_share_directory('mpf_ros')))
-    except (ImportError, LookupError, ValueError, OSError):  # no ament index in the env
-        pass
-    candidates += [Path(sys.prefix) / 'share' / 'mpf_ros', Path(__file__).resolve().parents[2]]
-    for base in candidates:
-        if (base / 'config' / 'fastdds_localhost.xml').is_file():
-            return base / 'config' / 'fastdds_localhost.xml'
-    return candidates[-1] / 'config' / 'fastdds_localhost.xml'
-
-
 def main(args) -> int:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     if args.dds_profile:
+        from mpf_ros.ros.launch import shipped_dds_profile
         profile = shipped_dds_profile() if args.dds_profile == 'shipped' else \
             Path(args.dds_profile)
         if not profile.is_file():
@@ -53,14 +37,13 @@ def main(args) -> int:
         # read by Fast DDS when this process and the node create their participants
         os.environ['FASTRTPS_DEFAULT_PROFILES_FILE'] = str(profile)
         print(f'DDS profile: {profile}')
-    import rclpy
     from diagnostic_msgs.msg import DiagnosticArray
     from mpf_ros_msgs.msg import Match
-    from rclpy.executors import SingleThreadedExecutor
     from sensor_msgs.msg import Image
 
     from mpf_ros.ros.client import LifecycleClient
-    from mpf_ros.tools.demo_ros import start_localizer
+    from mpf_ros.ros.launch import spinning_node, start_localizer, stop_localizer
+    from mpf_ros.ros.play import wait_for_subscribers
 
     work = Path(tempfile.mkdtemp(prefix='mpf_bench_node_'))
     ex = FeatureExtractor(ExtractorConfig())
@@ -76,49 +59,36 @@ def main(args) -> int:
 
     proc = start_localizer({'map_path': work / 'map.npz', 'image_topic': '/bench/image',
                             'queue_size': args.queue_size}, stdout=subprocess.DEVNULL)
-    rclpy.init()
-    node = rclpy.create_node('mpf_bench_node')
-    ex_ = SingleThreadedExecutor()
-    ex_.add_node(node)
-    spinner = threading.Thread(target=ex_.spin, daemon=True)
-    spinner.start()
     lat, diags = [], []
+    with spinning_node('mpf_bench_node') as node:
+        def on_match(m) -> None:
+            now = node.get_clock().now().nanoseconds * 1e-9
+            lat.append((now - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)) * 1e3)
 
-    def on_match(m) -> None:
-        now = node.get_clock().now().nanoseconds * 1e-9
-        lat.append((now - (m.header.stamp.sec + m.header.stamp.nanosec * 1e-9)) * 1e3)
-
-    node.create_subscription(Match, '/mpf/match', on_match, 100)
-    node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
-    pub = node.create_publisher(Image, '/bench/image', 10)
-    client = LifecycleClient(node)
-    try:
-        if not (client.wait(60) and client.change('configure') and client.change('activate')):
-            raise RuntimeError('could not configure/activate the localizer')
-        deadline = time.monotonic() + 30
-        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        time.sleep(1.0)  # the node's side of the match may lag ours (see ros/play.py)
-        msg = Image(height=480, width=640, encoding='rgb8', step=640 * 3)
-        msg.header.frame_id = 'camera'
-        payloads = [f.tobytes() for f in frames]
-        t0 = time.monotonic()
-        for i in range(args.frames):
-            due = t0 + i / args.hz
-            time.sleep(max(0.0, due - time.monotonic()))
-            msg.data = payloads[i % len(payloads)]
-            msg.header.stamp = node.get_clock().now().to_msg()
-            pub.publish(msg)
-        sent_s = time.monotonic() - t0
-        time.sleep(2.5)
-        client.change('deactivate')
-    finally:
-        proc.terminate()
-        proc.wait(15)
-        ex_.shutdown()
-        spinner.join(5.0)
-        node.destroy_node()
-        rclpy.try_shutdown()
+        node.create_subscription(Match, '/mpf/match', on_match, 100)
+        node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+        pub = node.create_publisher(Image, '/bench/image', 10)
+        client = LifecycleClient(node)
+        try:
+            if not (client.wait(60) and client.change('configure') and
+                    client.change('activate')):
+                raise RuntimeError('could not configure/activate the localizer')
+            wait_for_subscribers(pub, 1, timeout=30.0, settle=1.0)
+            msg = Image(height=480, width=640, encoding='rgb8', step=640 * 3)
+            msg.header.frame_id = 'camera'
+            payloads = [f.tobytes() for f in frames]
+            t0 = time.monotonic()
+            for i in range(args.frames):
+                due = t0 + i / args.hz
+                time.sleep(max(0.0, due - time.monotonic()))
+                msg.data = payloads[i % len(payloads)]
+                msg.header.stamp = node.get_clock().now().to_msg()
+                pub.publish(msg)
+            sent_s = time.monotonic() - t0
+            time.sleep(2.5)
+            client.change('deactivate')
+        finally:
+            stop_localizer(proc, 15.0)
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     a = np.array(lat) if lat else np.array([np.nan])
     out = {'n_templates': args.n, 'hz': args.hz, 'frames_sent': args.frames,

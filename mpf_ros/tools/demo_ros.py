@@ -10,10 +10,7 @@ from __future__ import annotations
 
 import logging
 import os
-import subprocess
-import sys
 import tempfile
-import threading
 import time
 from pathlib import Path
 
@@ -27,50 +24,14 @@ from mpf_ros.core.store import build_store
 log = logging.getLogger('mpf_ros')
 
 
-def _localizer_command() -> list[str]:
-    exe = Path(sys.prefix) / 'lib' / 'mpf_ros' / 'localizer'
-    return [str(exe)] if exe.is_file() else [sys.executable, '-m', 'mpf_ros.ros.localizer_node']
-
-
-def _pdeathsig_setter():
-    """Linux: a function for the child (between fork and exec) that asks the kernel to SIGTERM
-    it when its parent dies. Resolved here, in the parent, so the child only makes the call."""
-    try:
-        import ctypes
-        prctl = ctypes.CDLL(None, use_errno=True).prctl
-    except (OSError, AttributeError):
-        return None
-    return lambda: prctl(1, 15)  # PR_SET_PDEATHSIG, SIGTERM
-
-
-def start_localizer(params: dict, **popen_kwargs) -> subprocess.Popen:
-    """Start the installed localizer node with ``params`` in its own process, tied to this
-    one: it is terminated when this process exits (also on SIGTERM, e.g. from ``timeout``),
-    never left running as an orphan."""
-    import signal
-    if threading.current_thread() is threading.main_thread() and \
-            signal.getsignal(signal.SIGTERM) is signal.SIG_DFL:
-        # let SIGTERM unwind through the callers' finally blocks, which stop the node
-        signal.signal(signal.SIGTERM, lambda *_: sys.exit(128 + signal.SIGTERM))
-    cmd = _localizer_command() + ['--ros-args'] + \
-        [x for k, v in params.items() for x in ('-p', f'{k}:={v}')]
-    kwargs = {'env': dict(os.environ)}
-    setter = _pdeathsig_setter() if sys.platform.startswith('linux') else None
-    if setter is not None:
-        kwargs['preexec_fn'] = setter
-    kwargs.update(popen_kwargs)
-    return subprocess.Popen(cmd, **kwargs)
-
-
 def main(args) -> int:
     from mpf_ros.tools.demo import frames_from_args, score_run
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
-    import rclpy
     from mpf_ros_msgs.msg import Match
-    from rclpy.executors import SingleThreadedExecutor
 
     from mpf_ros.bags import make_bag
     from mpf_ros.ros.client import LifecycleClient
+    from mpf_ros.ros.launch import spinning_node, start_localizer, stop_localizer
     from mpf_ros.ros.play import play
 
     cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
@@ -93,51 +54,39 @@ def main(args) -> int:
     params = {'map_path': map_path, 'image_topic': '/demo/image', 'methods': ','.join(cfg.methods),
               'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100}
     node_proc = start_localizer(params)
-    rclpy.init()
-    node = rclpy.create_node('mpf_demo')
-    executor = SingleThreadedExecutor()
-    executor.add_node(node)
-    spinner = threading.Thread(target=executor.spin, daemon=True)
-    spinner.start()
     received: list = []
     arrival: list[float] = []
     last = [time.monotonic()]
+    with spinning_node('mpf_demo') as node:
+        def on_match(msg) -> None:
+            now = node.get_clock().now().nanoseconds * 1e-9
+            received.append(msg)
+            arrival.append((now - (msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9))
+                           * 1e3)
+            if time.monotonic() - last[0] >= 1.0:
+                last[0] = time.monotonic()
+                i = len(received) - 1
+                ok = 'correct' if gt.correct(i, msg.template_index) else 'wrong'
+                print(f'frame {msg.frame_index:4d}: template {msg.template_index:4d} ({ok}) '
+                      f'quality {msg.quality:.3f} '
+                      f'{"accepted" if msg.accepted else "rejected"}  seq '
+                      f'{msg.sequence_length:2d}  latency {arrival[-1]:.0f} ms', flush=True)
 
-    def on_match(msg) -> None:
-        now = node.get_clock().now().nanoseconds * 1e-9
-        received.append(msg)
-        arrival.append((now - (msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9)) * 1e3)
-        if time.monotonic() - last[0] >= 1.0:
-            last[0] = time.monotonic()
-            i = len(received) - 1
-            ok = 'correct' if gt.correct(i, msg.template_index) else 'wrong'
-            print(f'frame {msg.frame_index:4d}: template {msg.template_index:4d} ({ok}) quality '
-                  f'{msg.quality:.3f} {"accepted" if msg.accepted else "rejected"}  seq '
-                  f'{msg.sequence_length:2d}  latency {arrival[-1]:.0f} ms', flush=True)
-
-    node.create_subscription(Match, '/mpf/match', on_match, 100)
-    client = LifecycleClient(node)
-    try:
-        if not client.wait(60):
-            raise RuntimeError('the localizer node did not come up')
-        if not client.change('configure'):
-            raise RuntimeError('configure failed (see the node log above)')
-        client.change('activate')
-        play(bag, hz=args.hz, wait_subscribers=1, node=node, restamp=True)
-        deadline = time.monotonic() + 30
-        while len(received) < n_query and time.monotonic() < deadline:
-            time.sleep(0.05)
-        client.change('deactivate')
-    finally:
-        node_proc.terminate()
+        node.create_subscription(Match, '/mpf/match', on_match, 100)
+        client = LifecycleClient(node)
         try:
-            node_proc.wait(10)
-        except subprocess.TimeoutExpired:
-            node_proc.kill()
-        executor.shutdown()
-        spinner.join(5.0)  # a spinning thread left at exit aborts the interpreter
-        node.destroy_node()
-        rclpy.try_shutdown()
+            if not client.wait(60):
+                raise RuntimeError('the localizer node did not come up')
+            if not client.change('configure'):
+                raise RuntimeError('configure failed (see the node log above)')
+            client.change('activate')
+            play(bag, hz=args.hz, wait_subscribers=1, node=node, restamp=True)
+            deadline = time.monotonic() + 30
+            while len(received) < n_query and time.monotonic() < deadline:
+                time.sleep(0.05)
+            client.change('deactivate')
+        finally:
+            stop_localizer(node_proc, 10.0)
     s, n_accepted, precision, recall = score_run(
         [m.template_index for m in received],
         [m.quality if m.localized else float('nan') for m in received],
