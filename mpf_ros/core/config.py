@@ -27,6 +27,8 @@ RESIZE_FILTERS = ('pil-lanczos', 'area')
 HOG_STORAGE = ('float32', 'int8')
 NORMALISATIONS = ('minmax', 'robust')
 QUALITY_MEASURES = ('path', 'sequence')
+MOTION_MODELS = ('window', 'speed')
+ACCEPT_RULES = ('quality', 'confidence')
 
 
 def parse_methods(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
@@ -213,6 +215,13 @@ class EngineConfig:
     step_penalty: float = 0.0
     reference_speed: float = 1.0
     stationary_discount: float = 0.0
+    motion_model: str = 'window'
+    speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+    speed_change_cost: float = 2.0
+    speed_jitter_cost: float = 2.0
+    confidence_temperature: float = 1.0
+    accept_on: str = 'quality'
+    accept_confidence: float = 0.99
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -227,10 +236,27 @@ class EngineConfig:
     ``stationary_discount = c`` > 0 counts a sequence's evidence by the distinct templates k
     on its path: a path over fewer than ``c * tau`` of them (the robot stood still or crawled
     while the reference moved on) has its confidence scaled down, ``quality ** (k / (c * tau))``
-    (``engine.discount_stationary``)."""
+    (``engine.discount_stationary``).
+
+    ``motion_model = 'speed'`` replaces the paper's flat window of steps by a velocity-state
+    HMM (``hmm.SpeedModel``): a state is a template and a speed class of ``speed_classes``
+    (templates per frame, in units of ``reference_speed``); a change of class costs
+    ``speed_change_cost`` (log), a step ``|d - v|`` away from the class's speed costs
+    ``speed_jitter_cost`` per template before normalisation, so no speed is preferred over
+    another and ``step_penalty`` is not used. ``confidence`` (every preset) is the posterior
+    mass within +-``r_window`` of the match at ``confidence_temperature``
+    (``hmm.posterior_confidence``); ``accept_on = 'confidence'`` accepts a match when it is
+    ``>= accept_confidence``, ``'quality'`` (paper) when the quality is ``<=
+    accept_threshold``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
+        try:
+            object.__setattr__(self, 'speed_classes',
+                               tuple(float(v) for v in self.speed_classes))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f'speed_classes: expected numbers, got {self.speed_classes!r}'
+                              ) from err
         checks = [
             (0 <= self.contrast_window <= 10000, 'contrast_window: expected 0 (off) .. 10000'),
             (self.normalisation in NORMALISATIONS,
@@ -257,6 +283,17 @@ class EngineConfig:
             (self.quality_source in QUALITY_SOURCES,
              f'quality_source: expected one of {QUALITY_SOURCES}'),
             (self.accept_threshold >= 0.0, 'accept_threshold: expected >= 0'),
+            (self.motion_model in MOTION_MODELS, f'motion_model: expected one of {MOTION_MODELS}'),
+            (len(self.speed_classes) >= 1 and all(0.0 <= v <= 1000 for v in self.speed_classes)
+             and list(self.speed_classes) == sorted(set(self.speed_classes)),
+             'speed_classes: expected distinct, increasing speeds >= 0'),
+            (any(v * self.reference_speed <= self.v_max for v in self.speed_classes),
+             'speed_classes: at least one class must be <= v_max / reference_speed'),
+            (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
+            (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
+            (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
+            (self.accept_on in ACCEPT_RULES, f'accept_on: expected one of {ACCEPT_RULES}'),
+            (0.0 <= self.accept_confidence <= 1.0, 'accept_confidence: expected 0 .. 1'),
         ]
         for ok, msg in checks:
             if not ok:

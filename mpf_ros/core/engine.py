@@ -14,8 +14,9 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.fusion import RULES
-from mpf_ros.core.hmm import (column_quality, local_contrast, max_outside,
-                              normalise_observation, normalise_robust, ratio_at, viterbi)
+from mpf_ros.core.hmm import (SpeedFilter, column_quality, local_contrast, max_outside,
+                              normalise_observation, normalise_robust, posterior_confidence,
+                              ratio_at, viterbi)
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
@@ -39,7 +40,14 @@ class MatchResult:
         ``quality_measure='sequence'`` it is ``exp(-margin)`` of the best whole path
         (``sequence_quality``), and with ``stationary_discount`` > 0 it is then raised to the
         share of distinct templates on the path (``discount_stationary``).
-    accepted : ``quality <= accept_threshold``.
+    accepted : ``quality <= accept_threshold`` (``accept_on='quality'``, the paper) or
+        ``confidence >= accept_confidence`` (``accept_on='confidence'``, robust preset).
+    confidence : posterior probability in [0, 1] that the robot is within +-R templates of
+        ``template`` (``hmm.posterior_confidence``; HIGHER is better; NaN when not localized),
+        discounted like the quality when the path stood still.
+    speed : templates per frame of the newest state: the speed class of the velocity-state
+        model, or the path's last step for the paper's window model (NaN when not
+        localized).
     sequence_length : tau, the number of frames the Viterbi ran over.
     vote_weights : per method, the fraction of the tau frames of the sequence whose emission
         used that method (1.0 everywhere without fusion; MPF drops one method per frame).
@@ -54,6 +62,8 @@ class MatchResult:
     sequence_length: int = 0
     vote_weights: Mapping[str, float] = field(default_factory=dict)
     path: tuple[int, ...] = ()
+    confidence: float = float('nan')
+    speed: float = float('nan')
 
     @property
     def localized(self) -> bool:
@@ -105,6 +115,12 @@ class MPFEngine:
         # beyond the paper: a log cost of -step_penalty * |d - v_ref| per in-window step d
         self._step_cost = None if config.step_penalty == 0 else \
             -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self._filter = None
+        if config.motion_model == 'speed':
+            self._filter = SpeedFilter(
+                self.n, tuple(v * config.reference_speed for v in config.speed_classes),
+                config.v_max, config.speed_change_cost, config.speed_jitter_cost,
+                1.0 - 1.0 / config.s_max, config.eps, config.s_max)
         self.reset()
 
     def reset(self) -> None:
@@ -115,6 +131,8 @@ class MPFEngine:
         self._ts_n = 0
         self._ts_mean = np.zeros((m, self.n))
         self._ts_m2 = np.zeros((m, self.n))
+        if self._filter is not None:
+            self._filter.reset()
 
     @property
     def frames_seen(self) -> int:
@@ -175,29 +193,52 @@ class MPFEngine:
         self._keep[slot] = keep
         self._col_quality[slot] = column_quality(emission, cfg.r_window)
         self._count = min(self._count + 1, cfg.s_max)
+        if self._filter is not None:
+            self._filter.step(emission)
         if self._count < cfg.s_min:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         em = self._emissions[order]
-        start = self.sequence_start(self._col_quality[order])
-        em = em[start:]
-        path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost)
-        if cfg.quality_measure == 'sequence':
-            quality = sequence_quality(scores[-1], int(path[-1]), cfg.r_window)
+        scores = None
+        if self._filter is not None:  # no dynamic start: the memory fades instead
+            start = 0
+            final = self._filter.final()
+            path, speeds = self._filter.backtrack(int(np.argmax(final)), self._count)
+            speed = float(speeds[-1])
         else:
-            values = em if cfg.quality_source == 'emission' else scores
+            start = self.sequence_start(self._col_quality[order])
+            em = em[start:]
+            path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost)
+            final = scores[-1]
+            speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
+        match = int(path[-1])
+        if cfg.quality_measure == 'sequence':
+            quality = sequence_quality(final, match, cfg.r_window)
+        else:
+            if cfg.quality_source == 'emission':
+                values = em
+            elif scores is not None:
+                values = scores
+            else:
+                raise ConfigError("quality_source 'viterbi' needs motion_model 'window'")
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
+        evidence = 1.0
         if cfg.stationary_discount > 0:
+            evidence = evidence_share(path, cfg.stationary_discount)
             quality = discount_stationary(quality, path, cfg.stationary_discount)
+        confidence = posterior_confidence(final, match, cfg.r_window,
+                                          cfg.confidence_temperature, evidence)
         kept = self._keep[order[start:]].mean(axis=0)
         if cfg.fusion == 'weighted':
             kept = kept / len(self.methods)
+        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
+            else quality <= cfg.accept_threshold
         return MatchResult(
-            frame=self._frame, status=LOCALIZED, template=int(path[-1]), quality=quality,
-            accepted=quality <= cfg.accept_threshold, sequence_length=len(path),
+            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
+            accepted=bool(accepted), sequence_length=len(path),
             vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
-            path=tuple(int(p) for p in path))
+            path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
 
     def sequence_start(self, col_quality: np.ndarray) -> int:
         """Dynamic start (paper eqs. 5, 6) from the buffered columns' qualities, oldest first.
@@ -230,6 +271,14 @@ def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
     return float(np.exp(-(final[match] - outside)))
 
 
+def evidence_share(path, c: float) -> float:
+    """``min(1, k / (c * tau))`` for a path of tau frames over k distinct templates."""
+    tau = len(path)
+    if tau == 0:
+        return 1.0
+    return min(1.0, len(set(int(p) for p in path)) / (c * tau))
+
+
 def discount_stationary(quality: float, path, c: float) -> float:
     """Confidence of a sequence by the places it saw (beyond the paper).
 
@@ -240,11 +289,9 @@ def discount_stationary(quality: float, path, c: float) -> float:
     of the sequence: ``quality ** f`` (for the sequence measure, ``exp(-f * margin)``), so a
     path that moves at ``c`` templates per frame or faster is unchanged. Qualities >= 1 (no
     margin) are left as they are."""
-    tau = len(path)
-    if tau == 0 or not 0.0 < quality < 1.0:
+    if len(path) == 0 or not 0.0 < quality < 1.0:
         return quality
-    f = min(1.0, len(set(int(p) for p in path)) / (c * tau))
-    return float(quality ** f)
+    return float(quality ** evidence_share(path, c))
 
 
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:

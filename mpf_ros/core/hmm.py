@@ -204,3 +204,157 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
         jump = prev[g] + log_eps
         path[i - 1] = g if jump > window[jw] or (jump == window[jw] and g < j) else j
     return path, scores
+
+
+
+class SpeedFilter:
+    """Velocity-state HMM over ``(template, speed state)`` with a fading memory (beyond the
+    paper), streaming in O(N * states) per frame.
+
+    Speed classes ``v`` (templates per frame) are rationals ``p / q`` with a small ``q``
+    (0, 1/2, 1, 3/2, 2, 3 by default). A class of ``q`` phases moves along a straight line:
+    phase ``f`` steps ``floor((f + 1) v) - floor(f v)`` templates, so 1/2 alternates 0 and 1
+    and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
+    ``jitter_cost``; going to any other class (any phase) costs ``change_cost``. So a path
+    pays for *changes* of speed and for jitter, never for the speed itself: a robot that
+    drives at 0.5x, 1x, 2x or 3x the mapping speed, or stands still, is followed by a
+    straight path of its own class. The paper's jump from the best state anywhere
+    (``log eps``) is kept for relocalisation.
+
+    Instead of re-running max-plus Viterbi over the last ``S_max`` frames at every frame (the
+    paper's sequence, O(S_max * N * states) per frame), the filter keeps one score per state
+    and discounts the past by ``memory`` per frame: ``S_t = E_t + memory * max(S_{t-1} +
+    transition)``. ``memory = 1 - 1 / S_max`` gives the same effective sequence length as the
+    paper's ``S_max`` (the weights of the past frames sum to ``S_max``). The best path over
+    the last ``history`` frames is recovered by backtracking over stored scores.
+    """
+
+    def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
+                 jitter_cost: float, memory: float, eps: float, history: int) -> None:
+        from fractions import Fraction
+        self.n = int(n)
+        self.change_cost = float(change_cost)
+        self.jitter_cost = float(jitter_cost)
+        self.memory = float(memory)
+        self.log_eps = float(np.log(eps))
+        self.history = int(history)
+        states = []  # (class index, on-speed step, previous-phase state index)
+        self.speeds = tuple(float(v) for v in speeds if v <= v_max)
+        if not self.speeds:
+            raise ValueError(f'no speed class <= v_max {v_max}')
+        self.state_speed = []
+        for c, v in enumerate(self.speeds):
+            fr = Fraction(v).limit_denominator(6)
+            q = fr.denominator
+            first = len(states)
+            for f in range(q):
+                step = int((fr * (f + 1)).__floor__() - (fr * f).__floor__())
+                prev = first + (f - 1) % q
+                states.append((c, step, prev))
+                self.state_speed.append(float(fr))
+        self.states = states
+        # steps a state may be entered with: (d, log cost)
+        self.entries = [[(d, -self.jitter_cost * abs(d - step))
+                         for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
+                        for _, step, _ in states]
+        self.reset()
+
+    @property
+    def n_states(self) -> int:
+        return len(self.states)
+
+    def reset(self) -> None:
+        self.t = -1
+        h, s = self.history, len(self.states)
+        self._scores = np.empty((h, s, self.n))
+        self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
+        self._kept = np.empty((s, self.n))
+
+    def step(self, emission: np.ndarray) -> np.ndarray:
+        """Add one emission column ``(N,)``; returns the newest scores ``(states, N)``."""
+        self.t += 1
+        h = self.history
+        cur = self._scores[self.t % h]
+        if self.t == 0:
+            cur[:] = emission[None, :]
+            self._note_best(cur)
+            return cur
+        prev = self._scores[(self.t - 1) % h]
+        mu, kept = self.change_cost, self._kept
+        best_any = prev.max(axis=0) - mu  # change to any class
+        for i, (_, _, p) in enumerate(self.states):
+            np.maximum(prev[p], best_any, out=kept[i])
+        cur.fill(-np.inf)
+        for i, entries in enumerate(self.entries):
+            row, src = cur[i], kept[i]
+            for d, cost in entries:
+                if d == 0:
+                    np.maximum(row, src + cost, out=row)
+                elif d < self.n:
+                    np.maximum(row[d:], src[:-d] + cost, out=row[d:])
+        js, jk = self._jump[(self.t - 1) % h]
+        np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
+        cur *= self.memory
+        cur += emission[None, :]
+        self._note_best(cur)
+        return cur
+
+    def _note_best(self, cur: np.ndarray) -> None:
+        s, k = divmod(int(np.argmax(cur)), self.n)
+        self._jump[self.t % self.history] = (s, k)
+
+    def final(self) -> np.ndarray:
+        """Best score of each template over the speed states at the newest frame ``(N,)``."""
+        return self._scores[self.t % self.history].max(axis=0)
+
+    def backtrack(self, match: int, length: int) -> tuple[np.ndarray, np.ndarray]:
+        """``(path, speed)`` over the last ``length`` frames (oldest first) ending at template
+        ``match``: template and speed (templates per frame) of each frame's state."""
+        h = self.history
+        length = max(1, min(length, self.t + 1, h))
+        path = np.empty(length, dtype=np.int64)
+        state = np.empty(length, dtype=np.int64)
+        cur = self._scores[self.t % h]
+        path[-1], state[-1] = match, int(np.argmax(cur[:, match]))
+        mu = self.change_cost
+        for back in range(1, length):
+            i = length - back
+            prev = self._scores[(self.t - back) % h]
+            k, s = int(path[i]), int(state[i])
+            best_v, best = -np.inf, (k, s)
+            p = self.states[s][2]
+            for d, cost in self.entries[s]:
+                j = k - d
+                if j < 0:
+                    continue
+                col = prev[:, j]
+                c2 = int(np.argmax(col))
+                v, src = (prev[p, j], p) if prev[p, j] >= col[c2] - mu else (col[c2] - mu, c2)
+                if v + cost > best_v:
+                    best_v, best = v + cost, (j, src)
+            js, jk = self._jump[(self.t - back) % h]
+            if prev[js, jk] + self.log_eps > best_v:
+                best = (int(jk), int(js))
+            path[i - 1], state[i - 1] = best
+        return path, np.array([self.state_speed[s] for s in state])
+
+def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
+                         evidence: float = 1.0) -> float:
+    """Posterior probability that the robot is within +-R templates of ``match``.
+
+    ``final`` are the best accumulated log scores of every template at the newest frame (a
+    max-marginal of the sequence). Read as log-likelihoods at ``temperature`` T, the
+    posterior of template k is ``exp(final_k / T) / sum_j exp(final_j / T)``; the confidence is
+    its mass in ``[match - R, match + R]``, in [0, 1]. ``evidence`` in (0, 1] scales the
+    scores' differences (a sequence that counts as fewer independent frames, see
+    ``engine.discount_stationary``). The summed log observations are not true
+    log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
+    with leave-one-dataset-out (README), so that the confidence is calibrated.
+    """
+    z = (final - final[match]) * (evidence / temperature)
+    np.exp(z, out=z)
+    lo, hi = max(0, match - r_window), min(final.shape[0], match + r_window + 1)
+    total = float(z.sum())
+    if not np.isfinite(total) or total <= 0.0:
+        return 0.0
+    return float(min(1.0, z[lo:hi].sum() / total))

@@ -65,3 +65,11 @@ def load_rgb(path: Path) -> np.ndarray:
     if bgr is None:
         raise ImageError(f'cannot read image {path}')
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def sensor_noise(rgb: np.ndarray, seed: int, sigma: float = 3.0) -> np.ndarray:
+    """The frame as a still camera would deliver it again: independent Gaussian pixel noise of
+    ``sigma`` grey levels (deterministic for a ``seed``), clipped to uint8."""
+    rng = np.random.default_rng(seed)
+    noisy = rgb.astype(np.float32) + rng.normal(0.0, sigma, rgb.shape).astype(np.float32)
+    return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)

@@ -1,0 +1,106 @@
+"""Apply the speed and stop protocol (``mpf_ros.core.speeds``) to a reference / query pair of
+descriptor stores: ``evaluate`` and ``ablation`` share it."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from pathlib import Path
+
+import numpy as np
+
+from mpf_ros.core.errors import MPFError
+from mpf_ros.core.imageops import sensor_noise
+from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.speeds import (QuerySchedule, check_stride, profile, query_stride,
+                                 reference_stride_ground_truth, schedule_ground_truth)
+from mpf_ros.core.store import TemplateStore
+
+log = logging.getLogger('mpf_ros')
+
+
+def add_arguments(p) -> None:
+    from mpf_ros.core.speeds import PROFILES
+    p.add_argument('--query-stride', type=int, default=1, help='use every K-th query frame '
+                   '(a robot K times faster than during mapping, or a camera at 1/K the rate); '
+                   "'matches' frames are then indices into the strided traverse")
+    p.add_argument('--reference-stride', type=int, default=1, help='build the map from every '
+                   'K-th reference frame (the robot K times slower than during mapping)')
+    p.add_argument('--speed-profile', choices=sorted(PROFILES), help='a named, deterministic '
+                   'speed profile mixing strides 1-3, half speed and stops (frames repeated '
+                   'with sensor noise); see mpf_ros/core/speeds.py')
+
+
+def describe(args) -> dict:
+    return {'query_stride': int(args.query_stride),
+            'reference_stride': int(args.reference_stride),
+            'speed_profile': getattr(args, 'speed_profile', None)}
+
+
+def schedule_for(args, n_query: int) -> QuerySchedule:
+    qs = check_stride('--query-stride', args.query_stride)
+    check_stride('--reference-stride', args.reference_stride)
+    if getattr(args, 'speed_profile', None):
+        if qs != 1:
+            raise MPFError('--speed-profile sets the query speed itself: give it without '
+                           '--query-stride')
+        return profile(args.speed_profile, n_query)
+    return query_stride(n_query, qs)
+
+
+def load_frames(source: Path, indices, topic: str | None = None) -> dict[int, np.ndarray]:
+    """The RGB frames ``indices`` of an image folder or bag (one pass, only those kept)."""
+    from mpf_ros.tools.traverse import iter_frames
+    want = set(int(i) for i in indices)
+    _, frames, _ = iter_frames(Path(source), topic)
+    out = {}
+    for i, frame in enumerate(frames):
+        if i in want:
+            out[i] = frame
+        if len(out) == len(want):
+            break
+    return out
+
+
+def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
+          query_source: Path | None = None, topic: str | None = None, extractor=None
+          ) -> tuple[TemplateStore, TemplateStore, GroundTruth]:
+    """The strided map, the query as the protocol shows it, and their ground truth.
+
+    Repeated frames (stops, half speed) are extracted again from the query images with fresh
+    sensor noise; when the query is a stored descriptor file without images they are exact
+    copies (logged)."""
+    k_ref = check_stride('--reference-stride', args.reference_stride)
+    schedule = schedule_for(args, query.n_templates)
+    if k_ref > 1:
+        gt = reference_stride_ground_truth(gt, k_ref, ref.n_templates)
+        ref = ref.subset(slice(None, None, k_ref))
+    gt = schedule_ground_truth(gt, schedule)
+    identity = len(schedule) == query.n_templates and \
+        np.array_equal(schedule.source, np.arange(query.n_templates))
+    if identity:
+        return ref, query, gt
+    out = query.subset(schedule.source)
+    repeats = np.flatnonzero(schedule.repeat)
+    if repeats.size == 0:
+        return ref, out, gt
+    from mpf_ros.tools.traverse import is_store
+    if query_source is None or is_store(Path(query_source)):
+        log.warning('%d repeated frames of %s are exact copies: the query is a descriptor file '
+                    'without images, so no sensor noise can be added', repeats.size,
+                    schedule.name)
+        return ref, out, gt
+    if extractor is None:
+        from mpf_ros.core.extractor import FeatureExtractor
+        extractor = FeatureExtractor(dataclasses.replace(query.extractor,
+                                                         methods=tuple(query.methods)))
+    frames = load_frames(Path(query_source), schedule.source[repeats], topic)
+    desc = {m: a.copy() for m, a in out.descriptors.items()}
+    for t in repeats:
+        noisy = sensor_noise(frames[int(schedule.source[t])], seed=int(t))
+        d = extractor.extract(noisy)
+        for m in desc:
+            desc[m][t] = d[m]
+    log.info('%s: %d of %d frames are repeats, extracted again with sensor noise',
+             schedule.name, repeats.size, len(schedule))
+    return ref, dataclasses.replace(out, descriptors=desc), gt
