@@ -218,8 +218,11 @@ class SpeedFilter:
     ``jitter_cost``; going to any other class (any phase) costs ``change_cost``. So a path
     pays for *changes* of speed and for jitter, never for the speed itself: a robot that
     drives at 0.5x, 1x, 2x or 3x the mapping speed, or stands still, is followed by a
-    straight path of its own class. The paper's jump from the best state anywhere
-    (``log eps``) is kept for relocalisation.
+    straight path of its own class. The paper's jump from the best state to anywhere is kept
+    for relocalisation, as a proper probability: ``eps`` in all, ``eps / N`` to each
+    template (the paper's ``log eps`` to each of N templates would give a kidnapping more
+    mass than driving on as soon as N > 1 / eps, and puts a floor of ``N * eps`` under
+    every rival in the posterior).
 
     Instead of re-running max-plus Viterbi over the last ``S_max`` frames at every frame (the
     paper's sequence, O(S_max * N * states) per frame), the filter keeps one score per state
@@ -236,7 +239,7 @@ class SpeedFilter:
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
         self.memory = float(memory)
-        self.log_eps = float(np.log(eps))
+        self.log_eps = float(np.log(eps / max(self.n, 1)))
         self.history = int(history)
         states = []  # (class index, on-speed step, previous-phase state index)
         self.speeds = tuple(float(v) for v in speeds if v <= v_max)

@@ -81,8 +81,13 @@ def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> No
 
 
 def main(args) -> int:
+    from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.table import load_dataset
+    from mpf_ros.tools.traverse import is_store
+    speed_protocol.validate(args)  # refuse bad values before any work
     ref, query, gt = load_dataset(args)
+    ref, query, gt = speed_protocol.apply(
+        ref, query, gt, args, None if is_store(Path(args.query)) else Path(args.query))
     results, curves = {}, {}
     distances = query_distances(ref, query)
     for label, preset, overrides, flags in ROWS:
@@ -108,5 +113,7 @@ def main(args) -> int:
 
 
 def add_arguments(p) -> None:
+    from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.table import add_arguments as table_arguments
     table_arguments(p)
+    speed_protocol.add_arguments(p)

@@ -18,6 +18,8 @@ from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.metrics import GroundTruth, read_positions_csv, summarise
 from mpf_ros.core.store import TemplateStore
+from mpf_ros.tools import speed_protocol
+from mpf_ros.tools.traverse import is_store
 
 log = logging.getLogger('mpf_ros')
 
@@ -68,10 +70,39 @@ def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundT
     return GroundTruth.from_positions(r_pos, q_pos, args.radius, kind)
 
 
-def report(results: Sequence[MatchResult], gt: GroundTruth, convention: str) -> dict:
+def report(results: Sequence[MatchResult], gt: GroundTruth, convention: str,
+           score: str = 'quality') -> dict:
+    """Metrics of one run. The precision-recall curve sweeps the quality (``score='quality'``,
+    lower is better, the paper) or the confidence (``'confidence'``, higher is better);
+    ``precision_at_threshold`` / ``recall_at_threshold`` are those of ``accepted`` as the
+    engine decided it at its configured threshold."""
     templates = [r.template for r in results]
-    quality = [r.quality if r.localized else float('nan') for r in results]
-    return summarise(templates, quality, gt, convention)
+    if score == 'confidence':
+        ranking = [1.0 - r.confidence if r.localized else float('nan') for r in results]
+    else:
+        ranking = [r.quality if r.localized else float('nan') for r in results]
+    summary = summarise(templates, ranking, gt, convention)
+    summary.update(accepted_metrics(results, gt, convention))
+    summary['pr_score'] = score
+    return summary
+
+
+def accepted_metrics(results: Sequence[MatchResult], gt: GroundTruth, convention: str
+                     ) -> dict:
+    """Precision and recall of the ``accepted`` flag (the decision a navigation stack acts on).
+    """
+    acc = [r.localized and r.accepted for r in results]
+    ok = [a and gt.correct(i, r.template) for i, (a, r) in enumerate(zip(acc, results))]
+    n_acc, n_ok = sum(acc), sum(ok)
+    n_pos = sum(gt.has_match(i) for i in range(len(results)))
+    if convention == 'code':
+        rejected = sum(1 for i, a in enumerate(acc) if not a and gt.has_match(i))
+        recall = n_ok / max(n_ok + rejected, 1)
+    else:
+        recall = n_ok / max(n_pos, 1)
+    return {'precision_at_threshold': n_ok / n_acc if n_acc else 1.0,
+            'recall_at_threshold': recall, 'n_accepted': n_acc,
+            'n_accepted_wrong': n_acc - n_ok}
 
 
 def plot_pr(curves: dict[str, dict], path: Path, title: str) -> None:
@@ -113,8 +144,21 @@ def evaluate_recorded(args) -> int:
     else:
         raise MPFError('--matches-bag needs --gt FILE or --tolerance N')
     templates = [int(m.template_index) for m in msgs]
-    quality = [float(m.quality) if m.localized else float('nan') for m in msgs]
-    summary = summarise(templates, quality, gt, args.recall)
+    score = getattr(args, 'pr_score', None) or 'quality'
+    if score == 'confidence':
+        if not all(hasattr(m, 'confidence') for m in msgs):
+            raise MPFError('--pr-score confidence: these Match messages have no confidence '
+                           'field (recorded before it was added)')
+        ranking = [1.0 - float(m.confidence) if m.localized else float('nan') for m in msgs]
+    else:
+        ranking = [float(m.quality) if m.localized else float('nan') for m in msgs]
+    summary = summarise(templates, ranking, gt, args.recall)
+    acc = [bool(m.localized and m.accepted) for m in msgs]
+    n_acc = sum(acc)
+    n_ok = sum(1 for i, a in enumerate(acc) if a and gt.correct(i, templates[i]))
+    summary.update({'precision_at_threshold': n_ok / n_acc if n_acc else 1.0,
+                    'recall_at_threshold': n_ok / max(summary['n_with_match'], 1),
+                    'n_accepted': n_acc, 'n_accepted_wrong': n_acc - n_ok, 'pr_score': score})
     summary.update({'label': f'recorded {args.matches_topic}', 'matches_bag': str(
         args.matches_bag), 'ms_per_frame': float('nan')})
     print(f'recorded: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  maxF1 '
@@ -133,6 +177,7 @@ def main(args) -> int:
     if not args.reference or not args.query:
         raise MPFError('evaluate needs --reference and --query (or --matches-bag)')
     from mpf_ros.core.config import engine_config_from_preset
+    speed_protocol.validate(args)  # refuse bad values before any extraction
     cfg = engine_config_from_preset(
         args.preset, methods=args.methods, fusion=args.fusion, r_window=args.r_window,
         s_min=args.s_min, s_max=args.s_max, q_t=args.q_t, v_max=args.v_max,
@@ -142,21 +187,25 @@ def main(args) -> int:
         quality_measure=args.quality_measure, template_standardise=args.template_standardise,
         template_prior=args.template_prior, step_penalty=args.step_penalty,
         reference_speed=args.reference_speed,
-        stationary_discount=args.stationary_discount)
+        stationary_discount=args.stationary_discount, motion_model=args.motion_model,
+        speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
+        speed_jitter_cost=args.speed_jitter_cost,
+        confidence_temperature=args.confidence_temperature, accept_on=args.accept_on,
+        accept_confidence=args.accept_confidence)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
     cache = Path(args.cache) if args.cache else None
     ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
     query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query')
+    schedule = speed_protocol.schedule_for(args, query.n_templates)
     gt = load_ground_truth(args, ref, query)
-    if args.query_stride < 1:
-        raise MPFError(f'--query-stride: expected >= 1, got {args.query_stride}')
-    if args.query_stride > 1:  # a robot K times faster than the map's (or K x fewer frames)
-        query, gt = query.subset(slice(None, None, args.query_stride)), \
-            GroundTruth(gt.sets[::args.query_stride])
+    query_source = None if is_store(Path(args.query)) else Path(args.query)
+    ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic)
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
-    summary = report(out.results, gt, args.recall)
+    score = args.pr_score or ('confidence' if cfg.accept_on == 'confidence' and
+                              not args.baseline else 'quality')
+    summary = report(out.results, gt, args.recall, score)
     label = 'seqslam' if args.baseline else \
         f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'
     summary.update({
@@ -167,14 +216,21 @@ def main(args) -> int:
         'network': ref.network, 'hog_storage': args.hog_storage,
         'matching_ms_per_frame': out.match_ms, 'extraction_ms_per_frame': out.extract_ms,
         'ms_per_frame': out.match_ms + (out.extract_ms if np.isfinite(out.extract_ms) else 0.0),
-        'n_templates': ref.n_templates, 'query_stride': args.query_stride,
-        'matches': [{'frame': r.frame, 'template': r.template,
-                     'quality': r.quality if r.localized else None, 'accepted': r.accepted,
-                     'sequence_length': r.sequence_length, 'status': r.status}
+        'n_templates': ref.n_templates, **speed_protocol.describe(args),
+        'matches': [{'frame': r.frame, 'source_frame': int(schedule.source[r.frame]),
+                     'template': r.template,
+                     'quality': r.quality if r.localized else None,
+                     'confidence': _finite(r.confidence) if r.localized else None,
+                     'speed': _finite(r.speed) if r.localized else None,
+                     'accepted': r.accepted, 'sequence_length': r.sequence_length,
+                     'status': r.status}
                     for r in out.results],
     })
     print(f'{label}: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  '
           f'maxF1 {summary["max_f1"]:.3f}  R@100P {summary["recall_at_100p"]:.3f}  '
+          f'accepted: P {summary["precision_at_threshold"]:.3f} R '
+          f'{summary["recall_at_threshold"]:.3f} ({summary["n_accepted"]} accepted, '
+          f'{summary["n_accepted_wrong"]} wrong)  '
           f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -183,6 +239,10 @@ def main(args) -> int:
         plot_pr({label: summary}, Path(args.plot), f'{Path(args.query).name} vs '
                 f'{Path(args.reference).name}')
     return 0
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def add_arguments(p) -> None:
@@ -196,9 +256,7 @@ def add_arguments(p) -> None:
     p.add_argument('--gt', type=Path, help='ground truth CSV: query_index,reference_indices; '
                    'or a positions CSV (x,y or lat,lon) with --radius')
     p.add_argument('--tolerance', type=int, help='frame-aligned ground truth, +-N frames')
-    p.add_argument('--query-stride', type=int, default=1, help='use every K-th query frame '
-                   '(a robot K times faster than during mapping, or a camera at 1/K the rate); '
-                   "'matches' frames are then indices into the strided traverse")
+    speed_protocol.add_arguments(p)
     p.add_argument('--radius', type=float, help='metres, for a positions ground truth')
     p.add_argument('--ref-positions', type=Path, help='reference positions CSV (x,y or lat,lon)')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd', help='comma separated subset of '
@@ -239,3 +297,34 @@ def add_arguments(p) -> None:
                    'distinct templates: a path over fewer than this x tau of them is '
                    'discounted (0 = off, paper; robust 0.5)')
     p.add_argument('--quality-source', choices=['emission', 'viterbi'])
+    add_engine_arguments(p)
+
+
+def _speeds(text: str) -> tuple[float, ...]:
+    try:
+        return tuple(float(v) for v in text.split(',') if v.strip())
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f'expected comma-separated numbers, got {text!r}') \
+            from err
+
+
+def add_engine_arguments(p) -> None:
+    """The velocity-state model and confidence options (issue 7)."""
+    p.add_argument('--motion-model', choices=['window', 'speed'], help="window: the paper's "
+                   'flat window of 0..V_max steps over a dynamic-length sequence; speed: the '
+                   'velocity-state HMM (robust preset)')
+    p.add_argument('--speed-classes', type=_speeds, help='speed classes of the velocity-state '
+                   'model, templates per frame, comma separated (default 0,0.5,1,1.5,2,3)')
+    p.add_argument('--speed-change-cost', type=float, help='log cost of a change of speed '
+                   'class')
+    p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '
+                   "off the class's speed")
+    p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
+                   'confidence')
+    p.add_argument('--accept-on', choices=['quality', 'confidence'], help='what accepted '
+                   'means: quality <= --accept-threshold (paper) or confidence >= '
+                   '--accept-confidence (robust)')
+    p.add_argument('--accept-confidence', type=float, help='confidence a match needs to be '
+                   'accepted, 0..1 (with --accept-on confidence)')
+    p.add_argument('--pr-score', choices=['quality', 'confidence'], help='what the '
+                   'precision-recall curve sweeps (default: what accepted uses)')

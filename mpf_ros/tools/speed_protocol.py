@@ -37,15 +37,25 @@ def describe(args) -> dict:
             'speed_profile': getattr(args, 'speed_profile', None)}
 
 
-def schedule_for(args, n_query: int) -> QuerySchedule:
+def validate(args) -> None:
+    """Refuse bad protocol values (with the reason) before any work is done."""
+    from mpf_ros.core.speeds import PROFILES
     qs = check_stride('--query-stride', args.query_stride)
     check_stride('--reference-stride', args.reference_stride)
-    if getattr(args, 'speed_profile', None):
+    name = getattr(args, 'speed_profile', None)
+    if name:
+        if name not in PROFILES:
+            raise MPFError(f'--speed-profile: expected one of {sorted(PROFILES)}, got {name!r}')
         if qs != 1:
             raise MPFError('--speed-profile sets the query speed itself: give it without '
                            '--query-stride')
+
+
+def schedule_for(args, n_query: int) -> QuerySchedule:
+    validate(args)
+    if getattr(args, 'speed_profile', None):
         return profile(args.speed_profile, n_query)
-    return query_stride(n_query, qs)
+    return query_stride(n_query, int(args.query_stride))
 
 
 def load_frames(source: Path, indices, topic: str | None = None) -> dict[int, np.ndarray]:
