@@ -6,7 +6,7 @@ mpf_localizer:
     image_topic: '/camera/image_raw'
     # Subscribe to sensor_msgs/CompressedImage instead of Image.
     compressed: false
-    # Named engine preset: paper (faithful to the paper) or robust (see the README ablation). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
+    # Named engine preset: paper (faithful to the paper) or robust (velocity-state HMM, calibrated confidence; see the README). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
     preset: 'paper'
     # Comma-separated subset of sad,hog,cnn,cnnd (the map must hold them).
     methods: 'sad,hog,cnn,cnnd'
@@ -22,10 +22,12 @@ mpf_localizer:
     r_window: -1
     # Largest forward step in templates per frame. -1 = the preset's (5).
     v_max: -1
-    # Templates per camera frame at the usual speed (robust preset: the centre of its step penalty); 2 when the camera runs at half the frame rate of the map's recording or the robot drives twice as fast. -1 = the preset's (1).
+    # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 3x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # A match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
+    # Paper preset: a match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
     accept_threshold: -1.0
+    # Robust preset: a match is accepted when its confidence (posterior probability of being within +-1 template, higher is better) is >= this value, 0..1. -1 = the preset's (0.99). (changeable at run time)
+    accept_confidence: -1.0
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
     # Threads of the CNN forward pass. 1 (default) leaves the other cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; 0 = torch default (all cores).

@@ -74,6 +74,13 @@ def build_parser() -> argparse.ArgumentParser:
     table_args(p)
     p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
 
+    from mpf_ros.tools.sweep import add_arguments as sweep_args
+    p = sub.add_parser('sweep', help='every dataset, both directions, every speed of the '
+                       'speed protocol; --calibrate fits the confidence temperature '
+                       '(leave-one-dataset-out)')
+    sweep_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.sweep', fromlist=['main']).main(a))
+
     from mpf_ros.tools.ablation import add_arguments as ablation_args
     p = sub.add_parser('ablation', help='beyond-the-paper changes alone and together')
     ablation_args(p)

@@ -17,8 +17,11 @@ def test_paper_preset_is_exactly_the_defaults():
 def test_robust_preset_values_and_overrides():
     cfg = engine_config_from_preset('robust')
     assert (cfg.o_thresh, cfg.v_max, cfg.fusion, cfg.template_standardise,
-            cfg.quality_measure, cfg.step_penalty, cfg.stationary_discount) == \
-        (0.0, 5, 'mpf', True, 'sequence', 0.5, 0.5)
+            cfg.quality_measure, cfg.step_penalty, cfg.stationary_discount, cfg.motion_model,
+            cfg.accept_on, cfg.accept_confidence) == \
+        (0.0, 5, 'mpf', True, 'sequence', 0.0, 0.5, 'speed', 'confidence', 0.99)
+    old = engine_config_from_preset('robust-window')
+    assert (old.motion_model, old.step_penalty, old.accept_on) == ('window', 0.5, 'quality')
     assert engine_config_from_preset('paper').stationary_discount == 0.0
     with pytest.raises(ValueError, match='stationary_discount'):
         EngineConfig(stationary_discount=1.5)
@@ -139,7 +142,7 @@ def test_stationary_discount_lowers_confidence_only_while_standing_still():
     d = rng.uniform(5, 10, (moving + stopped, n))
     d[np.arange(len(true)), true] = 2.0
     d[moving:, 50] = 1.0
-    base = engine_config_from_preset('robust', stationary_discount=0.0)
+    base = engine_config_from_preset('robust-window', stationary_discount=0.0)
     base = base.replace(methods='sad', fusion='none')
     plain = run_batch({'sad': d}, base)[5:]
     disc = run_batch({'sad': d}, base.replace(stationary_discount=0.5))[5:]
@@ -166,8 +169,8 @@ def test_reference_speed_moves_the_step_penalty_centre():
     once = 4 + np.arange(tau)             # a look-alike at 1 per frame, slightly weaker
     e[np.arange(tau), twice] = np.log(0.9)
     e[np.arange(tau), once] = np.maximum(e[np.arange(tau), once], np.log(0.8))
-    one = engine_config_from_preset('robust')
-    two = engine_config_from_preset('robust', reference_speed=2.0)
+    one = engine_config_from_preset('robust-window')
+    two = engine_config_from_preset('robust-window', reference_speed=2.0)
     path1, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, one)._step_cost)
     path2, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, two)._step_cost)
     np.testing.assert_array_equal(path1, once)    # centred on 1: the 2x path pays 0.5 a frame
@@ -175,6 +178,6 @@ def test_reference_speed_moves_the_step_penalty_centre():
     np.testing.assert_allclose(MPFEngine(n, two)._step_cost,
                                -0.5 * np.abs(np.arange(v_max + 1) - 2.0))
     with pytest.raises(ValueError, match='reference_speed'):
-        engine_config_from_preset('robust', reference_speed=0.0)
+        engine_config_from_preset('robust-window', reference_speed=0.0)
     with pytest.raises(ValueError, match='reference_speed'):
-        engine_config_from_preset('robust', reference_speed=6.0)
+        engine_config_from_preset('robust-window', reference_speed=6.0)

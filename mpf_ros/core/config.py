@@ -218,8 +218,9 @@ class EngineConfig:
     motion_model: str = 'window'
     speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     speed_change_cost: float = 2.0
-    speed_jitter_cost: float = 2.0
-    confidence_temperature: float = 1.0
+    speed_jitter_cost: float = 1.0
+    confidence_radius: int = 1
+    confidence_temperature: float = 0.30
     accept_on: str = 'quality'
     accept_confidence: float = 0.99
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
@@ -243,11 +244,12 @@ class EngineConfig:
     (templates per frame, in units of ``reference_speed``); a change of class costs
     ``speed_change_cost`` (log), a step ``|d - v|`` away from the class's speed costs
     ``speed_jitter_cost`` per template before normalisation, so no speed is preferred over
-    another and ``step_penalty`` is not used. ``confidence`` (every preset) is the posterior
-    mass within +-``r_window`` of the match at ``confidence_temperature``
-    (``hmm.posterior_confidence``); ``accept_on = 'confidence'`` accepts a match when it is
-    ``>= accept_confidence``, ``'quality'`` (paper) when the quality is ``<=
-    accept_threshold``."""
+    another (``step_penalty`` must then be 0); the sequence is the filter's fading memory of
+    ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
+    preset) is the posterior mass within +-``confidence_radius`` templates of the match at
+    ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
+    accepts a match when it is ``>= accept_confidence``, ``'quality'`` (paper) when the quality
+    is ``<= accept_threshold``."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -292,6 +294,10 @@ class EngineConfig:
             (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
+            (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
+            (self.motion_model == 'window' or self.step_penalty == 0.0,
+             "step_penalty: only the 'window' motion model has one (the velocity-state model "
+             'prefers no speed); give 0'),
             (self.accept_on in ACCEPT_RULES, f'accept_on: expected one of {ACCEPT_RULES}'),
             (0.0 <= self.accept_confidence <= 1.0, 'accept_confidence: expected 0 .. 1'),
         ]
@@ -316,8 +322,15 @@ PRESETS: dict[str, dict[str, Any]] = {
         'template_standardise': True,  # z-score each template over the query frames so far
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
-        'step_penalty': 0.5,         # log cost 0.5 per template/frame away from the reference speed
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
+        'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
+        'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
+    },
+    # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
+    # penalty around reference_speed, accepted on the quality (kept for comparison)
+    'robust-window': {
+        'o_thresh': 0.0, 'template_standardise': True, 'template_prior': 100.0,
+        'quality_measure': 'sequence', 'step_penalty': 0.5, 'stationary_discount': 0.5,
     },
 }
 

@@ -212,6 +212,7 @@ class MPFEngine:
             final = scores[-1]
             speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
         match = int(path[-1])
+        self._final = final
         if cfg.quality_measure == 'sequence':
             quality = sequence_quality(final, match, cfg.r_window)
         else:
@@ -227,7 +228,7 @@ class MPFEngine:
         if cfg.stationary_discount > 0:
             evidence = evidence_share(path, cfg.stationary_discount)
             quality = discount_stationary(quality, path, cfg.stationary_discount)
-        confidence = posterior_confidence(final, match, cfg.r_window,
+        confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, evidence)
         kept = self._keep[order[start:]].mean(axis=0)
         if cfg.fusion == 'weighted':
@@ -239,6 +240,11 @@ class MPFEngine:
             accepted=bool(accepted), sequence_length=len(path),
             vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
             path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
+
+    def final_scores(self) -> np.ndarray:
+        """The newest frame's accumulated log score of every template ``(N,)`` (the input of
+        the confidence); only valid after a localized result."""
+        return self._final
 
     def sequence_start(self, col_quality: np.ndarray) -> int:
         """Dynamic start (paper eqs. 5, 6) from the buffered columns' qualities, oldest first.

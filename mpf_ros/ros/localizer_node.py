@@ -115,11 +115,15 @@ class LocalizerNode(LifecycleNode):
             validate(values)
         except (MPFError, ValueError, TypeError) as err:
             return SetParametersResult(successful=False, reason=str(err))
-        if self._localizer is not None and any(p.name == 'accept_threshold' for p in params):
+        changed = {p.name for p in params} & {'accept_threshold', 'accept_confidence'}
+        if self._localizer is not None and changed:
             eng = self._localizer.engine
-            threshold = engine_config(values).accept_threshold
-            eng.config = dataclasses.replace(eng.config, accept_threshold=threshold)
-            self.get_logger().info(f'accept_threshold set to {threshold}')
+            new = engine_config(values)
+            eng.config = dataclasses.replace(eng.config, accept_threshold=new.accept_threshold,
+                                             accept_confidence=new.accept_confidence)
+            self.get_logger().info(
+                f'accepting matches with {"confidence >= " if new.accept_on == "confidence" else "quality <= "}'
+                f'{new.accept_confidence if new.accept_on == "confidence" else new.accept_threshold}')
         return SetParametersResult(successful=True)
 
     # -- transitions ----------------------------------------------------------------------
@@ -273,6 +277,8 @@ class LocalizerNode(LifecycleNode):
         out.template_index = result.template
         out.quality = float(result.quality)
         out.accepted = bool(result.accepted)
+        out.confidence = float(result.confidence)
+        out.speed = float(result.speed)
         out.sequence_length = int(result.sequence_length)
         out.frame_index = int(result.frame)
         out.methods = list(loc.methods)

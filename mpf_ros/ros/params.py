@@ -25,8 +25,8 @@ PARAMS: tuple[Param, ...] = (
           '(sensor_msgs/CompressedImage with compressed:=true).'),
     Param('compressed', False, 'Subscribe to sensor_msgs/CompressedImage instead of Image.'),
     Param('preset', 'paper', 'Named engine preset: paper (faithful to the paper) or robust '
-          '(see the README ablation). The parameters below override it; their "unset" values '
-          "('' or -1) keep the preset's value."),
+          '(velocity-state HMM, calibrated confidence; see the README). The parameters below '
+          "override it; their \"unset\" values ('' or -1) keep the preset's value."),
     Param('methods', 'sad,hog,cnn,cnnd', 'Comma-separated subset of sad,hog,cnn,cnnd (the map '
           'must hold them).'),
     Param('fusion', '', "none | mpf (paper rule) | mpf-code (the authors' later code rule) | "
@@ -41,11 +41,15 @@ PARAMS: tuple[Param, ...] = (
           "the preset's (10)."),
     Param('v_max', -1, "Largest forward step in templates per frame. -1 = the preset's "
           '(5).'),
-    Param('reference_speed', -1.0, 'Templates per camera frame at the usual speed (robust '
-          'preset: the centre of its step penalty); 2 when the camera runs at half the frame '
-          "rate of the map's recording or the robot drives twice as fast. -1 = the preset's (1)."),
-    Param('accept_threshold', -1.0, 'A match is accepted when its quality (lower is better) is '
-          "<= this value. -1 = the preset's (0.1).", runtime=True),
+    Param('reference_speed', -1.0, 'Templates per camera frame at the usual speed: the unit '
+          "of the robust preset's speed classes (which already cover a stopped robot to 3x "
+          'the mapping speed, so it rarely needs setting), or the centre of the step penalty '
+          "of the window model. -1 = the preset's (1)."),
+    Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
+          "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),
+    Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
+          '(posterior probability of being within +-1 template, higher is better) is >= this '
+          "value, 0..1. -1 = the preset's (0.99).", runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
     Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
@@ -77,7 +81,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         s_min=given('s_min', int), s_max=given('s_max', int), q_t=given('q_t', float),
         r_window=given('r_window', int), v_max=given('v_max', int),
         reference_speed=given('reference_speed', float),
-        accept_threshold=given('accept_threshold', float))
+        accept_threshold=given('accept_threshold', float),
+        accept_confidence=given('accept_confidence', float))
 
 
 def validate(values: Mapping[str, Any]) -> None:

@@ -17,7 +17,8 @@ builtin_interfaces/Time template_stamp
 # Sequence quality score: mean over the Viterbi path of (value at the path / largest value
 # outside +-R). LOWER is better; NaN when not localized.
 float32 quality
-# quality <= the node's acceptance threshold.
+# The match is to be trusted: quality <= accept_threshold (paper preset) or
+# confidence >= accept_confidence (robust preset).
 bool accepted
 # Number of frames the dynamic-length Viterbi used (S_min .. S_max).
 uint16 sequence_length
@@ -29,3 +30,11 @@ float32[] vote_weights
 
 # Number of the processed frame since activation (0-based).
 uint32 frame_index
+
+# Posterior probability in [0, 1] that the robot is within +-confidence_radius templates of
+# template_index (HIGHER is better; NaN when not localized). With the robust preset,
+# accepted means confidence >= accept_confidence.
+float32 confidence
+# Estimated speed in templates per camera frame (the velocity-state model's speed class;
+# the last step of the path with the paper's window model); NaN when not localized.
+float32 speed

@@ -1,0 +1,211 @@
+"""``python -m mpf_ros sweep``: every development dataset, in both directions, at every speed of
+the speed and stop protocol, for one or more presets; and the leave-one-dataset-out fit of the
+confidence temperature (``--calibrate``).
+
+Each cell equals ``evaluate --reference A --query B --gt GT`` with the cell's protocol flags
+(``--query-stride``, ``--reference-stride``, ``--speed-profile``): the distances of each
+(direction, speed) are computed once with the same matchers and streamed through one engine
+per preset. The reverse direction swaps the traverses and transposes the ground truth.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from mpf_ros.core.config import engine_config_from_preset
+from mpf_ros.core.engine import MPFEngine, evidence_share
+from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.tools.ablation import query_distances
+from mpf_ros.tools.evaluate import report
+
+#: name -> (reference folder, query folder, ground truth), relative to --data
+DATASETS = {
+    'gardens_point': ('gardens_point/day_right', 'gardens_point/night_right',
+                      'gardens_point/ground_truth.csv'),
+    'corridor': ('corridor/ref', 'corridor/query', 'corridor/ground_truth.csv'),
+    'nordland_64x32': ('nordland_64x32/summer', 'nordland_64x32/winter',
+                       'nordland_64x32/ground_truth.csv'),
+}
+
+#: label -> (query stride, reference stride, speed profile); the evaluate flags of each
+SPEEDS = {
+    'stride 1': (1, 1, None),
+    'query stride 2': (2, 1, None),
+    'query stride 3': (3, 1, None),
+    'reference stride 2': (1, 2, None),
+    'profile mixed': (1, 1, 'mixed'),
+    'profile ramp': (1, 1, 'ramp'),
+    'profile stop-and-go': (1, 1, 'stop-and-go'),
+}
+
+METRICS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_threshold')
+
+
+def transpose(gt: GroundTruth, n_ref: int) -> GroundTruth:
+    """The ground truth with the roles of reference and query swapped."""
+    sets: list[set[int]] = [set() for _ in range(n_ref)]
+    for q, refs in enumerate(gt.sets):
+        for r in refs:
+            if 0 <= r < n_ref:
+                sets[r].add(q)
+    return GroundTruth([frozenset(s) for s in sets])
+
+
+def cases(args):
+    """Yield ``(dataset, direction, speed, distances, ground truth)`` for every cell."""
+    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.tools import speed_protocol
+    from mpf_ros.tools.traverse import extractor_config, load_or_build
+    data = Path(args.data)
+    ecfg = extractor_config()
+    cache = Path(args.cache)
+    extractor = None
+    for name in args.datasets:
+        a_dir, b_dir, gt_file = DATASETS[name]
+        a = load_or_build(data / a_dir, ecfg, None, cache, label='reference')
+        b = load_or_build(data / b_dir, ecfg, None, cache, label='query')
+        gt_ab = GroundTruth.from_csv(data / gt_file, b.n_templates)
+        directions = [('forward', a, b, data / b_dir, gt_ab),
+                      ('reverse', b, a, data / a_dir, transpose(gt_ab, a.n_templates))]
+        for direction, ref, query, source, gt in directions:
+            for speed in args.speeds:
+                qs, rs, prof = SPEEDS[speed]
+                ns = argparse.Namespace(query_stride=qs, reference_stride=rs, speed_profile=prof)
+                if extractor is None and prof is not None:
+                    extractor = FeatureExtractor(ecfg)
+                r2, q2, g2 = speed_protocol.apply(ref, query, gt, ns, source,
+                                                  extractor=extractor)
+                yield name, direction, speed, query_distances(r2, q2), g2
+
+
+def run_engine(distances, cfg, keep_finals: bool = False):
+    n_frames, n = distances[cfg.methods[0]].shape
+    engine = MPFEngine(n, cfg)
+    results, finals = [], []
+    t0 = time.perf_counter()
+    for i in range(n_frames):
+        r = engine.step({m: distances[m][i] for m in cfg.methods})
+        results.append(r)
+        if keep_finals and r.localized:
+            ev = evidence_share(r.path, cfg.stationary_discount) \
+                if cfg.stationary_discount > 0 else 1.0
+            finals.append((i, r.template, ev, engine.final_scores().astype(np.float32)))
+    return results, finals, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
+
+
+def confidences(finals, radius: int, temperature: float) -> np.ndarray:
+    """``hmm.posterior_confidence`` of stored final scores at another temperature."""
+    out = np.empty(len(finals))
+    for j, (_, m, ev, f) in enumerate(finals):
+        z = (f - f[m]).astype(np.float64) * (ev / temperature)
+        np.exp(z, out=z)
+        out[j] = min(1.0, z[max(0, m - radius):m + radius + 1].sum() / z.sum())
+    return out
+
+
+def log_loss(conf: np.ndarray, correct: np.ndarray) -> float:
+    c = np.clip(conf, 1e-6, 1 - 1e-6)
+    return float(-np.mean(np.where(correct, np.log(c), np.log(1 - c))))
+
+
+def calibrate(collected, args) -> dict:
+    """Leave-one-dataset-out fit of the confidence temperature: for each dataset, the T of
+    ``--temperatures`` with the lowest mean log-loss (of 'the match is correct' given the
+    confidence) over every run of the other datasets; reported on the held-out one at the
+    acceptance threshold."""
+    temps = [float(t) for t in args.temperatures.split(',')]
+    cfg = engine_config_from_preset('robust')
+    radius, thr = cfg.confidence_radius, cfg.accept_confidence
+    table = {}  # (run key) -> {T: (log loss, precision, recall, n accepted, wrong)}
+    for key, (finals, correct, n_pos) in collected.items():
+        row = {}
+        for t in temps:
+            conf = confidences(finals, radius, t)
+            acc = conf >= thr
+            ok = int((acc & correct).sum())
+            row[t] = (log_loss(conf, correct), ok / acc.sum() if acc.sum() else 1.0,
+                      ok / max(n_pos, 1), int(acc.sum()), int(acc.sum() - ok))
+        table[key] = row
+    out = {'temperatures': temps, 'folds': {}}
+    names = sorted({k[0] for k in table})
+    print(f'\nconfidence temperature, leave-one-dataset-out (radius {radius}, threshold '
+          f'{thr}); mean log-loss over the training runs:')
+    for held in names + ['(all)']:
+        train = [k for k in table if k[0] != held]
+        losses = {t: float(np.mean([table[k][t][0] for k in train])) for t in temps}
+        best = min(temps, key=lambda t: losses[t])
+        fold = {'temperature': best, 'train_log_loss': losses}
+        if held != '(all)':
+            test = [k for k in table if k[0] == held]
+            fold['held_out'] = {f'{k[1]} / {k[2]}': dict(zip(
+                ('log_loss', 'precision', 'recall', 'n_accepted', 'wrong'), table[k][best]))
+                for k in test}
+            ps = [table[k][best][1] for k in test]
+            rs = [table[k][best][2] for k in test]
+            print(f'  held out {held:15s} T = {best:.2f} (train losses ' +
+                  ' '.join(f'{t:g}:{losses[t]:.3f}' for t in temps) +
+                  f')  held-out precision min {min(ps):.3f}, recall mean {np.mean(rs):.2f}')
+        else:
+            print(f'  all three              T = {best:.2f}')
+        out['folds'][held] = fold
+    return out
+
+
+def main(args) -> int:
+    from mpf_ros.core.errors import MPFError
+    for kind, given, known in (('--datasets', args.datasets, DATASETS),
+                               ('--speeds', args.speeds, SPEEDS)):
+        bad = [g for g in given if g not in known]
+        if bad:
+            raise MPFError(f'{kind}: unknown {bad}; expected a subset of {list(known)}')
+    presets = args.presets.split(',')
+    cfgs = {p: engine_config_from_preset(p) for p in presets}
+    rows, collected = [], {}
+    print('| dataset | direction | speed | preset | R@1 | R@100%P | P accepted | R accepted | '
+          'accepted (wrong) | engine ms |')
+    print('|---|---|---|---|---|---|---|---|---|---|')
+    for name, direction, speed, dist, gt in cases(args):
+        for preset, cfg in cfgs.items():
+            keep = args.calibrate and preset == 'robust'
+            results, finals, ms = run_engine(dist, cfg, keep)
+            s = report(results, gt, 'standard',
+                       'confidence' if cfg.accept_on == 'confidence' else 'quality')
+            row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
+                   'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
+                   'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS}}
+            rows.append(row)
+            print(f'| {name} | {direction} | {speed} | {preset} | {s["recall_at_1"]:.2f} | '
+                  f'{s["recall_at_100p"]:.2f} | {s["precision_at_threshold"]:.3f} | '
+                  f'{s["recall_at_threshold"]:.2f} | {s["n_accepted"]} '
+                  f'({s["n_accepted_wrong"]}) | {ms:.2f} |', flush=True)
+            if keep:
+                correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
+                n_pos = sum(gt.has_match(i) for i in range(len(results)))
+                collected[(name, direction, speed)] = (finals, correct, n_pos)
+    out = {'rows': rows}
+    if args.calibrate:
+        out['calibration'] = calibrate(collected, args)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
+
+
+def add_arguments(p) -> None:
+    p.add_argument('--data', default='../shared/data', help='folder holding the datasets')
+    p.add_argument('--datasets', type=lambda s: s.split(','), default=list(DATASETS),
+                   help=f'comma separated subset of {",".join(DATASETS)}')
+    p.add_argument('--speeds', type=lambda s: s.split(','), default=list(SPEEDS),
+                   help=f'comma separated subset of: {", ".join(SPEEDS)}')
+    p.add_argument('--presets', default='robust', help='comma separated presets')
+    p.add_argument('--calibrate', action='store_true', help='leave-one-dataset-out fit of '
+                   'the confidence temperature of the robust preset')
+    p.add_argument('--temperatures', default='0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.6',
+                   help='candidate temperatures for --calibrate')
+    p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
+    p.add_argument('--json', type=Path)

@@ -1,0 +1,229 @@
+"""Issue 7: the velocity-state model, the calibrated confidence, the speed and stop protocol."""
+
+import argparse
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from mpf_ros.core.config import EngineConfig, engine_config_from_preset
+from mpf_ros.core.engine import MPFEngine
+from mpf_ros.core.errors import ConfigError, MPFError
+from mpf_ros.core.hmm import SpeedFilter, posterior_confidence
+from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.speeds import (PROFILES, profile, query_stride,
+                                 reference_stride_ground_truth, schedule_ground_truth)
+
+ROOT = Path(__file__).resolve().parents[1]
+METHODS = ('sad', 'hog', 'cnn', 'cnnd')
+
+
+def route_distances(positions, n_templates, seed=0, noise=0.3, width=2.0):
+    """Synthetic distances of a robot at ``positions`` (template units, one per frame): every
+    method sees a dip of ``width`` templates around the true place plus independent noise."""
+    rng = np.random.default_rng(seed)
+    k = np.arange(n_templates)
+    out = []
+    for p in positions:
+        base = 1.0 - np.exp(-0.5 * ((k - p) / width) ** 2)
+        out.append({m: base + noise * rng.random(n_templates) for m in METHODS})
+    return out
+
+
+def run(cfg, frames, n):
+    eng = MPFEngine(n, cfg)
+    return [eng.step(d) for d in frames]
+
+
+@pytest.mark.parametrize('speed', [0.0, 0.5, 1.0, 2.0, 3.0])
+def test_robust_preset_tracks_every_speed_without_being_told(speed):
+    n = 400
+    start = 20.0
+    pos = start + speed * np.arange(60)
+    res = run(engine_config_from_preset('robust'), route_distances(pos, n, seed=1), n)
+    late = res[30:]
+    err = [abs(r.template - p) for r, p in zip(late, pos[30:])]
+    assert max(err) <= 1, (speed, err)
+    assert all(r.speed == pytest.approx(speed) for r in late[-10:])
+
+
+def test_speed_changes_within_one_traverse_are_followed():
+    n = 500
+    steps = [1.0] * 30 + [3.0] * 30 + [0.0] * 20 + [0.5] * 30 + [2.0] * 30
+    pos = 10 + np.concatenate(([0.0], np.cumsum(steps[:-1])))
+    frames = route_distances(pos, n, seed=2, noise=1.5)
+    res = run(engine_config_from_preset('robust'), frames, n)
+    # after a change the filter needs a few frames of evidence; then it is on the place
+    settled = [i for i in range(len(steps)) if i >= 8 and len(set(steps[i - 8:i + 1])) == 1]
+    err = np.array([abs(res[i].template - pos[i]) for i in settled])
+    assert np.mean(err <= 1) >= 0.9 and err.max() <= 3
+    # issue 4's preset, whose step penalty assumes the mapping speed, loses the 3x stretch
+    old = run(engine_config_from_preset('robust-window'), frames, n)
+    paper = run(EngineConfig(), frames, n)
+    fast = range(40, 60)
+    assert sum(abs(res[i].template - pos[i]) <= 1 for i in fast) == len(fast)
+    assert sum(abs(old[i].template - pos[i]) <= 1 for i in fast) < len(fast) / 2
+    right = [sum(abs(r.template - p) <= 1 for r, p in zip(x, pos)) for x in (res, paper, old)]
+    assert right[0] > right[1] > right[2]
+
+
+def test_a_kidnapped_robot_is_relocalised():
+    n = 400
+    pos = np.r_[50 + np.arange(40), 300 + np.arange(40)]  # teleported at frame 40
+    res = run(engine_config_from_preset('robust'), route_distances(pos, n, seed=3), n)
+    assert abs(res[39].template - pos[39]) <= 1
+    assert res[40].template < 200 or res[40].confidence < 0.99  # not trusted while it jumps
+    assert all(abs(r.template - p) <= 1 for r, p in zip(res[50:], pos[50:]))
+    assert all(r.accepted for r in res[70:])
+
+
+def test_confidence_is_a_probability_and_low_for_a_look_alike():
+    n = 300
+    pos = 40 + np.arange(50)
+    frames = route_distances(pos, n, seed=4)
+    res = run(engine_config_from_preset('robust'), frames, n)
+    conf = np.array([r.confidence for r in res if r.localized])
+    assert np.all((conf >= 0.0) & (conf <= 1.0))
+    assert res[-1].confidence > 0.99 and res[-1].accepted
+    # the same route twice in the map (a look-alike 150 templates on): never sure of either
+    twin = [{m: np.minimum(d[m], np.roll(d[m], 150)) for m in d} for d in frames]
+    res2 = run(engine_config_from_preset('robust'), twin, n)
+    assert all(r.confidence < 0.6 and not r.accepted for r in res2 if r.localized)
+    assert all(np.isnan(r.confidence) for r in res2 if not r.localized)
+
+
+def test_posterior_confidence_by_hand():
+    final = np.array([0.0, -10.0, -10.0, -np.log(3.0), -10.0])  # match 0; a rival at 3
+    c = posterior_confidence(final, 0, 1, 1.0)
+    expect = (1 + np.exp(-10)) / (1 + 3 * np.exp(-10) + 1 / 3)
+    assert c == pytest.approx(expect)
+    assert posterior_confidence(final, 0, 4, 1.0) == pytest.approx(1.0)
+    # a lower temperature trusts the margin more; less evidence trusts it less
+    assert posterior_confidence(final, 0, 1, 0.5) > c > posterior_confidence(final, 0, 1, 1.0,
+                                                                              0.5)
+
+
+def test_filter_backtrack_is_a_path_of_the_model():
+    f = SpeedFilter(50, (0.0, 0.5, 1.0, 1.5, 2.0, 3.0), 5, 2.0, 1.0, 0.95, 0.001, 20)
+    rng = np.random.default_rng(5)
+    for _ in range(30):
+        f.step(np.log(rng.uniform(0.01, 1.0, 50)))
+    final = f.final()
+    path, speeds = f.backtrack(int(np.argmax(final)), 20)
+    assert path.shape == (20,) and path[-1] == int(np.argmax(final))
+    steps = np.diff(path)
+    jumps = (steps < 0) | (steps > 4)
+    assert np.all((steps >= 0) | jumps)
+    assert set(np.round(speeds, 3)) <= {0.0, 0.5, 1.0, 1.5, 2.0, 3.0}
+    # the half-speed class alternates its two steps
+    half = [st for st, v in zip(f.states, f.state_speed) if v == 0.5]
+    assert sorted(step for _, step, _ in half) == [0, 1]
+
+
+def test_paper_preset_keeps_quality_acceptance_and_adds_a_confidence():
+    n = 200
+    pos = 30 + np.arange(40)
+    res = run(EngineConfig(), route_distances(pos, n, seed=6), n)
+    for r in res:
+        if r.localized:
+            assert r.accepted == (r.quality <= 0.1)
+            assert 0.0 <= r.confidence <= 1.0
+    assert EngineConfig().accept_on == 'quality' and EngineConfig().motion_model == 'window'
+
+
+@pytest.mark.parametrize('bad', [
+    {'accept_confidence': 1.5}, {'accept_confidence': -0.1},
+    {'accept_confidence': float('nan')}, {'confidence_temperature': 0.0},
+    {'speed_classes': (1.0, 0.5)}, {'speed_change_cost': -1.0},
+    {'motion_model': 'warp'}, {'accept_on': 'vibes'},
+    {'motion_model': 'speed', 'step_penalty': 0.5},
+])
+def test_bad_engine_values_are_refused_with_the_reason(bad):
+    name = next(iter(bad))
+    with pytest.raises(ConfigError, match=name):
+        EngineConfig(**bad)
+
+
+def test_node_parameters_refuse_a_threshold_outside_0_1():
+    from mpf_ros.ros.params import PARAMS, validate
+    values = {p.name: p.default for p in PARAMS}
+    values.update(preset='robust', accept_confidence=1.5)
+    with pytest.raises(ConfigError, match='accept_confidence'):
+        validate(values)
+    values['accept_confidence'] = 0.95
+    validate(values)
+
+
+def test_profiles_are_deterministic_and_mix_speeds():
+    for name in PROFILES:
+        a, b = profile(name, 500), profile(name, 500)
+        assert np.array_equal(a.source, b.source) and np.array_equal(a.repeat, b.repeat)
+        steps = set(np.diff(a.source).tolist())
+        assert steps >= {0, 1, 2}, name
+        assert np.all(np.diff(a.source) >= 0) and a.source[-1] < 500
+        assert np.array_equal(a.repeat[1:], a.source[1:] == a.source[:-1])
+    mixed = profile('mixed', 2000)
+    assert {0, 1, 2, 3} <= set(np.diff(mixed.source).tolist())
+    with pytest.raises(ConfigError, match='speed profile'):
+        profile('teleport', 100)
+
+
+def test_ground_truth_follows_the_protocol():
+    gt = GroundTruth.from_tolerance(100, 100, 1)
+    s = query_stride(100, 3)
+    g = schedule_ground_truth(gt, s)
+    assert len(g) == 34 and g.sets[5] == frozenset({14, 15, 16})
+    r = reference_stride_ground_truth(gt, 2, 100)
+    assert r.sets[10] == frozenset({4, 5, 6})  # query 10 is right at reference 9..11
+    assert all(r.sets[i] for i in range(100))
+    # template t stands for reference frame 2t: correct when a correct frame is within 1
+    assert all(abs(2 * t - i) <= 2 for i in range(100) for t in r.sets[i])
+    p = profile('stop-and-go', 100)
+    gp = schedule_ground_truth(gt, p)
+    assert all(gp.sets[i] == gt.sets[int(p.source[i])] for i in range(len(p)))
+    with pytest.raises(ConfigError, match='stride'):
+        query_stride(100, 0)
+    with pytest.raises(ConfigError, match='stride'):
+        reference_stride_ground_truth(gt, -2, 100)
+
+
+@pytest.mark.parametrize('flags, message', [
+    (['--query-stride', '-2'], '--query-stride: expected an integer >= 1'),
+    (['--reference-stride', '0'], '--reference-stride: expected an integer >= 1'),
+    (['--speed-profile', 'mixed', '--query-stride', '2'], 'without --query-stride'),
+    (['--preset', 'robust', '--accept-confidence', '2'], 'accept_confidence'),
+])
+def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
+    proc = subprocess.run(
+        [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(tmp_path),
+         '--query', str(tmp_path), '--tolerance', '1', *flags],
+        cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert message in proc.stderr, proc.stderr
+
+
+def test_unknown_profile_is_refused_by_the_cli(tmp_path):
+    proc = subprocess.run(
+        [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(tmp_path),
+         '--query', str(tmp_path), '--tolerance', '1', '--speed-profile', 'zigzag'],
+        cwd=ROOT, capture_output=True, text=True)
+    assert proc.returncode != 0 and 'zigzag' in proc.stderr
+
+
+def test_protocol_on_stored_descriptors(demo_stores, demo_route):
+    from mpf_ros.tools import speed_protocol
+    ref, query = demo_stores
+    gt = GroundTruth(demo_route.ground_truth)
+    ns = argparse.Namespace(query_stride=1, reference_stride=2, speed_profile='mixed')
+    r2, q2, g2 = speed_protocol.apply(ref, query, gt, ns, None)
+    sched = profile('mixed', query.n_templates)
+    assert r2.n_templates == (ref.n_templates + 1) // 2
+    assert q2.n_templates == len(sched) == len(g2)
+    i = len(sched) // 2
+    assert np.array_equal(q2.descriptors['sad'][i],
+                          query.descriptors['sad'][int(sched.source[i])])
+    with pytest.raises(MPFError, match='without --query-stride'):
+        speed_protocol.apply(ref, query, gt, argparse.Namespace(
+            query_stride=2, reference_stride=1, speed_profile='mixed'), None)
