@@ -39,10 +39,20 @@ def match_msg_definition() -> str:
     raise MPFError('Match.msg not found (install mpf_ros_msgs or run from the source tree)')
 
 
-def typestore():
+#: fields appended to Match.msg after the first release (issue 7), newest last
+APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed')
+
+
+def typestore(legacy: bool = False):
+    """A rosbags typestore of ROS 2 Jazzy with mpf_ros_msgs/Match. ``legacy``: the Match of
+    the first release, without the appended fields, to read bags recorded with it."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
-    store.register(get_types_from_msg(match_msg_definition(), MATCH_TYPE))
+    text = match_msg_definition()
+    if legacy:
+        text = '\n'.join(line for line in text.splitlines()
+                         if line.strip() not in APPENDED_MATCH_FIELDS)
+    store.register(get_types_from_msg(text, MATCH_TYPE))
     return store
 
 
@@ -134,13 +144,23 @@ def read_bag_images(path: Path, topic: str | None = None
 def read_match_messages(path: Path, topic: str = '/mpf/match') -> list:
     """Recorded mpf_ros_msgs/Match messages of a bag, in recording order."""
     from rosbags.rosbag2 import Reader
-    ts = typestore()
+    stores = [typestore(), typestore(legacy=True)]
+    out = []
     with Reader(path) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
         if not conns:
             raise MPFError(f'no {topic} in {path}; found {[c.topic for c in reader.connections]}')
-        return [ts.deserialize_cdr(raw, c.msgtype) for c, _, raw in
-                reader.messages(connections=conns)]
+        for c, _, raw in reader.messages(connections=conns):
+            for i, ts in enumerate(stores):
+                try:
+                    msg = ts.deserialize_cdr(raw, c.msgtype)
+                    break
+                except Exception as err:  # noqa: BLE001 - try the older definition next
+                    if i == len(stores) - 1:
+                        raise MPFError(f'{path}: a {topic} message fits neither the current '
+                                       f'nor the first Match definition: {err}') from err
+            out.append(msg)
+    return out
 
 
 def _make_bag_cmd(args) -> int:

@@ -116,11 +116,12 @@ def test_corridor_real_data(extractor):
     assert s['recall_at_1'] >= 0.65
 
 
-def test_evaluate_scores_recorded_match_messages(tmp_path):
+@pytest.mark.parametrize('legacy', [False, True])
+def test_evaluate_scores_recorded_match_messages(tmp_path, legacy):
     pytest.importorskip('rosbags')
     from mpf_ros.bags import MATCH_TYPE, typestore
     from rosbags.rosbag2 import StoragePlugin, Writer
-    ts = typestore()
+    ts = typestore(legacy=legacy)  # legacy: a bag recorded before confidence was added
     Match = ts.types[MATCH_TYPE]
     Header = ts.types['std_msgs/msg/Header']
     Time = ts.types['builtin_interfaces/msg/Time']
@@ -129,12 +130,14 @@ def test_evaluate_scores_recorded_match_messages(tmp_path):
         conn = w.add_connection('/mpf/match', MATCH_TYPE, typestore=ts)
         for i in range(10):
             loc = i >= 4
+            extra = {} if legacy else {'confidence': 1.0 - 0.05 * i if loc else float('nan'),
+                                       'speed': 1.0 if loc else float('nan')}
             m = Match(header=Header(stamp=Time(sec=i, nanosec=0), frame_id='camera'),
                       localized=loc, template_index=(i if i != 7 else 30) if loc else -1,
                       template_name='', template_stamp=Time(sec=0, nanosec=0),
                       quality=0.05 * i if loc else float('nan'), accepted=loc,
                       sequence_length=5 if loc else 0, methods=['sad'],
-                      vote_weights=np.array([1.0], np.float32), frame_index=i)
+                      vote_weights=np.array([1.0], np.float32), frame_index=i, **extra)
             w.write(conn, i * 10 ** 9, ts.serialize_cdr(m, MATCH_TYPE))
     out = tmp_path / 'rec.json'
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--matches-bag', str(bag),
@@ -143,6 +146,17 @@ def test_evaluate_scores_recorded_match_messages(tmp_path):
     s = json.loads(out.read_text())
     assert s['n_queries'] == 10 and s['recall_at_1'] == pytest.approx(0.5)  # frames 4-6, 8, 9
     assert s['recall_at_100p'] == pytest.approx(0.3)  # 4, 5, 6 correct, then 7 wrong
+    # accepted: frames 4-9, of which 7 is wrong
+    assert s['precision_at_threshold'] == pytest.approx(5 / 6)
+    assert s['recall_at_threshold'] == pytest.approx(0.5)
+    by_conf = subprocess.run(
+        [sys.executable, '-m', 'mpf_ros', 'evaluate', '--matches-bag', str(bag), '--tolerance',
+         '1', '--n-templates', '40', '--pr-score', 'confidence'], cwd=ROOT,
+        capture_output=True, text=True)
+    if legacy:
+        assert by_conf.returncode != 0 and 'no confidence field' in by_conf.stderr
+    else:
+        assert by_conf.returncode == 0 and 'R@100P 0.300' in by_conf.stdout
 
 
 def test_ablation_rows_give_what_evaluate_gives(demo_stores):

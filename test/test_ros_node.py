@@ -157,11 +157,13 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data):
         assert msg.accepted == exp['accepted']
         if msg.localized:
             assert msg.quality == pytest.approx(exp['quality'], rel=1e-6)
+            assert msg.confidence == pytest.approx(exp['confidence'], rel=1e-5, abs=1e-6)
+            assert msg.speed == pytest.approx(exp['speed'])
             assert msg.template_name == f'ref{exp["template"]:03d}.png'
             assert list(msg.methods) == ['sad', 'hog', 'cnn', 'cnnd']
             assert abs(sum(msg.vote_weights) - 3.0) < 1e-5  # MPF keeps 3 of 4 per frame
         else:
-            assert np.isnan(msg.quality)
+            assert np.isnan(msg.quality) and np.isnan(msg.confidence)
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
 
@@ -208,12 +210,14 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
         assert client.set_parameter('accept_threshold', 0.5) == (True, '')
         ok, reason = client.set_parameter('accept_threshold', 'high')
         assert not ok
+        ok, reason = client.set_parameter('accept_confidence', 1.5)
+        assert not ok and 'accept_confidence: expected 0 .. 1' in reason
         assert proc.poll() is None and client.state() == 'inactive'
     finally:
         client.close()
         out = _stop(proc)
     assert 'configure failed' in out and 'v_max: expected 1..1000' in out
-    assert 'accept_threshold set to 0.5' in out
+    assert 'accepting matches with quality <= 0.5' in out
 
 
 def test_bad_frames_are_skipped_and_counted(ros_env, data):
