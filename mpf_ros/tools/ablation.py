@@ -29,24 +29,28 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--template-standardise --template-prior 100'),
     ('+ sequence quality', 'paper', {'quality_measure': 'sequence'},
      '--quality-measure sequence'),
-    ('+ step penalty 0.5', 'paper', {'step_penalty': 0.5}, '--step-penalty 0.5'),
+    ('+ step penalty 0.5 (issue 4)', 'paper', {'step_penalty': 0.5}, '--step-penalty 0.5'),
     ('+ stationary discount 0.5', 'paper', {'stationary_discount': 0.5},
      '--stationary-discount 0.5'),
+    ('+ velocity-state model', 'paper', {'motion_model': 'speed'}, '--motion-model speed'),
+    ('+ accepted on confidence', 'paper', {'accept_on': 'confidence'},
+     '--accept-on confidence'),
     ('+ weighted fusion (not kept)', 'paper', {'fusion': 'weighted'}, '--fusion weighted'),
     ('+ local contrast 10 (not kept)', 'paper', {'contrast_window': 10}, '--contrast-window 10'),
     ('+ robust normalisation (not kept)', 'paper', {'normalisation': 'robust'},
      '--normalisation robust'),
-    ('**robust preset** (the five kept)', 'robust', {}, '--preset robust'),
+    ("issue 4's robust preset", 'robust-window', {}, '--preset robust-window'),
+    ('**robust preset**', 'robust', {}, '--preset robust'),
     ('robust without no-floor', 'robust', {'o_thresh': 0.5}, '--preset robust --o-thresh 0.5'),
-    ('robust + V_max 2', 'robust', {'v_max': 2}, '--preset robust --v-max 2'),
     ('robust without template standardisation', 'robust', {'template_standardise': False},
      '--preset robust --no-template-standardise'),
-    ('robust without sequence quality', 'robust', {'quality_measure': 'path'},
-     '--preset robust --quality-measure path'),
-    ('robust without step penalty', 'robust', {'step_penalty': 0.0},
-     '--preset robust --step-penalty 0'),
     ('robust without stationary discount', 'robust', {'stationary_discount': 0.0},
      '--preset robust --stationary-discount 0'),
+    ("robust with the paper's window (+ step penalty)", 'robust',
+     {'motion_model': 'window', 'step_penalty': 0.5},
+     '--preset robust --motion-model window --step-penalty 0.5'),
+    ('robust accepted on quality', 'robust', {'accept_on': 'quality'},
+     '--preset robust --accept-on quality'),
     ('robust + weighted fusion', 'robust', {'fusion': 'weighted'},
      '--preset robust --fusion weighted'),
 ]
@@ -71,7 +75,8 @@ def run_engine(distances, cfg):
     return results, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
 
-METRICS = ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p')
+METRICS = ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p', 'precision_at_threshold',
+           'recall_at_threshold')
 
 
 def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> None:
@@ -93,7 +98,8 @@ def main(args) -> int:
     for label, preset, overrides, flags in ROWS:
         cfg = engine_config_from_preset(preset, **overrides)
         res, engine_ms = run_engine(distances, cfg)
-        s = report(res, gt, 'standard')
+        s = report(res, gt, 'standard',
+                   'confidence' if cfg.accept_on == 'confidence' else 'quality')
         _row(results, label, s, {'flags': flags, 'engine_ms': engine_ms},
              f'   engine {engine_ms:.2f} ms')
         if label.startswith('paper'):

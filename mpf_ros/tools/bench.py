@@ -113,7 +113,7 @@ def main(args) -> int:
         dists = [{m: matchers[m].distances(q[m][0]) for m in cfg.methods} for q in queries]
         engines = {name: MPFEngine(n, engine_config_from_preset(
             name, methods=args.methods, fusion=args.fusion)) for name in dict.fromkeys(
-                ['paper', args.preset])}
+                ['paper', *args.compare.split(','), args.preset]) if name}
         best = {name: float('inf') for name in engines}
         for _ in range(5):
             for name, eng in engines.items():
@@ -152,7 +152,10 @@ def add_arguments(p) -> None:
     p.add_argument('--methods', default='sad,hog,cnn,cnnd')
     p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code', 'weighted'],
                    help="default: the preset's")
-    p.add_argument('--preset', default='paper', help='engine preset (paper, robust)')
+    p.add_argument('--preset', default='paper', help='engine preset (paper, robust, '
+                   'robust-window)')
+    p.add_argument('--compare', default='robust-window', help='presets whose engine alone is '
+                   'timed beside the paper and --preset ones (comma separated)')
     p.add_argument('--hog-storage', default='int8', choices=['int8', 'float32'])
     p.add_argument('--repeat', type=int, default=30)
     p.add_argument('--image', type=Path, help='a real image to extract from (else noise)')
