@@ -190,7 +190,8 @@ def main(args) -> int:
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
         speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost,
-        confidence_temperature=args.confidence_temperature, accept_on=args.accept_on,
+        confidence_temperature=args.confidence_temperature,
+        confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
@@ -292,7 +293,8 @@ def add_arguments(p) -> None:
     p.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
                    'the reference speed (paper 0)')
     p.add_argument('--reference-speed', type=float, help='templates per query frame at the usual '
-                   'speed, the centre of the step penalty (default 1)')
+                   'speed: the unit of the speed classes (robust), or the centre of the step '
+                   'penalty (robust-window); default 1')
     p.add_argument('--stationary-discount', type=float, help='trust a sequence by its '
                    'distinct templates: a path over fewer than this x tau of them is '
                    'discounted (0 = off, paper; robust 0.5)')
@@ -320,7 +322,9 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '
                    "off the class's speed")
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
-                   'confidence')
+                   'confidence (default 0.30, fitted leave-one-dataset-out)')
+    p.add_argument('--confidence-radius', type=int, help='templates either side of the match '
+                   'whose posterior mass is the confidence (default 1)')
     p.add_argument('--accept-on', choices=['quality', 'confidence'], help='what accepted '
                    'means: quality <= --accept-threshold (paper) or confidence >= '
                    '--accept-confidence (robust)')
