@@ -200,4 +200,8 @@ def add_commands(sub) -> None:
     p.add_argument('--reliability', choices=['reliable', 'best_effort'], default='reliable')
     p.add_argument('--restamp', action='store_true', help='stamp each image with the time '
                    'it is sent (for latency measurements)')
+    p.add_argument('--guarantee', action='store_true', help='deliver every image to every '
+                   'matched reader, in order: a KEEP_ALL reliable writer that never overwrites '
+                   'an unacknowledged image, and wait for all acknowledgements before exiting '
+                   '(for evaluation replays)')
     p.set_defaults(func=_play_bag_cmd)

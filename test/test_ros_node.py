@@ -134,7 +134,7 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data):
         assert client.state() == 'unconfigured'
         assert client.change('configure') and client.state() == 'inactive'
         assert client.change('activate') and client.state() == 'active'
-        n = play(data / 'query_bag', hz=8.0, wait_subscribers=1, node=node)
+        n = play(data / 'query_bag', hz=8.0, wait_subscribers=1, node=node, guarantee=True)
         assert n == N_QUERY
         deadline = time.monotonic() + 60
         while len(received) < N_QUERY and time.monotonic() < deadline:
@@ -166,6 +166,8 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data):
             assert np.isnan(msg.quality) and np.isnan(msg.confidence)
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
+    assert stats['frames_lost'] in ('0', 'not reported')
+    assert '0 dropped, 0 rejected' in out
 
 
 def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):

@@ -169,17 +169,37 @@ class LocalizerNode(LifecycleNode):
         self._running = True
         self._worker = threading.Thread(target=self._work, name='mpf_worker', daemon=True)
         self._worker.start()
-        self._sub = self.create_subscription(msg_type, values['image_topic'], self._on_image,
-                                             qos)
+        self._sub = self._subscribe(msg_type, values['image_topic'], qos)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f'active: listening on {values["image_topic"]} '
                                f'({msg_type.__name__}, {values["qos_reliability"]})')
         return super().on_activate(state)
 
+    def _subscribe(self, msg_type, topic: str, qos):
+        """The image subscription, with the middleware's message-lost event counted (samples
+        a reliable writer gave up on, or a best-effort link dropped) where it reports it."""
+        from rclpy.event_handler import SubscriptionEventCallbacks
+        try:
+            return self.create_subscription(
+                msg_type, topic, self._on_image, qos,
+                event_callbacks=SubscriptionEventCallbacks(message_lost=self._on_lost))
+        except Exception as err:  # noqa: BLE001 - an rmw without the event: count nothing
+            self.get_logger().warning(f'the middleware does not report lost messages ({err}); '
+                                      'frames_lost stays 0')
+            self._lost_reported = False
+            return self.create_subscription(msg_type, topic, self._on_image, qos)
+
+    def _on_lost(self, info) -> None:
+        with self._cv:
+            self._lost += int(info.total_count_change)
+        self.get_logger().warning(f'{info.total_count_change} image(s) lost before reaching '
+                                  f'the node ({self._lost} so far)', throttle_duration_sec=5.0)
+
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._stop()
+        lost = f'{self._lost} lost' if self._lost_reported else 'lost: not reported by the rmw'
         self.get_logger().info(f'deactivated after {self._processed} frames '
-                               f'({self._dropped} dropped, {self._rejected} rejected)')
+                               f'({self._dropped} dropped, {self._rejected} rejected, {lost})')
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -225,7 +245,8 @@ class LocalizerNode(LifecycleNode):
 
     # -- data path ------------------------------------------------------------------------
     def _reset_counters(self) -> None:
-        self._received = self._processed = self._dropped = self._rejected = 0
+        self._received = self._processed = self._dropped = self._rejected = self._lost = 0
+        self._lost_reported = True
         self._latency_ms: collections.deque = collections.deque(maxlen=200)
         self._stamp_latency_ms: collections.deque = collections.deque(maxlen=200)
         self._window_start = time.monotonic()
@@ -330,12 +351,16 @@ class LocalizerNode(LifecycleNode):
         if self._dropped:
             st.level, st.message = DiagnosticStatus.WARN, 'dropping frames (processing slower ' \
                 'than the camera)'
+        if self._lost:
+            st.level, st.message = DiagnosticStatus.WARN, 'images lost in transport (see ' \
+                'frames_lost)'
         values = {
             'processing_rate_hz': f'{rate:.2f}',
             'latency_ms_median': f'{np.median(lat):.1f}' if lat.size else 'nan',
             'latency_ms_p95': f'{np.percentile(lat, 95):.1f}' if lat.size else 'nan',
             'frames_received': str(self._received), 'frames_processed': str(self._processed),
             'frames_dropped': str(self._dropped), 'frames_rejected': str(self._rejected),
+            'frames_lost': str(self._lost) if self._lost_reported else 'not reported',
             'map_templates': str(self._store.n_templates if self._store else 0),
         }
         if self._stamp_latency_ms:

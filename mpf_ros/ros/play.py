@@ -29,15 +29,26 @@ def wait_for_subscribers(pub, count: int, timeout: float = 30.0, settle: float =
 
 
 def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
-         reliability='reliable', restamp=False, node=None, settle=1.0) -> int:
+         reliability='reliable', restamp=False, node=None, settle=1.0, guarantee=False,
+         ack_timeout=30.0) -> int:
     """Publish every image message of ``bag``; returns the number published.
+
+    ``guarantee``: every message reaches every matched reader, in order. A reliable writer
+    with a KEEP_LAST history (the default, depth 10) may overwrite a sample that a reader has
+    not acknowledged yet, and the reader is then told it is gone (a GAP): with large images in
+    UDP fragments, one dropped fragment under CPU load waits for the writer's next heartbeat
+    (seconds) while newer frames fill the history. With ``guarantee`` the writer keeps ALL
+    samples until acknowledged (publishing waits when its resources are full) and ``play``
+    returns only once every reader has acknowledged everything (``ack_timeout`` seconds at
+    most, else ``TimeoutError``).
 
     With ``wait_subscribers`` the first message goes out ``settle`` seconds after the publisher
     has matched that many readers: DDS matches the two sides one at a time, and a volatile reader
     that has not yet matched this writer silently misses what the writer already sent.
     """
     import rclpy
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.duration import Duration
+    from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
     from rclpy.serialization import deserialize_message, serialize_message
     from rosbags.rosbag2 import Reader
     from sensor_msgs.msg import CompressedImage, Image
@@ -57,8 +68,14 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
             conns = image_connections(reader, topic)
             msg_type = Image if conns[0].msgtype.endswith('/Image') else CompressedImage
             out_topic = remap or conns[0].topic
-            qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE
-                             if reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT)
+            if guarantee:
+                if reliability != 'reliable':
+                    raise ValueError('guaranteed delivery needs --reliability reliable')
+                qos = QoSProfile(history=HistoryPolicy.KEEP_ALL,
+                                 reliability=ReliabilityPolicy.RELIABLE)
+            else:
+                qos = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE
+                                 if reliability == 'reliable' else ReliabilityPolicy.BEST_EFFORT)
             pub = node.create_publisher(msg_type, out_topic, qos)
             if not wait_for_subscribers(pub, wait_subscribers, 30.0, settle):
                 raise TimeoutError(f'no {wait_subscribers} subscriber(s) on {out_topic} '
@@ -81,6 +98,12 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
                     pub.publish(bytes(raw))
                 count += 1
             log.info('published %d images on %s', count, out_topic)
+            if guarantee:
+                if not pub.wait_for_all_acked(Duration(seconds=ack_timeout)):
+                    raise TimeoutError(f'{count} images published on {out_topic}, but not all '
+                                       f'acknowledged by the readers within {ack_timeout} s')
+                log.info('all %d images acknowledged by %d reader(s)', count,
+                         pub.get_subscription_count())
             time.sleep(0.2)  # let the last message leave before the publisher goes
             return count
     finally:
@@ -91,7 +114,8 @@ def play(bag, topic=None, remap=None, rate=1.0, hz=None, wait_subscribers=0,
 
 def main(args) -> int:
     play(args.bag, args.topic, args.remap, args.rate, args.hz, args.wait_subscribers,
-         args.reliability, getattr(args, 'restamp', False), settle=args.settle)
+         args.reliability, getattr(args, 'restamp', False), settle=args.settle,
+         guarantee=getattr(args, 'guarantee', False))
     return 0
 
 
