@@ -227,3 +227,42 @@ def test_protocol_on_stored_descriptors(demo_stores, demo_route):
     with pytest.raises(MPFError, match='without --query-stride'):
         speed_protocol.apply(ref, query, gt, argparse.Namespace(
             query_stride=2, reference_stride=1, speed_profile='mixed'), None)
+
+
+def test_speed_filter_equals_the_dense_recursion():
+    """The filter's O(N x states) step against the explicit (state, template) x (state,
+    template) transition matrix: the same scores, and the backtracked path scores what the
+    best final state scores."""
+    rng = np.random.default_rng(8)
+    n, mu, jit, mem = 14, 2.0, 1.0, 0.95
+    f = SpeedFilter(n, (0.0, 0.5, 1.0, 2.0), 3, mu, jit, mem, 0.001, 20)
+    s_n = f.n_states
+    t = np.full((s_n, n, s_n, n), f.log_eps)
+    for s2, entries in enumerate(f.entries):
+        prev_phase = f.states[s2][2]
+        for d, cost in entries:
+            for j in range(n - d):
+                for s1 in range(s_n):
+                    v = cost + (0.0 if s1 == prev_phase else -mu)
+                    t[s1, j, s2, j + d] = max(t[s1, j, s2, j + d], v)
+    emissions = np.log(rng.uniform(0.05, 1.0, (12, n)))
+    dense = np.repeat(emissions[0][None, :], s_n, axis=0)
+    history = [dense]
+    for e in emissions:
+        got = f.step(e)
+        if f.t == 0:
+            np.testing.assert_allclose(got, dense)
+            continue
+        dense = mem * (history[-1][:, :, None, None] + t).max(axis=(0, 1)) + e[None, :]
+        history.append(dense)
+        np.testing.assert_allclose(got, dense, rtol=1e-12, atol=1e-12)
+    # the backtracked path, scored under the same recursion, reaches the best final score
+    final = f.final()
+    path, speeds = f.backtrack(int(np.argmax(final)), len(emissions))
+    states = f.last_states
+    score = emissions[0][path[0]]
+    for i in range(1, len(path)):
+        score = mem * (score + t[states[i - 1], path[i - 1], states[i], path[i]]) + \
+            emissions[i][path[i]]
+    assert score == pytest.approx(final.max(), rel=1e-12)
+    assert np.array_equal(speeds, [f.state_speed[s] for s in states])

@@ -339,6 +339,7 @@ class SpeedFilter:
             if prev[js, jk] + self.log_eps > best_v:
                 best = (int(jk), int(js))
             path[i - 1], state[i - 1] = best
+        self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])
 
 def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
