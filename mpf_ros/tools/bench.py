@@ -8,6 +8,7 @@ shapes and dtypes (random values do not change the work done).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import platform
@@ -53,6 +54,8 @@ def synthetic_descriptors(n: int, channels: int, grid: tuple[int, int], rng) -> 
 def main(args) -> int:
     rng = np.random.default_rng(0)
     ecfg = ExtractorConfig(methods=args.methods)
+    if args.threads:
+        ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn, threads=args.threads))
     cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
     ex = FeatureExtractor(ecfg)
     frame = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
@@ -130,6 +133,8 @@ def main(args) -> int:
             engine.step({m: matchers[m].distances(d[m] if m in d else desc[m])
                          for m in cfg.methods})
         t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
+        if args.contention and n == args.n[0]:
+            out['contention'] = contention(e2e, args.contention, max(3, reps // 2))
         out['matching_ms'][str(n)] = t_match
         out['engine_ms'][str(n)] = t_engine
         out['end_to_end_ms'][str(n)] = t_e2e
@@ -146,6 +151,29 @@ def main(args) -> int:
     return 0
 
 
+def contention(step, busy: int, reps: int, rounds: int = 3) -> dict:
+    """End-to-end time alone and beside ``busy`` processes that each keep a core busy, in
+    alternating rounds (best of each), so that host noise hits both sides."""
+    import subprocess
+    import sys
+    alone, loaded = float('inf'), float('inf')
+    for _ in range(rounds):
+        alone = min(alone, _time(step, reps, warmup=1))
+        procs = [subprocess.Popen([sys.executable, '-c', 'while True: pass'])
+                 for _ in range(busy)]
+        try:
+            time.sleep(0.3)
+            loaded = min(loaded, _time(step, reps, warmup=1))
+        finally:
+            for proc in procs:
+                proc.kill()
+                proc.wait()
+    print(f'contention: end to end {alone:.2f} ms alone, {loaded:.2f} ms beside {busy} busy '
+          f'process(es): {loaded / alone:.2f}x', flush=True)
+    return {'busy_processes': busy, 'end_to_end_ms_alone': alone,
+            'end_to_end_ms_busy': loaded, 'ratio': loaded / alone}
+
+
 def add_arguments(p) -> None:
     p.add_argument('--n', type=int, nargs='+', default=[1000, 4000, 20000, 100000],
                    help='map sizes to time')
@@ -160,3 +188,9 @@ def add_arguments(p) -> None:
     p.add_argument('--repeat', type=int, default=30)
     p.add_argument('--image', type=Path, help='a real image to extract from (else noise)')
     p.add_argument('--json', type=Path, help='write the figures as JSON')
+    p.add_argument('--threads', type=int, default=0, help="torch threads for the CNN and the "
+                   "matchers' products (0 = torch's default, all cores; the node's cnn_threads "
+                   'default is 1)')
+    p.add_argument('--contention', type=int, default=0, metavar='N', help='also time end to '
+                   'end at the first map size beside N processes that each keep a core busy, '
+                   'alternating with runs alone, and print both')
