@@ -240,12 +240,12 @@ class EngineConfig:
     (``engine.discount_stationary``).
 
     ``motion_model = 'speed'`` replaces the paper's flat window of steps by a velocity-state
-    HMM (``hmm.SpeedModel``): a state is a template and a speed class of ``speed_classes``
+    HMM (``hmm.SpeedFilter``): a state is a template and a speed class of ``speed_classes``
     (templates per frame, in units of ``reference_speed``); a change of class costs
-    ``speed_change_cost`` (log), a step ``|d - v|`` away from the class's speed costs
-    ``speed_jitter_cost`` per template before normalisation, so no speed is preferred over
-    another (``step_penalty`` must then be 0); the sequence is the filter's fading memory of
-    ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
+    ``speed_change_cost`` (log), a step one template off the class's own step costs
+    ``speed_jitter_cost``, and the class's own steps cost nothing, so no speed is preferred
+    over another (``step_penalty`` must then be 0); the sequence is the filter's fading memory
+    of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
     ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
     accepts a match when it is ``>= accept_confidence``, ``'quality'`` (paper) when the quality
@@ -304,6 +304,12 @@ class EngineConfig:
         for ok, msg in checks:
             if not ok:
                 raise ConfigError(f'{msg}; got {self}')
+
+    def acceptance_rule(self) -> str:
+        """What ``accepted`` means under this configuration, for logs and summaries."""
+        if self.accept_on == 'confidence':
+            return f'confidence >= {self.accept_confidence:g}'
+        return f'quality <= {self.accept_threshold:g}'
 
     def replace(self, **changes: Any) -> 'EngineConfig':
         return dataclasses.replace(self, **changes)

@@ -191,15 +191,15 @@ class MPFEngine:
         slot = self._frame % cfg.s_max
         self._emissions[slot] = emission
         self._keep[slot] = keep
-        self._col_quality[slot] = column_quality(emission, cfg.r_window)
-        self._count = min(self._count + 1, cfg.s_max)
-        if self._filter is not None:
+        if self._filter is None:  # the column qualities feed the dynamic sequence start
+            self._col_quality[slot] = column_quality(emission, cfg.r_window)
+        else:
             self._filter.step(emission)
+        self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
-        em = self._emissions[order]
-        scores = None
+        scores = em = None
         if self._filter is not None:  # no dynamic start: the memory fades instead
             start = 0
             final = self._filter.final()
@@ -207,7 +207,7 @@ class MPFEngine:
             speed = float(speeds[-1])
         else:
             start = self.sequence_start(self._col_quality[order])
-            em = em[start:]
+            em = self._emissions[order[start:]]
             path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost)
             final = scores[-1]
             speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
@@ -217,7 +217,7 @@ class MPFEngine:
             quality = sequence_quality(final, match, cfg.r_window)
         else:
             if cfg.quality_source == 'emission':
-                values = em
+                values = self._emissions[order] if em is None else em
             elif scores is not None:
                 values = scores
             else:
@@ -227,7 +227,8 @@ class MPFEngine:
         evidence = 1.0
         if cfg.stationary_discount > 0:
             evidence = evidence_share(path, cfg.stationary_discount)
-            quality = discount_stationary(quality, path, cfg.stationary_discount)
+            if 0.0 < quality < 1.0:  # discount_stationary, with the share computed once
+                quality = float(quality ** evidence)
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, evidence)
         kept = self._keep[order[start:]].mean(axis=0)

@@ -6,6 +6,9 @@ emission column ``E`` is ``(N,)`` of summed log observations, larger (closer to 
 
 from __future__ import annotations
 
+import math
+from fractions import Fraction
+
 import numpy as np
 
 
@@ -234,7 +237,6 @@ class SpeedFilter:
 
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
                  jitter_cost: float, memory: float, eps: float, history: int) -> None:
-        from fractions import Fraction
         self.n = int(n)
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
@@ -251,7 +253,7 @@ class SpeedFilter:
             q = fr.denominator
             first = len(states)
             for f in range(q):
-                step = int((fr * (f + 1)).__floor__() - (fr * f).__floor__())
+                step = math.floor(fr * (f + 1)) - math.floor(fr * f)
                 prev = first + (f - 1) % q
                 states.append((c, step, prev))
                 self.state_speed.append(float(fr))

@@ -121,9 +121,7 @@ class LocalizerNode(LifecycleNode):
             new = engine_config(values)
             eng.config = dataclasses.replace(eng.config, accept_threshold=new.accept_threshold,
                                              accept_confidence=new.accept_confidence)
-            self.get_logger().info(
-                f'accepting matches with {"confidence >= " if new.accept_on == "confidence" else "quality <= "}'
-                f'{new.accept_confidence if new.accept_on == "confidence" else new.accept_threshold}')
+            self.get_logger().info(f'accepting matches with {new.acceptance_rule()}')
         return SetParametersResult(successful=True)
 
     # -- transitions ----------------------------------------------------------------------

@@ -17,7 +17,7 @@ import numpy as np
 from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
 from mpf_ros.core.engine import MPFEngine
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.tools.evaluate import plot_pr, report, run_on_descriptors
+from mpf_ros.tools.evaluate import plot_pr, pr_score, report, run_on_descriptors
 
 #: (label, preset, overrides, evaluate flags)
 ROWS: list[tuple[str, str, dict, str]] = [
@@ -98,8 +98,7 @@ def main(args) -> int:
     for label, preset, overrides, flags in ROWS:
         cfg = engine_config_from_preset(preset, **overrides)
         res, engine_ms = run_engine(distances, cfg)
-        s = report(res, gt, 'standard',
-                   'confidence' if cfg.accept_on == 'confidence' else 'quality')
+        s = report(res, gt, 'standard', pr_score(cfg))
         _row(results, label, s, {'flags': flags, 'engine_ms': engine_ms},
              f'   engine {engine_ms:.2f} ms')
         if label.startswith('paper'):

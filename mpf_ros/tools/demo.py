@@ -20,6 +20,7 @@ from mpf_ros.core.extractor import FeatureExtractor
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.metrics import GroundTruth, summarise
 from mpf_ros.core.store import build_store
+from mpf_ros.tools.evaluate import pr_score, ranking
 
 log = logging.getLogger('mpf_ros')
 
@@ -36,21 +37,6 @@ def frames_from_args(args):
     gt = GroundTruth.from_csv(args.gt, len(q_frames)) if args.gt else \
         GroundTruth.from_tolerance(len(q_frames), len(names_r), args.tolerance)
     return ref_frames, q_frames, gt, names_r, str(args.query)
-
-
-def acceptance_rule(cfg) -> str:
-    """What ``accepted`` means under ``cfg``, for the summaries."""
-    if cfg.accept_on == 'confidence':
-        return f'confidence >= {cfg.accept_confidence:g}'
-    return f'quality <= {cfg.accept_threshold:g}'
-
-
-def ranking(cfg, localized, quality, confidence) -> list[float]:
-    """The per-frame score the precision-recall curve sweeps (lower first): the quality, or
-    1 - confidence when matches are accepted on the confidence."""
-    if cfg.accept_on == 'confidence':
-        return [1.0 - c if ok else float('nan') for ok, c in zip(localized, confidence)]
-    return [q if ok else float('nan') for ok, q in zip(localized, quality)]
 
 
 def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int, float, float]:
@@ -108,13 +94,13 @@ def main(args) -> int:
                   f'{latency[-1]:.0f} ms', flush=True)
     s, n_accepted, precision, recall = score_run(
         [r.template for r in results],
-        ranking(cfg, [r.localized for r in results], [r.quality for r in results],
+        ranking(pr_score(cfg), [r.localized for r in results], [r.quality for r in results],
                 [r.confidence for r in results]),
         [r.accepted for r in results], gt)
     summary = {
         'frames': len(results), 'localized': sum(r.localized for r in results),
         'accepted': n_accepted, 'precision': precision, 'recall': recall,
-        'accept_threshold': cfg.accept_threshold, 'accepted_when': acceptance_rule(cfg),
+        'accept_threshold': cfg.accept_threshold, 'accepted_when': cfg.acceptance_rule(),
         'recall_at_1': s['recall_at_1'],
         'auc': s['auc'], 'max_f1': s['max_f1'], 'recall_at_100p': s['recall_at_100p'],
         'latency_ms_median': float(np.median(latency)),
@@ -122,7 +108,7 @@ def main(args) -> int:
         'methods': list(cfg.methods), 'fusion': cfg.fusion,
     }
     print(f'summary: {summary["frames"]} frames, {summary["accepted"]} accepted matches, '
-          f'precision {precision:.3f}, recall {recall:.3f} at {acceptance_rule(cfg)}; '
+          f'precision {precision:.3f}, recall {recall:.3f} at {cfg.acceptance_rule()}; '
           f'R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; latency median {summary["latency_ms_median"]:.1f}'
           f' ms, p95 {summary["latency_ms_p95"]:.1f} ms')

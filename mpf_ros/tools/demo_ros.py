@@ -25,7 +25,8 @@ log = logging.getLogger('mpf_ros')
 
 
 def main(args) -> int:
-    from mpf_ros.tools.demo import acceptance_rule, frames_from_args, ranking, score_run
+    from mpf_ros.tools.demo import frames_from_args, score_run
+    from mpf_ros.tools.evaluate import pr_score, ranking
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     from mpf_ros_msgs.msg import Match
 
@@ -89,13 +90,13 @@ def main(args) -> int:
             stop_localizer(node_proc, 10.0)
     s, n_accepted, precision, recall = score_run(
         [m.template_index for m in received],
-        ranking(cfg, [m.localized for m in received], [m.quality for m in received],
+        ranking(pr_score(cfg), [m.localized for m in received], [m.quality for m in received],
                 [m.confidence for m in received]),
         [m.accepted for m in received], gt)
     lat = np.array(arrival) if arrival else np.array([np.nan])
     print(f'summary: {len(received)}/{n_query} frames answered by the node, {n_accepted} '
           f'accepted matches, precision {precision:.3f}, recall {recall:.3f} at '
-          f'{acceptance_rule(cfg)}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
+          f'{cfg.acceptance_rule()}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; stamp-to-match latency median '
           f'{np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms at {args.hz:g} Hz')
     if args.json:

@@ -70,36 +70,53 @@ def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundT
     return GroundTruth.from_positions(r_pos, q_pos, args.radius, kind)
 
 
+def pr_score(cfg) -> str:
+    """What a run's precision-recall curve sweeps by default: what its ``accepted`` uses."""
+    return 'confidence' if cfg.accept_on == 'confidence' else 'quality'
+
+
+def ranking(score: str, localized, quality, confidence) -> list[float]:
+    """The per-frame value the precision-recall curve sweeps, lower first: the quality
+    (``score='quality'``, the paper) or ``1 - confidence`` (``'confidence'``); NaN where the
+    frame was not localized."""
+    if score == 'confidence':
+        return [1.0 - float(c) if ok else float('nan') for ok, c in zip(localized, confidence)]
+    return [float(q) if ok else float('nan') for ok, q in zip(localized, quality)]
+
+
+def score_matches(templates, localized, quality, confidence, accepted, gt: GroundTruth,
+                  convention: str, score: str = 'quality') -> dict:
+    """``summarise`` over ``ranking(score, ...)`` plus ``accepted_metrics``: the metrics of one
+    run, from per-frame lists (engine results or recorded Match messages)."""
+    summary = summarise(templates, ranking(score, localized, quality, confidence), gt,
+                        convention)
+    summary.update(accepted_metrics(templates, [bool(ok and a) for ok, a in
+                                                zip(localized, accepted)], gt, convention))
+    summary['pr_score'] = score
+    return summary
+
+
 def report(results: Sequence[MatchResult], gt: GroundTruth, convention: str,
            score: str = 'quality') -> dict:
     """Metrics of one run. The precision-recall curve sweeps the quality (``score='quality'``,
     lower is better, the paper) or the confidence (``'confidence'``, higher is better);
     ``precision_at_threshold`` / ``recall_at_threshold`` are those of ``accepted`` as the
     engine decided it at its configured threshold."""
-    templates = [r.template for r in results]
-    if score == 'confidence':
-        ranking = [1.0 - r.confidence if r.localized else float('nan') for r in results]
-    else:
-        ranking = [r.quality if r.localized else float('nan') for r in results]
-    summary = summarise(templates, ranking, gt, convention)
-    summary.update(accepted_metrics(results, gt, convention))
-    summary['pr_score'] = score
-    return summary
+    return score_matches([r.template for r in results], [r.localized for r in results],
+                         [r.quality for r in results], [r.confidence for r in results],
+                         [r.accepted for r in results], gt, convention, score)
 
 
-def accepted_metrics(results: Sequence[MatchResult], gt: GroundTruth, convention: str
-                     ) -> dict:
-    """Precision and recall of the ``accepted`` flag (the decision a navigation stack acts on).
-    """
-    acc = [r.localized and r.accepted for r in results]
-    ok = [a and gt.correct(i, r.template) for i, (a, r) in enumerate(zip(acc, results))]
-    n_acc, n_ok = sum(acc), sum(ok)
-    n_pos = sum(gt.has_match(i) for i in range(len(results)))
+def accepted_metrics(templates, accepted, gt: GroundTruth, convention: str) -> dict:
+    """Precision and recall of the ``accepted`` flags (the decision a navigation stack acts
+    on), in the recall ``convention`` of the precision-recall curve."""
+    ok = [a and gt.correct(i, int(t)) for i, (a, t) in enumerate(zip(accepted, templates))]
+    n_acc, n_ok = sum(accepted), sum(ok)
     if convention == 'code':
-        rejected = sum(1 for i, a in enumerate(acc) if not a and gt.has_match(i))
+        rejected = sum(1 for i, a in enumerate(accepted) if not a and gt.has_match(i))
         recall = n_ok / max(n_ok + rejected, 1)
     else:
-        recall = n_ok / max(n_pos, 1)
+        recall = n_ok / max(sum(gt.has_match(i) for i in range(len(templates))), 1)
     return {'precision_at_threshold': n_ok / n_acc if n_acc else 1.0,
             'recall_at_threshold': recall, 'n_accepted': n_acc,
             'n_accepted_wrong': n_acc - n_ok}
@@ -143,22 +160,14 @@ def evaluate_recorded(args) -> int:
         gt = GroundTruth.from_csv(args.gt, n)
     else:
         raise MPFError('--matches-bag needs --gt FILE or --tolerance N')
-    templates = [int(m.template_index) for m in msgs]
     score = getattr(args, 'pr_score', None) or 'quality'
-    if score == 'confidence':
-        if not all(hasattr(m, 'confidence') for m in msgs):
-            raise MPFError('--pr-score confidence: these Match messages have no confidence '
-                           'field (recorded before it was added)')
-        ranking = [1.0 - float(m.confidence) if m.localized else float('nan') for m in msgs]
-    else:
-        ranking = [float(m.quality) if m.localized else float('nan') for m in msgs]
-    summary = summarise(templates, ranking, gt, args.recall)
-    acc = [bool(m.localized and m.accepted) for m in msgs]
-    n_acc = sum(acc)
-    n_ok = sum(1 for i, a in enumerate(acc) if a and gt.correct(i, templates[i]))
-    summary.update({'precision_at_threshold': n_ok / n_acc if n_acc else 1.0,
-                    'recall_at_threshold': n_ok / max(summary['n_with_match'], 1),
-                    'n_accepted': n_acc, 'n_accepted_wrong': n_acc - n_ok, 'pr_score': score})
+    if score == 'confidence' and not all(hasattr(m, 'confidence') for m in msgs):
+        raise MPFError('--pr-score confidence: these Match messages have no confidence '
+                       'field (recorded before it was added)')
+    summary = score_matches([int(m.template_index) for m in msgs],
+                            [bool(m.localized) for m in msgs], [m.quality for m in msgs],
+                            [getattr(m, 'confidence', float('nan')) for m in msgs],
+                            [bool(m.accepted) for m in msgs], gt, args.recall, score)
     summary.update({'label': f'recorded {args.matches_topic}', 'matches_bag': str(
         args.matches_bag), 'ms_per_frame': float('nan')})
     print(f'recorded: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  maxF1 '
@@ -202,10 +211,10 @@ def main(args) -> int:
     schedule = speed_protocol.schedule_for(args, query.n_templates)
     gt = load_ground_truth(args, ref, query)
     query_source = None if is_store(Path(args.query)) else Path(args.query)
-    ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic)
+    ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic,
+                                          schedule=schedule)
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
-    score = args.pr_score or ('confidence' if cfg.accept_on == 'confidence' and
-                              not args.baseline else 'quality')
+    score = args.pr_score or ('quality' if args.baseline else pr_score(cfg))
     summary = report(out.results, gt, args.recall, score)
     label = 'seqslam' if args.baseline else \
         f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'

@@ -73,7 +73,8 @@ def load_frames(source: Path, indices, topic: str | None = None) -> dict[int, np
 
 
 def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
-          query_source: Path | None = None, topic: str | None = None, extractor=None
+          query_source: Path | None = None, topic: str | None = None, extractor=None,
+          schedule: QuerySchedule | None = None
           ) -> tuple[TemplateStore, TemplateStore, GroundTruth]:
     """The strided map, the query as the protocol shows it, and their ground truth.
 
@@ -81,7 +82,8 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
     sensor noise; when the query is a stored descriptor file without images they are exact
     copies (logged)."""
     k_ref = check_stride('--reference-stride', args.reference_stride)
-    schedule = schedule_for(args, query.n_templates)
+    if schedule is None:
+        schedule = schedule_for(args, query.n_templates)
     if k_ref > 1:
         gt = reference_stride_ground_truth(gt, k_ref, ref.n_templates)
         ref = ref.subset(slice(None, None, k_ref))

@@ -19,9 +19,10 @@ import numpy as np
 
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.engine import MPFEngine, evidence_share
+from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
-from mpf_ros.tools.evaluate import report
+from mpf_ros.tools.evaluate import pr_score, report
 
 #: name -> (reference folder, query folder, ground truth), relative to --data
 DATASETS = {
@@ -100,12 +101,8 @@ def run_engine(distances, cfg, keep_finals: bool = False):
 
 def confidences(finals, radius: int, temperature: float) -> np.ndarray:
     """``hmm.posterior_confidence`` of stored final scores at another temperature."""
-    out = np.empty(len(finals))
-    for j, (_, m, ev, f) in enumerate(finals):
-        z = (f - f[m]).astype(np.float64) * (ev / temperature)
-        np.exp(z, out=z)
-        out[j] = min(1.0, z[max(0, m - radius):m + radius + 1].sum() / z.sum())
-    return out
+    return np.array([posterior_confidence(f.astype(np.float64), m, radius, temperature, ev)
+                     for _, m, ev, f in finals])
 
 
 def log_loss(conf: np.ndarray, correct: np.ndarray) -> float:
@@ -135,7 +132,9 @@ def calibrate(collected, args) -> dict:
     names = sorted({k[0] for k in table})
     print(f'\nconfidence temperature, leave-one-dataset-out (radius {radius}, threshold '
           f'{thr}); mean log-loss over the training runs:')
-    for held in names + ['(all)']:
+    if len(names) < 2:
+        print('  leave-one-dataset-out needs at least two datasets; only the fit on all runs')
+    for held in (names if len(names) >= 2 else []) + ['(all)']:
         train = [k for k in table if k[0] != held]
         losses = {t: float(np.mean([table[k][t][0] for k in train])) for t in temps}
         best = min(temps, key=lambda t: losses[t])
@@ -151,7 +150,7 @@ def calibrate(collected, args) -> dict:
                   ' '.join(f'{t:g}:{losses[t]:.3f}' for t in temps) +
                   f')  held-out precision min {min(ps):.3f}, recall mean {np.mean(rs):.2f}')
         else:
-            print(f'  all three              T = {best:.2f}')
+            print(f'  all runs               T = {best:.2f}')
         out['folds'][held] = fold
     return out
 
@@ -173,8 +172,7 @@ def main(args) -> int:
         for preset, cfg in cfgs.items():
             keep = args.calibrate and preset == 'robust'
             results, finals, ms = run_engine(dist, cfg, keep)
-            s = report(results, gt, 'standard',
-                       'confidence' if cfg.accept_on == 'confidence' else 'quality')
+            s = report(results, gt, 'standard', pr_score(cfg))
             row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
                    'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
                    'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS}}
