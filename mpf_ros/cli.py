@@ -93,6 +93,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=lambda a: __import__('mpf_ros.tools.bench_node',
                                              fromlist=['main']).main(a))
 
+    from mpf_ros.tools.fuzz import add_arguments as fuzz_args
+    p = sub.add_parser('fuzz', help='malformed images and corrupted maps against the decoders, '
+                       'the localizer and the map loader (--ros: the node too)')
+    fuzz_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.fuzz', fromlist=['main']).main(a))
+
+    from mpf_ros.tools.soak import add_arguments as soak_args
+    p = sub.add_parser('soak', help='the node for M minutes under a 20 Hz camera with its '
+                       'lifecycle cycled and its map swapped (needs ROS)')
+    soak_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.soak', fromlist=['main']).main(a))
+
     from mpf_ros.tools.demo import add_arguments as demo_args
     p = sub.add_parser('demo', help='run the whole pipeline on the built-in demo route')
     demo_args(p)

@@ -34,7 +34,7 @@ from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.store import TemplateStore
-from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb
+from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
 from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, validate
 
 try:
@@ -195,9 +195,15 @@ class LocalizerNode(LifecycleNode):
 
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._stop()
+        with self._cv:  # frames received but not processed: never answered after a restart
+            discarded = len(self._queue)
+            self._queue.clear()
+            self._dropped += discarded
         lost = f'{self._lost} lost' if self._lost_reported else 'lost: not reported by the rmw'
+        failed = f', {self._failed} FAILED' if self._failed else ''
         self.get_logger().info(f'deactivated after {self._processed} frames '
-                               f'({self._dropped} dropped, {self._rejected} rejected, {lost})')
+                               f'({self._dropped} dropped, {self._rejected} rejected, {lost}'
+                               f'{failed})')
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -244,6 +250,9 @@ class LocalizerNode(LifecycleNode):
     # -- data path ------------------------------------------------------------------------
     def _reset_counters(self) -> None:
         self._received = self._processed = self._dropped = self._rejected = self._lost = 0
+        self._failed = 0
+        self._refusal_kinds: dict[str, list] = {}
+        self._last_refusal = ''
         self._lost_reported = True
         self._latency_ms: collections.deque = collections.deque(maxlen=200)
         self._stamp_latency_ms: collections.deque = collections.deque(maxlen=200)
@@ -269,16 +278,39 @@ class LocalizerNode(LifecycleNode):
             try:
                 self._process(msg, t_in)
             except Exception as err:  # noqa: BLE001 - one bad frame must not stop the node
-                self._rejected += 1
-                self.get_logger().error(f'frame failed: {err}', throttle_duration_sec=5.0)
+                self._failed += 1
+                self.get_logger().error(f'frame failed (internal error, please report): '
+                                        f'{type(err).__name__}: {err} ({self._failed} so far)',
+                                        throttle_duration_sec=5.0)
+
+    #: Seconds between two log lines about refusals of the same kind.
+    REFUSAL_LOG_PERIOD = 5.0
+
+    def _refuse(self, err: Exception) -> None:
+        """Count a skipped frame and name the reason in the log, rate-limited per kind of
+        refusal (the message with its numbers masked), so that a camera sending the same bad
+        frame at 30 Hz gives one line per period while a new kind of refusal is logged at once.
+        """
+        self._rejected += 1
+        reason = str(err)
+        kind = refusal_kind(reason)
+        now = time.monotonic()
+        entry = self._refusal_kinds.setdefault(kind, [0, -math.inf, 0])  # count, last, muted
+        entry[0] += 1
+        self._last_refusal = reason
+        if now - entry[1] >= self.REFUSAL_LOG_PERIOD:
+            muted = f', {entry[2]} like it not logged' if entry[2] else ''
+            self.get_logger().warning(f'skipped frame: {reason} ({entry[0]} of this kind{muted}, '
+                                      f'{self._rejected} rejected in all)')
+            entry[1], entry[2] = now, 0
+        else:
+            entry[2] += 1
 
     def _process(self, msg, t_in: float) -> None:
         try:
             rgb = compressed_to_rgb(msg) if isinstance(msg, CompressedImage) else image_to_rgb(msg)
         except MPFError as err:
-            self._rejected += 1
-            self.get_logger().warning(f'skipped frame: {err} ({self._rejected} rejected so '
-                                      'far)', throttle_duration_sec=5.0)
+            self._refuse(err)
             return
         loc, store = self._localizer, self._store
         if loc is None:
@@ -286,9 +318,7 @@ class LocalizerNode(LifecycleNode):
         try:
             result = loc.process(rgb)
         except MPFError as err:  # e.g. a frame of another camera geometry than the map's
-            self._rejected += 1
-            self.get_logger().warning(f'skipped frame: {err} ({self._rejected} rejected so '
-                                      'far)', throttle_duration_sec=5.0)
+            self._refuse(err)
             return
         out = Match()
         out.header = msg.header
@@ -352,12 +382,18 @@ class LocalizerNode(LifecycleNode):
         if self._lost:
             st.level, st.message = DiagnosticStatus.WARN, 'images lost in transport (see ' \
                 'frames_lost)'
+        if self._failed:
+            st.level, st.message = DiagnosticStatus.ERROR, 'internal errors on frames (see ' \
+                'frames_failed and the log)'
         values = {
             'processing_rate_hz': f'{rate:.2f}',
             'latency_ms_median': f'{np.median(lat):.1f}' if lat.size else 'nan',
             'latency_ms_p95': f'{np.percentile(lat, 95):.1f}' if lat.size else 'nan',
             'frames_received': str(self._received), 'frames_processed': str(self._processed),
             'frames_dropped': str(self._dropped), 'frames_rejected': str(self._rejected),
+            'frames_failed': str(self._failed),
+            'rejection_kinds': str(len(self._refusal_kinds)),
+            'last_rejection': self._last_refusal[:200],
             'frames_lost': str(self._lost) if self._lost_reported else 'not reported',
             'map_templates': str(self._store.n_templates if self._store else 0),
         }
