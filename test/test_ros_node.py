@@ -274,3 +274,41 @@ def test_readme_main_command_runs_through_the_node_and_exits_cleanly(ros_env):
     assert summary and 'frames answered by the node' in summary[0]
     n = int(summary[0].split()[1].split('/')[0])
     assert n == int(summary[0].split()[1].split('/')[1])  # every frame answered
+
+
+def test_fuzzed_messages_through_the_node(ros_env, tmp_path):
+    """Malformed Image and CompressedImage messages published to the real node: it stays up,
+    answers exactly the frames the offline decoder answers, counts the rest as rejected (none
+    as failed) and names every kind of refusal in its log."""
+    env, _ = ros_env
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'fuzz', '--cases', '160',
+                          '--map-cases', '0', '--methods', 'sad,hog', '--seed', '4', '--ros',
+                          '--ros-cases', '160', '--json', str(tmp_path / 'fuzz.json')],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    ros = json.loads((tmp_path / 'fuzz.json').read_text())['ros']
+    assert ros['violations'] == [] and ros['node_alive_at_end']
+    for phase in ('raw', 'compressed'):
+        p = ros['phases'][phase]
+        assert p['sent'] > 30 and 0 < p['answered_by_node'] < p['sent']
+        assert int(p['node_stats']['frames_rejected']) == p['sent'] - p['answered_offline']
+    assert ros['refusal_kinds'] >= 10 and ros['refusal_kinds_not_logged'] == []
+
+
+def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path):
+    """The 30-second soak: a 20 Hz stream while the node is deactivated/activated and swapped
+    between two maps every 3 s; every processed frame answered, none from the old map."""
+    env, _ = ros_env
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'soak', '--minutes', '0.5',
+                          '--cycle-seconds', '3', '--methods', 'sad,hog', '--json',
+                          str(tmp_path / 'soak.json')],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    rep = json.loads((tmp_path / 'soak.json').read_text())
+    assert rep['violations'] == [] and rep['node_alive_at_end']
+    assert rep['map_swaps'] >= 3 and rep['lifecycle_cycles'] >= 7
+    t = rep['total']
+    assert t['answered'] == t['processed'] and t['processed'] > 0.8 * 20 * 30 * 0.8
+    assert t['failed'] == 0 and t['rejected'] == 0
+    assert all(tr['count'] >= 3 for name, tr in rep['transitions'].items())
+    assert rep['per_minute'][0]['latency_ms']['p50'] is not None

@@ -11,7 +11,9 @@ template store records so that a map is never matched with features of another n
 
 from __future__ import annotations
 
+import collections
 import hashlib
+import threading
 import warnings
 from pathlib import Path
 from typing import Protocol
@@ -21,6 +23,8 @@ import numpy as np
 
 from mpf_ros.core.config import CNNConfig
 from mpf_ros.core.errors import ModelError
+
+_CACHE_LOCK = threading.Lock()
 
 
 def file_sha256(path: Path) -> str:
@@ -172,10 +176,45 @@ class _OnnxBackbone:
         return np.asarray(out[0], dtype=np.float32)
 
 
+#: Backbones built in this process, most recent last, at most ``_CACHE_SIZE``: building one
+#: traces, freezes and optimises it with TorchScript, whose compilation caches are never given
+#: back (measured: about 16 MB of RSS per build, so a node reconfigured every 10 s grew by
+#: 100 MB a minute). Reusing the built network makes a reconfigure cheap and memory flat.
+_CACHE: 'collections.OrderedDict[tuple, Backbone]' = collections.OrderedDict()
+_CACHE_SIZE = 2
+
+
+def _cache_key(cfg: CNNConfig) -> tuple:
+    key = [repr(cfg)]
+    if cfg.backbone != 'efficientnet-lite0':
+        try:  # the same path holding another file is another network
+            st = Path(cfg.model_path).stat()
+            key += [st.st_size, st.st_mtime_ns, st.st_ino]
+        except OSError:
+            key.append(None)
+    return tuple(key)
+
+
 def load_backbone(cfg: CNNConfig) -> Backbone:
-    """Build the configured network (raises ``ModelError`` with the reason on failure)."""
+    """The configured network (raises ``ModelError`` with the reason on failure), built once
+    per configuration and file and then reused."""
+    key = _cache_key(cfg)
+    with _CACHE_LOCK:
+        if key in _CACHE:
+            _CACHE.move_to_end(key)
+            backbone = _CACHE[key]
+            if cfg.threads > 0 and cfg.backbone != 'onnx':
+                import torch
+                torch.set_num_threads(cfg.threads)
+            return backbone
     if cfg.backbone == 'efficientnet-lite0':
-        return _efficientnet_lite0(cfg)
-    if cfg.backbone == 'torchscript':
-        return _torchscript(cfg)
-    return _OnnxBackbone(cfg)
+        backbone = _efficientnet_lite0(cfg)
+    elif cfg.backbone == 'torchscript':
+        backbone = _torchscript(cfg)
+    else:
+        backbone = _OnnxBackbone(cfg)
+    with _CACHE_LOCK:
+        _CACHE[key] = backbone
+        while len(_CACHE) > _CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return backbone
