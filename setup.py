@@ -14,6 +14,7 @@ setup(
         ('share/' + package_name, ['package.xml']),
         ('share/' + package_name + '/config', ['config/localizer.yaml',
                                                'config/fastdds_localhost.xml']),
+        ('share/' + package_name + '/launch', ['launch/localizer.launch.py']),
         ('lib/' + package_name, ['resource/lib/localizer', 'resource/lib/make_bag',
                                  'resource/lib/play_bag']),
     ],

@@ -42,7 +42,15 @@ mpf_localizer:
     qos_depth: 10
     # Frames waiting for processing; when full the oldest is dropped (and counted in /diagnostics).
     queue_size: 2
-    # frame_id of the published template positions.
+    # frame_id of the published template positions and poses.
     map_frame: 'map'
+    # Publish /mpf/pose (geometry_msgs/PoseWithCovarianceStamped) for each accepted match when the map has x, y positions (and a heading, from build-map --pose-topic); covariance from the template spacing and the confidence.
+    publish_pose: true
+    # Also publish the pose there (e.g. '/initialpose' for Nav2 relocalisation), at most once per initialpose_period seconds; '' = off.
+    initialpose_topic: ''
+    # Seconds between two poses on initialpose_topic.
+    initialpose_period: 10.0
+    # Publish /mpf/debug_image (sensor_msgs/Image rgb8): the query frame beside the matched template, with the match drawn on it.
+    publish_debug_image: false
     # Configure and activate at start-up (no lifecycle manager needed).
     autostart: false

@@ -116,9 +116,67 @@ def image_connections(reader, topic: str | None):
     return conns
 
 
-def read_bag_images(path: Path, topic: str | None = None
+POSE_TYPES = ('nav_msgs/msg/Odometry', 'geometry_msgs/msg/PoseStamped',
+              'geometry_msgs/msg/PoseWithCovarianceStamped', 'sensor_msgs/msg/NavSatFix')
+
+
+def _yaw(q) -> float:
+    """Heading (rotation about z) of a geometry_msgs/Quaternion, radians."""
+    return float(np.arctan2(2.0 * (q.w * q.z + q.x * q.y), 1.0 - 2.0 * (q.y * q.y + q.z * q.z)))
+
+
+def read_bag_poses(path: Path, topic: str, stamp_source: str = 'header'):
+    """The pose stream on ``topic`` of a bag as a ``PoseTrack`` (nav_msgs/Odometry,
+    geometry_msgs/PoseStamped or PoseWithCovarianceStamped: x, y, yaw in the header's frame;
+    sensor_msgs/NavSatFix: lat, lon, samples without a fix dropped). ``stamp_source``:
+    'header' (the message stamps) or 'bag' (the recording time)."""
+    from rosbags.rosbag2 import Reader
+    from mpf_ros.core.poses import PoseError, PoseTrack
+    ts = typestore()
+    with Reader(path) as reader:
+        conns = [c for c in reader.connections if c.topic == topic]
+        if not conns:
+            found = sorted({(c.topic, c.msgtype) for c in reader.connections})
+            raise PoseError(f'--pose-topic {topic}: not in the bag; expected a topic of type '
+                            f'{" / ".join(POSE_TYPES)}, found {found}')
+        msgtype = conns[0].msgtype
+        if msgtype not in POSE_TYPES:
+            raise PoseError(f'--pose-topic {topic} is {msgtype}; expected one of '
+                            f'{", ".join(POSE_TYPES)}')
+        stamps, pos, yaw, frame_id, no_fix = [], [], [], '', 0
+        for conn, t_ns, raw in reader.messages(connections=conns):
+            msg = ts.deserialize_cdr(raw, conn.msgtype)
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 \
+                if stamp_source == 'header' else t_ns * 1e-9
+            frame_id = frame_id or msg.header.frame_id
+            if msgtype == 'sensor_msgs/msg/NavSatFix':
+                if msg.status.status < 0:  # STATUS_NO_FIX
+                    no_fix += 1
+                    continue
+                stamps.append(stamp)
+                pos.append((msg.latitude, msg.longitude))
+                continue
+            pose = msg.pose if msgtype == 'geometry_msgs/msg/PoseStamped' else msg.pose.pose
+            stamps.append(stamp)
+            pos.append((pose.position.x, pose.position.y))
+            yaw.append(_yaw(pose.orientation))
+    if stamp_source == 'header' and stamps and max(stamps) <= 0:
+        raise PoseError(f'--pose-topic {topic}: every message has a zero header stamp; expected '
+                        'stamped poses, or pass --stamp-source bag to use the recording time')
+    kind = 'latlon' if msgtype == 'sensor_msgs/msg/NavSatFix' else 'xy'
+    track = PoseTrack.from_samples(stamps, pos if pos else np.zeros((0, 2)),
+                                   None if kind == 'latlon' else yaw, kind, frame_id, msgtype)
+    track.dropped += no_fix
+    if track.dropped:
+        log.warning('%s: %d of %d pose samples unusable (NaN, zero stamp, repeated stamp or no '
+                    'fix) and dropped', topic, track.dropped, len(stamps) + no_fix)
+    return track
+
+
+def read_bag_images(path: Path, topic: str | None = None, stamp_source: str = 'header'
                     ) -> tuple[list[str], Iterator[np.ndarray], np.ndarray]:
-    """``(names, frames, stamps)`` of a bag's image topic, in recording order."""
+    """``(names, frames, stamps)`` of a bag's image topic, in recording order. ``stamps`` are
+    the header stamps, or with ``stamp_source='bag'`` the recording times."""
     from rosbags.rosbag2 import Reader
     from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb
     ts = typestore()
@@ -127,7 +185,8 @@ def read_bag_images(path: Path, topic: str | None = None
         meta = []
         for conn, t, raw in reader.messages(connections=conns):
             msg = ts.deserialize_cdr(raw, conn.msgtype)
-            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+            stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9 \
+                if stamp_source == 'header' else t * 1e-9
             meta.append((conn.msgtype, stamp, t))
     names = [f'{i:06d}@{s:.6f}' for i, (_, s, _) in enumerate(meta)]
     stamps = np.array([s for _, s, _ in meta])

@@ -15,12 +15,22 @@ def _build_map(args) -> int:
     ecfg = extractor_config(args.methods, layer=args.layer, device=args.device,
                             resize=args.resize, crop_bottom=args.crop_bottom)
     store = build_from_source(Path(args.source), ecfg, metadata=args.metadata, topic=args.topic,
-                              label='build-map')
+                              label='build-map', pose_topic=args.pose_topic,
+                              max_pose_gap=args.max_pose_gap, min_spacing=args.min_spacing,
+                              min_change=args.min_change, stamp_source=args.stamp_source,
+                              thumbnails=not args.no_thumbnails)
     store.save(Path(args.output))
+    kf = store.stats.get('keyframes', {})
+    why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
+    print(f'build-map: kept {kf.get("kept", store.n_templates)} of '
+          f'{kf.get("frames_read", store.n_templates)} frames ({why})')
+    poses = 'x, y, yaw' if store.yaw is not None else {'xy': 'x, y', 'latlon': 'lat, lon'}.get(
+        store.position_kind, 'none')
     logging.getLogger('mpf_ros').info(
-        'wrote %s: %d templates, methods %s, %.0f bytes/template, network %s',
+        'wrote %s: %d templates, methods %s, %.0f bytes/template, network %s, poses %s%s',
         args.output, store.n_templates, ','.join(store.methods), store.bytes_per_template(),
-        store.network.get('identity', '-'))
+        store.network.get('identity', '-'), poses,
+        f' in frame {store.frame_ids[0]!r}' if store.frame_ids else '')
     return 0
 
 
@@ -56,6 +66,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--resize', choices=['pil-lanczos', 'area'])
     p.add_argument('--crop-bottom', type=int)
     p.add_argument('--preset', default='paper', help='accepted for symmetry with evaluate')
+    p.add_argument('--pose-topic', help='bag topic with the poses (nav_msgs/Odometry, '
+                   'geometry_msgs/PoseStamped or PoseWithCovarianceStamped, sensor_msgs/'
+                   'NavSatFix), interpolated at each image stamp')
+    p.add_argument('--max-pose-gap', type=float, default=1.0,
+                   help='seconds: an image between two poses further apart than this gets no '
+                   'pose and is dropped (default 1.0; raise it for a 1 Hz GNSS)')
+    p.add_argument('--min-spacing', type=float, metavar='METRES',
+                   help='keep a frame only once the robot moved this far from the last kept '
+                   'one (needs poses)')
+    p.add_argument('--min-change', type=float, metavar='GREY_LEVELS',
+                   help='keep a frame only when its 64x32 patch-normalised thumbnail differs '
+                   'from the last kept one by this mean absolute difference (0-255)')
+    p.add_argument('--stamp-source', choices=['header', 'bag'], default='header',
+                   help='image and pose times: header stamps (default) or recording times')
+    p.add_argument('--no-thumbnails', action='store_true',
+                   help='do not store the small JPEG of each template used by the debug image')
     p.set_defaults(func=_build_map)
 
     from mpf_ros.tools.evaluate import add_arguments

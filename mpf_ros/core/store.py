@@ -11,7 +11,11 @@ CRC-checked by zip) written with ``allow_pickle=False`` and read the same way. M
 * ``desc_<method>``: the descriptors, ``(N, ...)``: sad ``(N, 2048)`` uint8, hog ``(N, 6156)``
   float32, cnn ``(N, 5C)`` float32 (raw, unstandardised), cnnd ``(N, C, 2)`` int16.
 * ``timestamps`` ``(N,)`` float64 seconds (NaN when unknown), ``positions`` ``(N, 2)`` float64
-  (x, y in metres or lat, lon in degrees; NaN when unknown).
+  (x, y in metres or lat, lon in degrees; NaN when unknown), ``yaw`` ``(N,)`` float64 radians
+  (optional: maps built with poses from a bag), ``frame_ids`` in the header (optional: the
+  pose frame of each template).
+* ``thumbs_jpeg`` (all thumbnails' JPEG bytes, concatenated) and ``thumbs_offsets`` ``(N + 1,)``
+  int64 (optional): a small picture of each template for the debug image.
 
 Writes go to a temporary file in the same folder, are fsynced, then renamed over the target, so
 a crash never leaves a partial file under the map's name.
@@ -64,6 +68,9 @@ class TemplateStore:
     created: float = field(default_factory=time.time)
     stats: dict[str, Any] = field(default_factory=dict)
     frame_size: tuple[int, int] | None = None  # (width, height) of the reference frames
+    yaw: np.ndarray | None = None               # (N,) radians, maps with poses
+    frame_ids: list[str] | None = None          # pose frame of each template
+    thumbnails: tuple[np.ndarray, np.ndarray] | None = None  # (jpeg bytes, offsets (N + 1,))
 
     def check_frame(self, width: int, height: int, tolerance: float = ASPECT_TOLERANCE) -> None:
         """Refuse a frame whose aspect ratio is not the reference camera's (a frame of another
@@ -96,11 +103,31 @@ class TemplateStore:
     def subset(self, index) -> 'TemplateStore':
         """The templates ``index`` (a slice or index array) selects, as a new store."""
         names = np.asarray(self.names, dtype=object)[index]
+        rows = np.arange(self.n_templates)[index]
+        thumbs = None
+        if self.thumbnails is not None:
+            parts = [self.thumbnail_bytes(int(i)) for i in rows]
+            thumbs = pack_thumbnails(parts)
         return dataclasses.replace(
             self, descriptors={m: np.ascontiguousarray(a[index])
                                for m, a in self.descriptors.items()},
             names=[str(n) for n in names], timestamps=np.asarray(self.timestamps)[index],
-            positions=None if self.positions is None else np.asarray(self.positions)[index])
+            positions=None if self.positions is None else np.asarray(self.positions)[index],
+            yaw=None if self.yaw is None else np.asarray(self.yaw)[index],
+            frame_ids=None if self.frame_ids is None else [self.frame_ids[int(i)] for i in rows],
+            thumbnails=thumbs)
+
+    def thumbnail_bytes(self, index: int) -> bytes:
+        """The JPEG bytes of template ``index``'s thumbnail (b'' when the map has none)."""
+        if self.thumbnails is None:
+            return b''
+        data, offsets = self.thumbnails
+        return bytes(data[int(offsets[index]):int(offsets[index + 1])])
+
+    @property
+    def has_poses(self) -> bool:
+        """x, y positions in metres (a heading too when ``yaw`` is set): what /mpf/pose needs."""
+        return self.positions is not None and self.position_kind == 'xy'
 
     def bytes_per_template(self) -> float:
         total = sum(a.nbytes for a in self.descriptors.values())
@@ -131,6 +158,16 @@ class TemplateStore:
         if self.positions is not None and self.positions.shape != (n, 2):
             raise MapFormatError(f'positions: expected shape ({n}, 2), found '
                                  f'{self.positions.shape}')
+        if self.yaw is not None and np.shape(self.yaw) != (n,):
+            raise MapFormatError(f'yaw: expected shape ({n},), found {np.shape(self.yaw)}')
+        if self.frame_ids is not None and len(self.frame_ids) != n:
+            raise MapFormatError(f'frame_ids: expected {n}, found {len(self.frame_ids)}')
+        if self.thumbnails is not None:
+            data, offsets = self.thumbnails
+            if offsets.shape != (n + 1,) or offsets[0] != 0 or offsets[-1] != data.size or \
+                    np.any(np.diff(offsets) < 0):
+                raise MapFormatError(f'thumbnails: offsets of shape {offsets.shape} do not '
+                                     f'describe {n} thumbnails in {data.size} bytes')
 
     def check_compatible(self, extractor: ExtractorConfig, network: Mapping[str, Any] | None,
                          methods: Sequence[str],
@@ -172,6 +209,11 @@ class TemplateStore:
         arrays['timestamps'] = np.asarray(self.timestamps, dtype=np.float64)
         if self.positions is not None:
             arrays['positions'] = np.asarray(self.positions, dtype=np.float64)
+        if self.yaw is not None:
+            arrays['yaw'] = np.asarray(self.yaw, dtype=np.float64)
+        if self.thumbnails is not None:
+            arrays['thumbs_jpeg'] = np.asarray(self.thumbnails[0], dtype=np.uint8)
+            arrays['thumbs_offsets'] = np.asarray(self.thumbnails[1], dtype=np.int64)
         header = {
             'format': FORMAT_NAME, 'format_version': FORMAT_VERSION,
             'n_templates': self.n_templates, 'methods': list(self.methods),
@@ -179,6 +221,7 @@ class TemplateStore:
             'names': list(self.names), 'position_kind': self.position_kind,
             'source': self.source, 'created': self.created, 'stats': dict(self.stats),
             'frame_size': list(self.frame_size) if self.frame_size else None,
+            'frame_ids': list(self.frame_ids) if self.frame_ids is not None else None,
             'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
                        for k, a in arrays.items()},
         }
@@ -250,11 +293,38 @@ class TemplateStore:
                 source=header.get('source', ''), created=float(header.get('created', 0.0)),
                 stats=dict(header.get('stats', {})),
                 frame_size=tuple(int(v) for v in header['frame_size'])
-                if header.get('frame_size') else None)
+                if header.get('frame_size') else None,
+                yaw=arrays.get('yaw'),
+                frame_ids=[str(f) for f in header['frame_ids']]
+                if header.get('frame_ids') is not None else None,
+                thumbnails=(arrays['thumbs_jpeg'], arrays['thumbs_offsets'])
+                if 'thumbs_jpeg' in arrays and 'thumbs_offsets' in arrays else None)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         store.validate()
         return store
+
+
+#: Width of the stored thumbnails (pixels; the height follows the frame's aspect ratio) and
+#: their JPEG quality: about 2-3 KB a template, for the debug image only.
+THUMB_WIDTH, THUMB_QUALITY = 128, 80
+
+
+def make_thumbnail(rgb: np.ndarray) -> bytes:
+    import cv2
+    h, w = rgb.shape[:2]
+    th = max(8, int(round(THUMB_WIDTH * h / w)))
+    small = cv2.resize(rgb, (THUMB_WIDTH, th), interpolation=cv2.INTER_AREA)
+    ok, buf = cv2.imencode('.jpg', cv2.cvtColor(small, cv2.COLOR_RGB2BGR),
+                           [cv2.IMWRITE_JPEG_QUALITY, THUMB_QUALITY])
+    return buf.tobytes() if ok else b''
+
+
+def pack_thumbnails(parts: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
+    offsets = np.zeros(len(parts) + 1, np.int64)
+    offsets[1:] = np.cumsum([len(p) for p in parts])
+    data = np.frombuffer(b''.join(parts), dtype=np.uint8).copy()
+    return data, offsets
 
 
 def read_metadata_csv(path: Path, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray | None,
@@ -295,9 +365,17 @@ def read_metadata_csv(path: Path, names: Sequence[str]) -> tuple[np.ndarray, np.
 
 def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
                 timestamps: np.ndarray | None = None, positions: np.ndarray | None = None,
-                position_kind: str = '', source: str = '', progress=None) -> TemplateStore:
-    """Extract every frame of a reference traverse into a ``TemplateStore``."""
+                position_kind: str = '', source: str = '', progress=None,
+                yaw: np.ndarray | None = None, frame_ids: Sequence[str] | None = None,
+                thumbnails: bool = False) -> TemplateStore:
+    """Extract every frame of a reference traverse into a ``TemplateStore`` (with
+    ``thumbnails``, a small JPEG of each frame too, for the node's debug image).
+
+    ``names`` may be a list that the ``frames`` iterator fills while it runs (a keyframe
+    filter decides which frames become templates only as it reads them); it is read after
+    the last frame."""
     per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
+    thumbs: list[bytes] = []
     spent = 0.0
     frame_size = None
     for i, rgb in enumerate(frames):
@@ -314,6 +392,8 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
         spent += time.perf_counter() - t0
         for m in per_method:
             per_method[m].append(desc[m])
+        if thumbnails:
+            thumbs.append(make_thumbnail(np.asarray(rgb)))
         if progress is not None:
             progress(i + 1)
     n = len(per_method[extractor.config.methods[0]])
@@ -324,7 +404,10 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
         descriptors={m: np.stack(v) for m, v in per_method.items()}, names=list(names),
         timestamps=np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, float),
         positions=positions, position_kind=position_kind, source=source,
-        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size)
+        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size,
+        yaw=None if yaw is None else np.asarray(yaw, float),
+        frame_ids=None if frame_ids is None else [str(f) for f in frame_ids],
+        thumbnails=pack_thumbnails(thumbs) if thumbnails else None)
     store.validate()
     return store
 

@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import PointStamped
+from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from lifecycle_msgs.srv import ChangeState
 from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
 from rclpy.executors import ExternalShutdownException
@@ -32,6 +32,8 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 
 from mpf_ros.core.errors import MPFError
+from mpf_ros.core import poses as pose_model
+from mpf_ros.core.debug_view import compose, decode_thumbnail
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.store import TemplateStore
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
@@ -57,6 +59,9 @@ class LocalizerNode(LifecycleNode):
         self._localizer: Localizer | None = None
         self._store: TemplateStore | None = None
         self._match_pub = self._pos_pub = self._fix_pub = self._diag_pub = None
+        self._pose_pub = self._initial_pub = self._debug_pub = None
+        self._pose_model: dict | None = None
+        self._last_initial = -math.inf
         self._sub = None
         self._diag_timer = None
         self._queue: collections.deque = collections.deque(maxlen=2)
@@ -138,11 +143,25 @@ class LocalizerNode(LifecycleNode):
                             hog_storage=values['hog_storage'],
                             threads=int(values['cnn_threads']),
                             check_frame_aspect=bool(values['check_frame_aspect']))
+            pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')
             return TransitionCallbackReturn.FAILURE
         self._store, self._localizer = store, loc
+        self._pose_model = pose_model_
         self._match_pub = self.create_lifecycle_publisher(Match, '/mpf/match', 10)
+        if pose_model_ is not None and values['publish_pose']:
+            self._pose_pub = self.create_lifecycle_publisher(PoseWithCovarianceStamped,
+                                                             '/mpf/pose', 10)
+        if pose_model_ is not None and values['initialpose_topic']:
+            self._initial_pub = self.create_lifecycle_publisher(
+                PoseWithCovarianceStamped, str(values['initialpose_topic']), 1)
+        if values['publish_debug_image']:
+            self._debug_pub = self.create_lifecycle_publisher(Image, '/mpf/debug_image', 2)
+            if store.thumbnails is None:
+                self.get_logger().warning('publish_debug_image: the map holds no thumbnails '
+                                          '(built with --no-thumbnails or before they '
+                                          'existed): the template side stays empty')
         if store.positions is not None and store.position_kind == 'xy':
             self._pos_pub = self.create_lifecycle_publisher(PointStamped, '/mpf/position', 10)
         elif store.positions is not None and store.position_kind == 'latlon':
@@ -154,6 +173,89 @@ class LocalizerNode(LifecycleNode):
             f'{",".join(loc.methods)}, network {store.network.get("identity", "-")}), fusion '
             f'{loc.config.fusion}, loaded in {time.perf_counter() - t0:.1f} s')
         return TransitionCallbackReturn.SUCCESS
+
+    def _prepare_poses(self, store: TemplateStore, values: dict) -> dict | None:
+        """Per-template spacing and heading spread for /mpf/pose, or None when the map has no
+        x, y positions (then /mpf/pose is off, with the reason logged; an explicit
+        initialpose_topic on such a map fails configure)."""
+        if not store.has_poses:
+            what = {'latlon': 'lat/lon positions (published on /mpf/fix instead)'}.get(
+                store.position_kind, 'no positions')
+            if values['initialpose_topic']:
+                raise MPFError(f'initialpose_topic {values["initialpose_topic"]!r} needs a map '
+                               'with x, y poses (build-map --pose-topic, or --metadata with '
+                               f'x,y); {values["map_path"]} has {what}')
+            if values['publish_pose']:
+                self.get_logger().warning(f'/mpf/pose is not published: the map has {what}; '
+                                          'expected x, y poses (build-map --pose-topic TOPIC)')
+            return None
+        n = store.n_templates
+        pos = np.asarray(store.positions, float)
+        spacing = np.array([pose_model.local_spacing(pos, 'xy', i) for i in range(n)])
+        spread = np.full(n, np.nan)
+        if store.yaw is not None:
+            yaw = np.asarray(store.yaw, float)
+            for i in range(n):
+                d = [abs(float(pose_model.wrap_angle(yaw[j] - yaw[i]))) for j in (i - 1, i + 1)
+                     if 0 <= j < n and np.isfinite(yaw[j]) and np.isfinite(yaw[i])]
+                spread[i] = max(d) if d else np.nan
+        recorded = store.frame_ids[0] if store.frame_ids else 'unknown'
+        self.get_logger().info(
+            f'poses: {n} templates, median spacing {np.nanmedian(spacing):.2f} m, heading '
+            f'{"yes" if store.yaw is not None else "no (yaw variance 1e6)"}, recorded in frame '
+            f'{recorded!r}, published in map_frame {values["map_frame"]!r}')
+        return {'spacing': spacing, 'yaw_spread': spread}
+
+    def _publish_pose(self, msg, result) -> None:
+        model, store = self._pose_model, self._store
+        i = result.template
+        x, y = store.positions[i]
+        if not np.isfinite([x, y]).all():
+            return
+        p = PoseWithCovarianceStamped()
+        p.header.stamp = msg.header.stamp
+        p.header.frame_id = str(self.get_parameter('map_frame').value)
+        p.pose.pose.position.x, p.pose.pose.position.y = float(x), float(y)
+        yaw = float(store.yaw[i]) if store.yaw is not None else float('nan')
+        if math.isfinite(yaw):
+            p.pose.pose.orientation.z = math.sin(yaw / 2.0)
+            p.pose.pose.orientation.w = math.cos(yaw / 2.0)
+        else:
+            p.pose.pose.orientation.w = 1.0
+        cov = pose_model.pose_covariance(
+            float(model['spacing'][i]), float(result.confidence),
+            int(self._localizer.config.confidence_radius),
+            float(model['yaw_spread'][i]) if math.isfinite(yaw) else float('nan'))
+        p.pose.covariance = [float(v) for v in cov.ravel()]
+        if self._pose_pub is not None:
+            self._pose_pub.publish(p)
+        if self._initial_pub is not None:
+            now = time.monotonic()
+            if now - self._last_initial >= float(self.get_parameter('initialpose_period').value):
+                self._last_initial = now
+                self._initial_pub.publish(p)
+
+    def _publish_debug(self, msg, rgb, result) -> None:
+        store = self._store
+        if result.localized:
+            thumb = decode_thumbnail(store.thumbnail_bytes(result.template))
+            lines = [f'frame {result.frame}  ->  template {result.template} '
+                     f'({store.names[result.template]})',
+                     f'quality {result.quality:.3f}  confidence {result.confidence:.3f}  '
+                     f'speed {result.speed:.2f}  '
+                     f'{"ACCEPTED" if result.accepted else "not accepted"}']
+            accepted = bool(result.accepted)
+        else:
+            thumb, accepted = None, None
+            lines = [f'frame {result.frame}: not localized yet (sequence of '
+                     f'{result.sequence_length} frames)']
+        img = compose(rgb, thumb, lines, accepted)
+        out = Image()
+        out.header = msg.header
+        out.height, out.width = int(img.shape[0]), int(img.shape[1])
+        out.encoding, out.is_bigendian, out.step = 'rgb8', 0, int(img.shape[1] * 3)
+        out.data = img.tobytes()
+        self._debug_pub.publish(out)
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         values = self._values()
@@ -236,7 +338,8 @@ class LocalizerNode(LifecycleNode):
             self._worker = None
 
     def _release(self) -> None:
-        for name in ('_match_pub', '_pos_pub', '_fix_pub'):
+        for name in ('_match_pub', '_pos_pub', '_fix_pub', '_pose_pub', '_initial_pub',
+                     '_debug_pub'):
             pub = getattr(self, name)
             if pub is not None:
                 self.destroy_lifecycle_publisher(pub)
@@ -246,6 +349,8 @@ class LocalizerNode(LifecycleNode):
             self._diag_pub = None
         self._localizer = None
         self._store = None
+        self._pose_model = None
+        self._last_initial = -math.inf
 
     # -- data path ------------------------------------------------------------------------
     def _reset_counters(self) -> None:
@@ -355,6 +460,15 @@ class LocalizerNode(LifecycleNode):
                 f.header.frame_id = str(self.get_parameter('map_frame').value)
                 f.latitude, f.longitude = float(x), float(y)
                 self._fix_pub.publish(f)
+            if self._pose_model is not None and (self._pose_pub is not None or
+                                                 self._initial_pub is not None):
+                self._publish_pose(msg, result)
+        if self._debug_pub is not None:
+            try:
+                self._publish_debug(msg, rgb, result)
+            except Exception as err:  # noqa: BLE001 - a drawing problem must not stop matching
+                self.get_logger().warning(f'debug image failed: {err}',
+                                          throttle_duration_sec=10.0)
         self._processed += 1
         self._window_count += 1
         self._latency_ms.append((time.monotonic() - t_in) * 1000.0)

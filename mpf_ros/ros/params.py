@@ -62,7 +62,15 @@ PARAMS: tuple[Param, ...] = (
     Param('qos_depth', 10, 'History depth of the image subscription.'),
     Param('queue_size', 2, 'Frames waiting for processing; when full the oldest is dropped '
           '(and counted in /diagnostics).'),
-    Param('map_frame', 'map', 'frame_id of the published template positions.'),
+    Param('map_frame', 'map', 'frame_id of the published template positions and poses.'),
+    Param('publish_pose', True, 'Publish /mpf/pose (geometry_msgs/PoseWithCovarianceStamped) for '
+          'each accepted match when the map has x, y positions (and a heading, from build-map '
+          '--pose-topic); covariance from the template spacing and the confidence.'),
+    Param('initialpose_topic', '', "Also publish the pose there (e.g. '/initialpose' for Nav2 "
+          "relocalisation), at most once per initialpose_period seconds; '' = off."),
+    Param('initialpose_period', 10.0, 'Seconds between two poses on initialpose_topic.'),
+    Param('publish_debug_image', False, 'Publish /mpf/debug_image (sensor_msgs/Image rgb8): '
+          'the query frame beside the matched template, with the match drawn on it.'),
     Param('autostart', False, 'Configure and activate at start-up (no lifecycle manager '
           'needed).'),
 )
@@ -104,6 +112,17 @@ def validate(values: Mapping[str, Any]) -> None:
         raise ConfigError(f"queue_size: expected 1..100, got {values['queue_size']}")
     if not str(values['image_topic']):
         raise ConfigError('image_topic must not be empty')
+    try:
+        period = float(values['initialpose_period'])
+    except (TypeError, ValueError):
+        period = float('nan')
+    if not 0.1 <= period <= 3600:
+        raise ConfigError(f"initialpose_period: expected 0.1 .. 3600 seconds, got "
+                          f"{values['initialpose_period']!r}")
+    topic = str(values['initialpose_topic'])
+    if topic and (' ' in topic or topic in ('/mpf/pose', str(values['image_topic']))):
+        raise ConfigError(f'initialpose_topic: expected a topic name other than /mpf/pose and '
+                          f'the image topic, got {topic!r}')
 
 
 def yaml_text(node_name: str = 'mpf_localizer') -> str:

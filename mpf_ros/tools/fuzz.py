@@ -338,6 +338,13 @@ def _same_store(a, b) -> bool:
         return False
     if not np.array_equal(a.timestamps, b.timestamps, equal_nan=True):
         return False
+    if a.frame_ids != b.frame_ids or (a.yaw is None) != (b.yaw is None) or (
+            a.yaw is not None and not np.array_equal(a.yaw, b.yaw, equal_nan=True)):
+        return False
+    if (a.thumbnails is None) != (b.thumbnails is None) or (
+            a.thumbnails is not None and not all(np.array_equal(x, y) for x, y in
+                                                 zip(a.thumbnails, b.thumbnails))):
+        return False
     if (a.positions is None) != (b.positions is None) or (
             a.positions is not None and not np.array_equal(a.positions, b.positions,
                                                            equal_nan=True)):

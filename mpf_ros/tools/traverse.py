@@ -53,31 +53,131 @@ def is_bag(path: Path) -> bool:
     return p.is_dir() and (p / 'metadata.yaml').is_file() or p.suffix in ('.mcap', '.db3')
 
 
-def iter_frames(source: Path, topic: str | None = None) -> tuple[list[str], Iterator[np.ndarray],
-                                                                 np.ndarray | None]:
+def iter_frames(source: Path, topic: str | None = None, stamp_source: str = 'header'
+                ) -> tuple[list[str], Iterator[np.ndarray], np.ndarray | None]:
     """``(names, frames, timestamps)`` of a folder of images or a rosbag2 bag."""
     source = Path(source)
     if is_bag(source):
         from mpf_ros.bags import read_bag_images
-        names, frames, stamps = read_bag_images(source, topic)
+        names, frames, stamps = read_bag_images(source, topic, stamp_source)
         return names, frames, stamps
     files = list_images(source)
     return [f.name for f in files], (load_rgb(f) for f in files), None
 
 
+def _sad_thumbnail(rgb: np.ndarray, config: ExtractorConfig) -> np.ndarray:
+    from mpf_ros.core.imageops import resize, to_grey
+    from mpf_ros.core.methods.sad import sad_descriptor
+    small = resize(to_grey(rgb), config.sad.width, config.sad.height, config.resize)
+    return sad_descriptor(small, config.sad)
+
+
 def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureExtractor | None
                       = None, metadata: Path | None = None, topic: str | None = None,
-                      label: str = 'extract') -> TemplateStore:
-    names, frames, stamps = iter_frames(source, topic)
+                      label: str = 'extract', pose_topic: str | None = None,
+                      max_pose_gap: float = 1.0, min_spacing: float | None = None,
+                      min_change: float | None = None, stamp_source: str = 'header',
+                      thumbnails: bool = False) -> TemplateStore:
+    """A map of every frame of ``source``, or of its keyframes.
+
+    ``pose_topic`` (bags): each image's pose interpolated from that topic at the image's
+    stamp (``core.poses.interpolate``); images without a pose are dropped and counted.
+    ``min_spacing`` (metres; needs poses from the bag or ``metadata``): keep a frame only once
+    the robot moved that far from the last kept one. ``min_change`` (grey levels): keep a
+    frame only when it differs that much from the last kept one (``KeyframeByChange``).
+    What was kept and why is logged and stored in ``stats['keyframes']``.
+    """
+    from collections import Counter
+    from mpf_ros.core.poses import KeyframeByChange, PoseError, interpolate, \
+        keyframes_by_distance
+    if stamp_source not in ('header', 'bag'):
+        raise MPFError(f"--stamp-source: expected 'header' or 'bag', got {stamp_source!r}")
+    if max_pose_gap is None or not max_pose_gap > 0:
+        raise MPFError(f'--max-pose-gap: expected seconds > 0, got {max_pose_gap}')
+    changer = KeyframeByChange(min_change) if min_change is not None else None
+    source = Path(source)
+    names, frames, stamps = iter_frames(source, topic, stamp_source)
+    n = len(names)
+    if n == 0:
+        raise MPFError(f'{source}: no frames to build a map from')
     extractor = extractor or FeatureExtractor(config)
-    ts, pos, kind = (stamps, None, '')
+    ts, pos, kind, yaw, frame_ids = stamps, None, '', None, None
+    dropped: Counter = Counter()
+    keep = np.ones(n, bool)
     if metadata is not None:
         ts_csv, pos, kind = read_metadata_csv(metadata, names)
         if np.isfinite(ts_csv).any():
             ts = ts_csv
-    return build_store(frames, extractor, names, timestamps=ts, positions=pos,
-                       position_kind=kind, source=str(source),
-                       progress=Progress(len(names), f'{label} {source}'))
+    if pose_topic:
+        if not is_bag(source):
+            raise PoseError(f'--pose-topic needs a bag as the source; {source} is not one '
+                            '(for an image folder, give positions with --metadata)')
+        if metadata is not None:
+            raise PoseError('--pose-topic and --metadata both give positions: choose one')
+        if stamps is None or not np.any(np.asarray(stamps) > 0):
+            raise PoseError(f'the images of {source} have no header stamps (all zero): expected '
+                            'stamped images to interpolate poses at; pass --stamp-source bag '
+                            'to use the recording time of both streams instead')
+        from mpf_ros.bags import read_bag_poses
+        track = read_bag_poses(source, pose_topic, stamp_source)
+        pos, yaw, ok, reasons = interpolate(track, stamps, max_pose_gap)
+        kind = track.kind
+        yaw = None if kind == 'latlon' else yaw
+        frame_ids = [track.frame_id] * n
+        for reason, count in reasons.items():
+            dropped[f'{reason}' + (f' (> {max_pose_gap:g} s)' if 'gap' in reason else '')] += \
+                count
+        keep &= ok
+        if not keep.any():
+            raise PoseError(f'no image of {source} has a pose: images span '
+                            f'{np.nanmin(stamps):.3f}..{np.nanmax(stamps):.3f} s, poses on '
+                            f'{pose_topic} {track.stamps[0]:.3f}..{track.stamps[-1]:.3f} s '
+                            f'({dict(reasons)})')
+        log.info('poses from %s (%s, frame %r): %d samples, %d images with a pose',
+                 pose_topic, track.source_type, track.frame_id, len(track.stamps),
+                 int(ok.sum()))
+    if min_spacing is not None:
+        if pos is None:
+            raise MPFError('--min-spacing needs poses: --pose-topic TOPIC (bags) or --metadata '
+                           'CSV with x,y or lat,lon; without poses use --min-change')
+        idx = np.flatnonzero(keep & np.isfinite(pos).all(axis=1))
+        dropped['without a position'] += int(keep.sum() - len(idx))
+        chosen = idx[keyframes_by_distance(pos[idx], kind, min_spacing)]
+        dropped[f'closer than {min_spacing:g} m to the last kept frame'] += \
+            len(idx) - len(chosen)
+        keep[:] = False
+        keep[chosen] = True
+    kept_names: list[str] = []
+    rows: list[int] = []
+    progress = Progress(n, f'{label} {source}')
+
+    def kept_frames() -> Iterator[np.ndarray]:
+        for i, rgb in enumerate(frames):
+            progress(i + 1)
+            if not keep[i]:
+                continue
+            if changer is not None and not changer.keep(_sad_thumbnail(rgb, extractor.config)):
+                dropped[f'changed less than {min_change:g} grey levels from the last kept '
+                        'frame'] += 1
+                continue
+            kept_names.append(names[i])
+            rows.append(i)
+            yield rgb
+
+    store = build_store(kept_frames(), extractor, kept_names, source=str(source),
+                        thumbnails=thumbnails)
+    r = np.asarray(rows, int)
+    store.timestamps = np.full(len(r), np.nan) if ts is None else np.asarray(ts, float)[r]
+    if pos is not None:
+        store.positions, store.position_kind = np.asarray(pos, float)[r], kind
+    store.yaw = None if yaw is None else np.asarray(yaw, float)[r]
+    store.frame_ids = None if frame_ids is None else [frame_ids[i] for i in r]
+    store.stats['keyframes'] = {'frames_read': n, 'kept': len(r),
+                                'dropped': {k: v for k, v in dropped.items() if v}}
+    store.validate()
+    why = ', '.join(f'{v} {k}' for k, v in dropped.items() if v) or 'none dropped'
+    log.info('%s: read %d frames, kept %d (%s)', label, n, len(r), why)
+    return store
 
 
 def cache_key(source: Path, config: ExtractorConfig, topic: str | None) -> str:
