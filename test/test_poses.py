@@ -259,3 +259,18 @@ def test_build_map_cli_prints_what_it_kept_and_writes_nothing_on_error(tmp_path,
     assert main(['build-map', str(bag), '-o', str(bad), '--methods', 'sad', '--pose-topic',
                  '/nope']) == 2
     assert not bad.exists() and not list(tmp_path.glob('.bad.npz*'))
+
+
+def test_debug_view_shows_query_beside_template_with_the_verdict():
+    from mpf_ros.core.debug_view import compose, decode_thumbnail
+    from mpf_ros.core.store import make_thumbnail
+    q = np.full((120, 160, 3), 200, np.uint8)
+    t = decode_thumbnail(make_thumbnail(np.full((120, 160, 3), 50, np.uint8)))
+    assert t.shape == (96, 128, 3)
+    img = compose(q, t, ['frame 3 -> template 7', 'ACCEPTED'], accepted=True)
+    assert img.shape == (240 + 18 * 2 + 8, 320 + 4 + 320, 3) and img.dtype == np.uint8
+    assert tuple(img[0, 0]) == (40, 200, 60)              # green frame: accepted
+    assert abs(int(img[100, 100, 0]) - 200) < 3           # the query on the left
+    assert abs(int(img[100, 500, 0]) - 50) < 6            # the template on the right
+    assert tuple(compose(q, None, ['x'], accepted=False)[0, 0]) == (220, 50, 40)
+    assert decode_thumbnail(b'') is None

@@ -5,6 +5,7 @@ compared frame by frame with what the offline ``evaluate`` computes for the same
 from __future__ import annotations
 
 import json
+import math
 import os
 import random
 import subprocess
@@ -312,3 +313,96 @@ def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path):
     assert t['failed'] == 0 and t['rejected'] == 0
     assert all(tr['count'] >= 3 for name, tr in rep['transitions'].items())
     assert rep['per_minute'][0]['latency_ms']['p50'] is not None
+
+
+def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp_path,
+                                                                     demo_route):
+    """Issue 8's acceptance run: a bag with images and odometry written by another tool (rosbags
+    directly) -> build-map --pose-topic /odom --min-spacing 0.5 -> the node with autostart:=true
+    publishes /mpf/pose within two template spacings of the truth for its accepted matches, the
+    debug image, and /initialpose at most once per period."""
+    from geometry_msgs.msg import PoseWithCovarianceStamped
+    from test_poses import HZ, STEP, T0, arc, write_robot_bag
+    env, node = ros_env
+    n_ref = 140  # the demo route repeats places 36-48 at 148-160 (aliasing on purpose): not here
+    write_robot_bag(tmp_path / 'drive', demo_route.reference[:n_ref])
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'build-map', str(tmp_path / 'drive'),
+                          '-o', str(tmp_path / 'map.npz'), '--methods', 'sad,hog',
+                          '--pose-topic', '/odom', '--min-spacing', '0.5'],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert f'kept {n_ref // 2} of {n_ref} frames' in out.stdout
+    from mpf_ros.core.store import TemplateStore
+    store = TemplateStore.load(tmp_path / 'map.npz')
+    assert store.n_templates == n_ref // 2 and store.yaw is not None
+    spacing = 2 * STEP
+
+    poses, debug, initial = [], [], []
+    subs = [node.create_subscription(PoseWithCovarianceStamped, '/mpf/pose', poses.append, 100),
+            node.create_subscription(Image, '/mpf/debug_image', debug.append, 10),
+            node.create_subscription(PoseWithCovarianceStamped, '/initialpose', initial.append,
+                                     10)]
+    pub = node.create_publisher(Image, '/camera/image_raw', 50)
+    proc = _start_node(env, {'map_path': tmp_path / 'map.npz', 'methods': 'sad,hog',
+                             'preset': 'robust', 'autostart': True, 'queue_size': 50,
+                             'publish_debug_image': True, 'initialpose_topic': '/initialpose',
+                             'initialpose_period': 2.0})
+    query = [k for k, p in enumerate(demo_route.query_positions) if p <= n_ref - 6]
+    try:
+        deadline = time.monotonic() + 60
+        while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        t_start = time.monotonic()
+        for k in query:
+            f = demo_route.query[k]
+            msg = Image(height=f.shape[0], width=f.shape[1], encoding='rgb8', step=f.shape[1] * 3,
+                        data=f.tobytes())
+            msg.header.stamp.sec, msg.header.frame_id = k + 1, 'camera'
+            pub.publish(msg)
+            time.sleep(0.06)
+        time.sleep(1.5)
+        duration = time.monotonic() - t_start
+    finally:
+        text = _stop(proc)
+        for s in subs:
+            node.destroy_subscription(s)
+        node.destroy_publisher(pub)
+    assert len(poses) >= 20, text[-3000:]
+    errors = []
+    for p in poses:
+        k = p.header.stamp.sec - 1
+        x, y, yaw = arc(demo_route.query_positions[k] * STEP)
+        errors.append(math.hypot(p.pose.pose.position.x - x, p.pose.pose.position.y - y))
+        assert p.header.frame_id == 'map'
+        cov = np.array(p.pose.covariance).reshape(6, 6)
+        assert cov[0, 0] == cov[1, 1] >= spacing ** 2 * 0.9 and cov[2, 2] == 1e6
+        q = p.pose.pose.orientation
+        assert abs(math.hypot(q.z, q.w) - 1.0) < 1e-6
+    errors = np.array(errors)
+    bad = [(p.header.stamp.sec - 1, round(float(e), 1)) for p, e in zip(poses, errors) if e > 2 * spacing]
+    assert not bad, (bad, len(poses))
+    assert len(debug) >= 10 and debug[-1].encoding == 'rgb8'
+    assert debug[-1].height > 240 and debug[-1].width > 2 * 160
+    assert 1 <= len(initial) <= duration / 2.0 + 1
+    assert 'poses: 70 templates, median spacing 0.52 m' in text
+
+
+def test_pose_outputs_on_a_map_without_poses_say_what_is_missing(ros_env, data):
+    env, node = ros_env
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'methods': 'sad,hog',
+                             'initialpose_topic': '/initialpose'})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60)
+        assert client.change('configure') is False and proc.poll() is None
+        ok, reason = client.set_parameter('initialpose_period', 0.0)
+        assert not ok and 'initialpose_period: expected 0.1 .. 3600' in reason
+        assert client.set_parameter('initialpose_topic', '') == (True, '')
+        assert client.change('configure') and client.state() == 'inactive'
+    finally:
+        client.close()
+        out = _stop(proc)
+    assert "initialpose_topic '/initialpose' needs a map with x, y poses" in out
+    assert 'has no positions' in out
+    assert '/mpf/pose is not published: the map has no positions; expected x, y poses' in out

@@ -1,0 +1,51 @@
+"""launch/localizer.launch.py without the launch packages (not on these machines): it compiles,
+declares the documented arguments, sets only parameters the node declares, and is installed."""
+
+from __future__ import annotations
+
+import ast
+import sys
+from pathlib import Path
+
+import pytest
+
+from mpf_ros.ros.params import BY_NAME
+
+ROOT = Path(__file__).resolve().parents[1]
+LAUNCH = ROOT / 'launch' / 'localizer.launch.py'
+
+
+def _tree():
+    return ast.parse(LAUNCH.read_text(), filename=str(LAUNCH))
+
+
+def test_launch_file_compiles_and_declares_the_documented_arguments():
+    compile(LAUNCH.read_text(), str(LAUNCH), 'exec')
+    declared = [c.args[0].value for c in ast.walk(_tree()) if isinstance(c, ast.Call)
+                and getattr(c.func, 'id', '') == 'DeclareLaunchArgument']
+    assert declared == ['map_path', 'image_topic', 'params_file', 'autostart']
+    assert "'config',\n                                           'localizer.yaml'" in \
+        LAUNCH.read_text() or "'localizer.yaml'" in LAUNCH.read_text()
+
+
+def test_every_parameter_the_launch_file_sets_is_declared_by_the_node():
+    keys = [k.value for d in ast.walk(_tree()) if isinstance(d, ast.Dict) for k in d.keys
+            if isinstance(k, ast.Constant)]
+    assert keys == ['map_path', 'image_topic', 'autostart']
+    assert all(k in BY_NAME for k in keys)
+    node = next(c for c in ast.walk(_tree()) if isinstance(c, ast.Call)
+                and getattr(c.func, 'id', '') == 'Node')
+    kw = {k.arg: k.value.value for k in node.keywords if isinstance(k.value, ast.Constant)}
+    assert kw['package'] == 'mpf_ros' and kw['executable'] == 'localizer'
+    # the name the parameter file is keyed by (config/localizer.yaml: "mpf_localizer:")
+    assert kw['name'] == 'mpf_localizer'
+    assert (ROOT / 'config' / 'localizer.yaml').read_text().startswith('mpf_localizer:\n')
+
+
+def test_the_install_places_the_launch_file():
+    setup = (ROOT / 'setup.py').read_text()
+    assert "('share/' + package_name + '/launch', ['launch/localizer.launch.py'])" in setup
+    installed = Path(sys.prefix) / 'share' / 'mpf_ros' / 'launch' / 'localizer.launch.py'
+    if not (Path(sys.prefix) / 'share' / 'mpf_ros').is_dir():
+        pytest.skip('mpf_ros is not installed into this Python (scripts/setup_venv.sh)')
+    assert installed.read_text() == LAUNCH.read_text()
