@@ -274,3 +274,25 @@ def test_debug_view_shows_query_beside_template_with_the_verdict():
     assert abs(int(img[100, 500, 0]) - 50) < 6            # the template on the right
     assert tuple(compose(q, None, ['x'], accepted=False)[0, 0]) == (220, 50, 40)
     assert decode_thumbnail(b'') is None
+
+
+def test_keyframe_ground_truth_follows_the_kept_frames():
+    from mpf_ros.core.metrics import GroundTruth
+    from mpf_ros.core.speeds import keyframe_ground_truth
+    # frames 0..9; kept 0, 3, 4, 8: template 1 stands for frames 3 (and nothing else), 2 for
+    # 4-7, 3 for 8-9
+    gt = GroundTruth([frozenset({5, 6}), frozenset({0}), frozenset({2, 3}), frozenset()])
+    out = keyframe_ground_truth(gt, [0, 3, 4, 8], 10)
+    assert out.sets == [frozenset({2}), frozenset({0}), frozenset({0, 1}), frozenset()]
+
+
+def test_evaluate_reference_min_change_refuses_bad_values():
+    import argparse
+    from mpf_ros.tools import speed_protocol
+    args = argparse.Namespace(query_stride=1, reference_stride=2, speed_profile=None,
+                              reference_min_change=4.0)
+    with pytest.raises(MPFError, match='choose one'):
+        speed_protocol.validate(args)
+    args.reference_stride, args.reference_min_change = 1, -3.0
+    with pytest.raises(MPFError, match='--min-change: expected grey levels 0..255'):
+        speed_protocol.validate(args)

@@ -103,6 +103,16 @@ def reference_stride_ground_truth(gt: GroundTruth, k: int, n_ref: int) -> Ground
     return GroundTruth(out)
 
 
+def keyframe_ground_truth(gt: GroundTruth, rows, n_ref: int) -> GroundTruth:
+    """Ground truth against a map of the reference frames ``rows`` (increasing) of ``n_ref``:
+    kept template ``j`` stands for the frames it replaced, ``rows[j]`` up to the next kept
+    one, so a query is right on ``j`` when one of those frames is right."""
+    rows = np.asarray(rows, int)
+    owner = np.searchsorted(rows, np.arange(n_ref), side='right') - 1  # frame -> template
+    return GroundTruth([frozenset(int(owner[r]) for r in s if 0 <= r < n_ref and owner[r] >= 0)
+                        for s in gt.sets])
+
+
 def check_stride(name: str, value) -> int:
     """A stride from the command line or a parameter: an integer >= 1, else ``ConfigError``."""
     try:

@@ -149,7 +149,9 @@ class LocalizerNode(LifecycleNode):
             return TransitionCallbackReturn.FAILURE
         self._store, self._localizer = store, loc
         self._pose_model = pose_model_
-        self._match_pub = self.create_lifecycle_publisher(Match, '/mpf/match', 10)
+        # 50 deep (2.5 s at 20 Hz): a subscriber that falls behind for a moment still gets
+        # every match (the soak lost 2 of 11836 with 10, the writer overwriting them)
+        self._match_pub = self.create_lifecycle_publisher(Match, '/mpf/match', 50)
         if pose_model_ is not None and values['publish_pose']:
             self._pose_pub = self.create_lifecycle_publisher(PoseWithCovarianceStamped,
                                                              '/mpf/pose', 10)

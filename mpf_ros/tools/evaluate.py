@@ -208,7 +208,7 @@ def main(args) -> int:
     cache = Path(args.cache) if args.cache else None
     ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
     query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query')
-    schedule = speed_protocol.schedule_for(args, query.n_templates)
+    schedule = speed_protocol.schedule_for(args, query.n_templates, query)
     gt = load_ground_truth(args, ref, query)
     query_source = None if is_store(Path(args.query)) else Path(args.query)
     ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic,

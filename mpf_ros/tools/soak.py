@@ -263,7 +263,7 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
             transition('deactivate')
             streamer.stop()
             streamer.join(5.0)
-            time.sleep(0.5)
+            time.sleep(2.0)  # the last matches still on their way
             close_minute(time.monotonic())
             rss_end = _rss_mb(proc.pid)
             transition('cleanup')
@@ -286,6 +286,15 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
                           f'{total["answered"]} matches arrived')
     if total['failed']:
         violations.append(f'{total["failed"]} frames failed with internal errors')
+    # per activation: the node's processed count (its k-th deactivate line) against the
+    # matches that arrived for frames sent in that activation
+    per_epoch = [int(m.group(1)) for m in (_DEACTIVATED.search(x) for x in lines) if m]
+    arrived = np.zeros(len(epoch_map) + 2, int)
+    for _, stamp, *_ in matches:
+        if stamp in streamer.sent:
+            arrived[streamer.sent[stamp][1]] += 1
+    short = [{'activation': k + 1, 'processed': p, 'arrived': int(arrived[k + 1])}
+             for k, p in enumerate(per_epoch) if k + 1 < len(arrived) and arrived[k + 1] != p]
     lat_all = [(t - streamer.sent[s][0]) * 1000.0 for t, s, *_ in matches if s in streamer.sent]
     tr = {}
     for t in transitions:
@@ -299,6 +308,7 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
         'transitions': {k: {'count': len(v), 'max_s': max(v), 'median_s': float(np.median(v))}
                         for k, v in tr.items()},
         'matches_checked': len(matches), 'node_alive_at_end': alive, 'violations': violations,
+        'activations_with_missing_matches': short,
     }
 
 

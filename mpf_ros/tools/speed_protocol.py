@@ -26,6 +26,12 @@ def add_arguments(p) -> None:
                    "'matches' frames are then indices into the strided traverse")
     p.add_argument('--reference-stride', type=int, default=1, help='build the map from every '
                    'K-th reference frame (the robot K times slower than during mapping)')
+    p.add_argument('--reference-min-change', type=float, metavar='GREY_LEVELS',
+                   help="build the map of keyframes only, as build-map --min-change does "
+                   '(needs the sad method); the ground truth follows')
+    p.add_argument('--query-min-change', type=float, metavar='GREY_LEVELS',
+                   help='drop query frames that changed less than this from the last kept one '
+                   '(a robot that does not stop where the mapping run stopped)')
     p.add_argument('--speed-profile', choices=sorted(PROFILES), help='a named, deterministic '
                    'speed profile mixing strides 1-3, half speed and stops (frames repeated '
                    'with sensor noise); see mpf_ros/core/speeds.py')
@@ -34,6 +40,8 @@ def add_arguments(p) -> None:
 def describe(args) -> dict:
     return {'query_stride': int(args.query_stride),
             'reference_stride': int(args.reference_stride),
+            'reference_min_change': getattr(args, 'reference_min_change', None),
+            'query_min_change': getattr(args, 'query_min_change', None),
             'speed_profile': getattr(args, 'speed_profile', None)}
 
 
@@ -42,6 +50,20 @@ def validate(args) -> None:
     from mpf_ros.core.speeds import PROFILES
     qs = check_stride('--query-stride', args.query_stride)
     check_stride('--reference-stride', args.reference_stride)
+    qmc = getattr(args, 'query_min_change', None)
+    if qmc is not None:
+        from mpf_ros.core.poses import KeyframeByChange
+        KeyframeByChange(qmc)
+        if qs != 1 or getattr(args, 'speed_profile', None):
+            raise MPFError('--query-min-change sets the query frames itself: give it without '
+                           '--query-stride and --speed-profile')
+    mc = getattr(args, 'reference_min_change', None)
+    if mc is not None:
+        from mpf_ros.core.poses import KeyframeByChange
+        KeyframeByChange(mc)  # the range check
+        if args.reference_stride != 1:
+            raise MPFError('--reference-min-change and --reference-stride both thin the map: '
+                           'choose one')
     name = getattr(args, 'speed_profile', None)
     if name:
         if name not in PROFILES:
@@ -51,8 +73,18 @@ def validate(args) -> None:
                            '--query-stride')
 
 
-def schedule_for(args, n_query: int) -> QuerySchedule:
+def schedule_for(args, n_query: int, query: TemplateStore | None = None) -> QuerySchedule:
     validate(args)
+    qmc = getattr(args, 'query_min_change', None)
+    if qmc is not None:
+        from mpf_ros.core.poses import KeyframeByChange
+        if query is None or 'sad' not in query.descriptors:
+            raise MPFError('--query-min-change measures change on the SAD thumbnails: add sad '
+                           'to --methods')
+        changer = KeyframeByChange(qmc)
+        rows = np.array([i for i, d in enumerate(query.descriptors['sad']) if changer.keep(d)])
+        log.info('--query-min-change %g: kept %d of %d query frames', qmc, len(rows), n_query)
+        return QuerySchedule(rows.astype(int), np.zeros(len(rows), bool), f'query-min-change-{qmc:g}')
     if getattr(args, 'speed_profile', None):
         return profile(args.speed_profile, n_query)
     return query_stride(n_query, int(args.query_stride))
@@ -83,10 +115,23 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
     copies (logged)."""
     k_ref = check_stride('--reference-stride', args.reference_stride)
     if schedule is None:
-        schedule = schedule_for(args, query.n_templates)
+        schedule = schedule_for(args, query.n_templates, query)
     if k_ref > 1:
         gt = reference_stride_ground_truth(gt, k_ref, ref.n_templates)
         ref = ref.subset(slice(None, None, k_ref))
+    min_change = getattr(args, 'reference_min_change', None)
+    if min_change is not None:
+        from mpf_ros.core.poses import KeyframeByChange
+        from mpf_ros.core.speeds import keyframe_ground_truth
+        if 'sad' not in ref.descriptors:
+            raise MPFError('--reference-min-change measures change on the SAD thumbnails: add '
+                           'sad to --methods')
+        changer = KeyframeByChange(min_change)
+        rows = [i for i, d in enumerate(ref.descriptors['sad']) if changer.keep(d)]
+        log.info('--reference-min-change %g: kept %d of %d reference frames', min_change,
+                 len(rows), ref.n_templates)
+        gt = keyframe_ground_truth(gt, rows, ref.n_templates)
+        ref = ref.subset(np.asarray(rows, int))
     gt = schedule_ground_truth(gt, schedule)
     identity = len(schedule) == query.n_templates and \
         np.array_equal(schedule.source, np.arange(query.n_templates))
