@@ -8,6 +8,7 @@
   <maintainer email="mpf_ros@example.com">mpf_ros maintainers</maintainer>
   <license>Apache-2.0</license>
 
+  <exec_depend>mpf_ros_msgs</exec_depend>
   <exec_depend>rclpy</exec_depend>
   <exec_depend>std_msgs</exec_depend>
   <exec_depend>sensor_msgs</exec_depend>
