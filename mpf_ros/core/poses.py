@@ -165,6 +165,12 @@ class KeyframeByChange:
             return True
         return False
 
+    @classmethod
+    def select(cls, sad_descriptors, min_change: float) -> np.ndarray:
+        """The rows of a whole traverse's SAD descriptors that ``keep`` would keep."""
+        changer = cls(min_change)
+        return np.array([i for i, d in enumerate(sad_descriptors) if changer.keep(d)], int)
+
 
 def local_spacing(position: np.ndarray, kind: str, index: int) -> float:
     """Mean metric distance from template ``index`` to its neighbours (NaN if none known)."""

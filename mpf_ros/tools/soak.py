@@ -153,7 +153,11 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
         log.warning('the two maps share template names: a match after a swap cannot always be '
                     'told apart by name; the index range is still checked')
 
-    proc = start_localizer({'map_path': maps['A'], 'image_topic': topic or '/camera/image_raw',
+    from rosbags.rosbag2 import Reader
+    from mpf_ros.bags import image_connections
+    with Reader(Path(bag)) as reader:  # the bag's image topic (refused clearly if ambiguous)
+        topic = image_connections(reader, topic)[0].topic
+    proc = start_localizer({'map_path': maps['A'], 'image_topic': topic,
                             'methods': ','.join(methods), 'preset': preset, 'queue_size': 2},
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

@@ -81,10 +81,9 @@ def schedule_for(args, n_query: int, query: TemplateStore | None = None) -> Quer
         if query is None or 'sad' not in query.descriptors:
             raise MPFError('--query-min-change measures change on the SAD thumbnails: add sad '
                            'to --methods')
-        changer = KeyframeByChange(qmc)
-        rows = np.array([i for i, d in enumerate(query.descriptors['sad']) if changer.keep(d)])
+        rows = KeyframeByChange.select(query.descriptors['sad'], qmc)
         log.info('--query-min-change %g: kept %d of %d query frames', qmc, len(rows), n_query)
-        return QuerySchedule(rows.astype(int), np.zeros(len(rows), bool), f'query-min-change-{qmc:g}')
+        return QuerySchedule(rows, np.zeros(len(rows), bool), f'query-min-change-{qmc:g}')
     if getattr(args, 'speed_profile', None):
         return profile(args.speed_profile, n_query)
     return query_stride(n_query, int(args.query_stride))
@@ -126,12 +125,11 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
         if 'sad' not in ref.descriptors:
             raise MPFError('--reference-min-change measures change on the SAD thumbnails: add '
                            'sad to --methods')
-        changer = KeyframeByChange(min_change)
-        rows = [i for i, d in enumerate(ref.descriptors['sad']) if changer.keep(d)]
+        rows = KeyframeByChange.select(ref.descriptors['sad'], min_change)
         log.info('--reference-min-change %g: kept %d of %d reference frames', min_change,
                  len(rows), ref.n_templates)
         gt = keyframe_ground_truth(gt, rows, ref.n_templates)
-        ref = ref.subset(np.asarray(rows, int))
+        ref = ref.subset(rows)
     gt = schedule_ground_truth(gt, schedule)
     identity = len(schedule) == query.n_templates and \
         np.array_equal(schedule.source, np.arange(query.n_templates))
