@@ -18,7 +18,7 @@ def _build_map(args) -> int:
                               label='build-map', pose_topic=args.pose_topic,
                               max_pose_gap=args.max_pose_gap, min_spacing=args.min_spacing,
                               min_change=args.min_change, stamp_source=args.stamp_source,
-                              thumbnails=not args.no_thumbnails)
+                              thumbnails=not args.no_thumbnails, cluster=args.cluster)
     store.save(Path(args.output))
     kf = store.stats.get('keyframes', {})
     why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
@@ -80,6 +80,10 @@ def build_parser() -> argparse.ArgumentParser:
                    'from the last kept one by this mean absolute difference (0-255)')
     p.add_argument('--stamp-source', choices=['header', 'bag'], default='header',
                    help='image and pose times: header stamps (default) or recording times')
+    p.add_argument('--cluster', metavar='ADDRESS|local:N',
+                   help='extract on a Dask cluster: a scheduler address (tcp://host:8786) or '
+                   'local:N for N local worker processes; the map is the same (byte for byte '
+                   'with SOURCE_DATE_EPOCH set)')
     p.add_argument('--no-thumbnails', action='store_true',
                    help='do not store the small JPEG of each template used by the debug image')
     p.set_defaults(func=_build_map)

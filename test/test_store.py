@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import time
 import zipfile
 
 import numpy as np
@@ -114,7 +115,7 @@ def test_failed_save_keeps_previous_map(tmp_path, monkeypatch):
 
     def boom(*a, **k):
         raise OSError('disk full')
-    monkeypatch.setattr(np, 'savez', boom)
+    monkeypatch.setattr(np.lib.format, 'write_array', boom)  # fails mid-write
     with pytest.raises(OSError):
         _store(n=5).save(p)
     assert p.read_bytes() == before
@@ -156,3 +157,20 @@ def test_a_map_needs_one_camera_geometry(extractor_sad_only):
 def extractor_sad_only():
     from mpf_ros.core.extractor import FeatureExtractor
     return FeatureExtractor(ExtractorConfig(methods='sad'))
+
+
+def test_same_content_gives_the_same_bytes(tmp_path, monkeypatch):
+    """Reproducible maps: zip members are dated 1980-01-01 and SOURCE_DATE_EPOCH sets the
+    creation time, so two builds of the same input are byte-identical."""
+    monkeypatch.setenv('SOURCE_DATE_EPOCH', '1700000000')
+    a, b = _store(), _store()
+    assert a.created == 1_700_000_000.0
+    a.save(tmp_path / 'a.npz')
+    time.sleep(1.1)
+    b.save(tmp_path / 'b.npz')
+    assert (tmp_path / 'a.npz').read_bytes() == (tmp_path / 'b.npz').read_bytes()
+    loaded = TemplateStore.load(tmp_path / 'a.npz')
+    assert np.array_equal(loaded.descriptors['sad'], a.descriptors['sad'])
+    monkeypatch.setenv('SOURCE_DATE_EPOCH', 'yesterday')
+    with pytest.raises(MapFormatError, match='SOURCE_DATE_EPOCH'):
+        _store()

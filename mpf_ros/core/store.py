@@ -49,6 +49,31 @@ ASPECT_TOLERANCE = 0.05
 _DTYPES = {'sad': np.uint8, 'hog': np.float32, 'cnn': np.float32, 'cnnd': np.int16}
 
 
+def _write_npz(f, arrays: Mapping[str, np.ndarray]) -> None:
+    """What ``np.savez`` writes (an uncompressed zip of ``.npy`` members, which ``np.load``
+    reads), with every member dated 1980-01-01: the same map content gives the same bytes,
+    whenever and wherever it is written (``np.savez`` stamps members with the wall clock)."""
+    with zipfile.ZipFile(f, 'w', compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, a in arrays.items():
+            info = zipfile.ZipInfo(f'{name}.npy', date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_STORED
+            with zf.open(info, 'w', force_zip64=True) as member:
+                np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
+
+
+def build_time() -> float:
+    """The ``created`` time of a new map: ``SOURCE_DATE_EPOCH`` when set (the reproducible
+    builds convention: then a map's bytes depend only on its inputs), else now."""
+    env = os.environ.get('SOURCE_DATE_EPOCH')
+    if env:
+        try:
+            return float(int(env))
+        except ValueError as err:
+            raise MapFormatError(f'SOURCE_DATE_EPOCH: expected integer seconds, got {env!r}') \
+                from err
+    return time.time()
+
+
 def _sha(a: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
 
@@ -65,7 +90,7 @@ class TemplateStore:
     positions: np.ndarray | None = None
     position_kind: str = ''
     source: str = ''
-    created: float = field(default_factory=time.time)
+    created: float = field(default_factory=build_time)
     stats: dict[str, Any] = field(default_factory=dict)
     frame_size: tuple[int, int] | None = None  # (width, height) of the reference frames
     yaw: np.ndarray | None = None               # (N,) radians, maps with poses
@@ -230,7 +255,7 @@ class TemplateStore:
         fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
         try:
             with os.fdopen(fd, 'wb') as f:
-                np.savez(f, allow_pickle=False, **arrays)
+                _write_npz(f, arrays)
                 f.flush()
                 os.fsync(f.fileno())
             os.replace(tmp, path)
@@ -376,9 +401,13 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
     the last frame."""
     per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
     thumbs: list[bytes] = []
-    spent = 0.0
     frame_size = None
-    for i, rgb in enumerate(frames):
+    t0 = time.perf_counter()
+    # extractors with an ``extract_stream`` (the cluster one) extract many frames at a time,
+    # elsewhere, and hand them back in order
+    stream = extractor.extract_stream(frames) if hasattr(extractor, 'extract_stream') else \
+        ((rgb, extractor.extract(rgb)) for rgb in frames)
+    for i, (rgb, desc) in enumerate(stream):
         h, w = np.asarray(rgb).shape[:2]
         if frame_size is None:
             frame_size = (int(w), int(h))
@@ -387,15 +416,13 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
             raise MapFormatError(
                 f'frame {names_i} is {w}x{h} but the traverse started with '
                 f'{frame_size[0]}x{frame_size[1]} frames: one map needs one camera geometry')
-        t0 = time.perf_counter()
-        desc = extractor.extract(rgb)
-        spent += time.perf_counter() - t0
         for m in per_method:
             per_method[m].append(desc[m])
         if thumbnails:
             thumbs.append(make_thumbnail(np.asarray(rgb)))
         if progress is not None:
             progress(i + 1)
+    spent = time.perf_counter() - t0
     n = len(per_method[extractor.config.methods[0]])
     if n != len(names):
         raise MapFormatError(f'{n} frames but {len(names)} names')
@@ -404,7 +431,9 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
         descriptors={m: np.stack(v) for m, v in per_method.items()}, names=list(names),
         timestamps=np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, float),
         positions=positions, position_kind=position_kind, source=source,
-        stats={'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size,
+        # a timing would make two builds of the same input differ: not in reproducible ones
+        stats={} if os.environ.get('SOURCE_DATE_EPOCH') else
+        {'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size,
         yaw=None if yaw is None else np.asarray(yaw, float),
         frame_ids=None if frame_ids is None else [str(f) for f in frame_ids],
         thumbnails=pack_thumbnails(thumbs) if thumbnails else None)

@@ -77,7 +77,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
                       label: str = 'extract', pose_topic: str | None = None,
                       max_pose_gap: float = 1.0, min_spacing: float | None = None,
                       min_change: float | None = None, stamp_source: str = 'header',
-                      thumbnails: bool = False) -> TemplateStore:
+                      thumbnails: bool = False, cluster: str | None = None) -> TemplateStore:
     """A map of every frame of ``source``, or of its keyframes.
 
     ``pose_topic`` (bags): each image's pose interpolated from that topic at the image's
@@ -86,6 +86,8 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     the robot moved that far from the last kept one. ``min_change`` (grey levels): keep a
     frame only when it differs that much from the last kept one (``KeyframeByChange``).
     What was kept and why is logged and stored in ``stats['keyframes']``.
+    ``cluster`` (``'local:N'`` or a Dask scheduler address): the descriptors are extracted on
+    that cluster's workers (``tools/cluster.py``); the map is the same.
     """
     from collections import Counter
     from mpf_ros.core.poses import KeyframeByChange, PoseError, interpolate, \
@@ -95,6 +97,9 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     if max_pose_gap is None or not max_pose_gap > 0:
         raise MPFError(f'--max-pose-gap: expected seconds > 0, got {max_pose_gap}')
     changer = KeyframeByChange(min_change) if min_change is not None else None
+    if cluster:
+        from mpf_ros.tools.cluster import parse_cluster
+        parse_cluster(cluster)  # refuse a bad value before reading anything
     source = Path(source)
     names, frames, stamps = iter_frames(source, topic, stamp_source)
     n = len(names)
@@ -164,8 +169,14 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
             rows.append(i)
             yield rgb
 
-    store = build_store(kept_frames(), extractor, kept_names, source=str(source),
-                        thumbnails=thumbnails)
+    if cluster:
+        from mpf_ros.tools.cluster import ClusterExtractor, connect
+        with connect(cluster) as client:
+            store = build_store(kept_frames(), ClusterExtractor(extractor, client), kept_names,
+                                source=str(source), thumbnails=thumbnails)
+    else:
+        store = build_store(kept_frames(), extractor, kept_names, source=str(source),
+                            thumbnails=thumbnails)
     r = np.asarray(rows, int)
     store.timestamps = np.full(len(r), np.nan) if ts is None else np.asarray(ts, float)[r]
     if pos is not None:

@@ -11,7 +11,6 @@ scikit-image; this vectorised version is about ten times faster.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 
 from mpf_ros.core.config import HOGConfig
@@ -26,7 +25,10 @@ def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
     g_col = np.zeros_like(img)
     g_row[1:-1, :] = img[2:, :] - img[:-2, :]
     g_col[:, 1:-1] = img[:, 2:] - img[:, :-2]
-    mag = cv2.magnitude(g_col, g_row)
+    # np.hypot, not cv2.magnitude: OpenCV's result changes in the last bit with the number
+    # of threads of the process (its SIMD chunks move), which made a map built with one torch
+    # thread count differ from the same map built with another (found by the cluster build)
+    mag = np.hypot(g_col, g_row)
     ori = np.arctan2(g_row, g_col)
     ori *= np.float32(180.0 / np.pi)
     ori[ori < 0] += np.float32(180.0)

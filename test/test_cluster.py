@@ -1,0 +1,37 @@
+"""Map builds on a Dask cluster (issue 10, fourth part): a local 2-worker cluster gives the
+single-process map byte for byte, and bad cluster values are refused before any work."""
+
+from __future__ import annotations
+
+import pytest
+
+pytest.importorskip('distributed')
+
+from mpf_ros.cli import main  # noqa: E402
+from mpf_ros.core.errors import ConfigError  # noqa: E402
+from mpf_ros.tools.cluster import parse_cluster  # noqa: E402
+
+
+def test_local_two_worker_cluster_builds_the_same_map_byte_for_byte(tmp_path, demo_route,
+                                                                    monkeypatch):
+    import cv2
+    monkeypatch.setenv('SOURCE_DATE_EPOCH', '1700000000')
+    (tmp_path / 'ref').mkdir()
+    for i, f in enumerate(demo_route.reference[:24]):
+        cv2.imwrite(str(tmp_path / 'ref' / f'{i:03d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    single, clustered = tmp_path / 'single.npz', tmp_path / 'cluster.npz'
+    assert main(['build-map', str(tmp_path / 'ref'), '-o', str(single)]) == 0
+    assert main(['build-map', str(tmp_path / 'ref'), '-o', str(clustered), '--cluster',
+                 'local:2']) == 0
+    assert single.read_bytes() == clustered.read_bytes()
+
+
+def test_bad_cluster_values_are_refused(tmp_path, capsys):
+    for bad in ('local:0', 'local:x', '', 'tcp://a b'):
+        with pytest.raises(ConfigError, match='--cluster'):
+            parse_cluster(bad)
+    assert parse_cluster('local:3') == ('local', 3)
+    assert parse_cluster('tcp://10.0.0.5:8786') == ('address', 'tcp://10.0.0.5:8786')
+    assert main(['build-map', str(tmp_path), '-o', str(tmp_path / 'm.npz'), '--cluster',
+                 'local:0']) == 2
+    assert 'local:N' in capsys.readouterr().err
