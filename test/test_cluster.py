@@ -35,3 +35,21 @@ def test_bad_cluster_values_are_refused(tmp_path, capsys):
     assert main(['build-map', str(tmp_path), '-o', str(tmp_path / 'm.npz'), '--cluster',
                  'local:0']) == 2
     assert 'local:N' in capsys.readouterr().err
+
+
+def test_sweep_on_a_local_cluster_gives_the_same_rows(tmp_path):
+    import json
+    from pathlib import Path
+    data = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
+    if not (data / 'corridor').is_dir():
+        pytest.skip('../shared/data/corridor is not here')
+    args = ['sweep', '--data', str(data), '--datasets', 'corridor', '--speeds',
+            'stride 1,profile mixed', '--presets', 'paper,robust', '--cache',
+            str(tmp_path / 'cache')]
+    assert main(args + ['--json', str(tmp_path / 'one.json')]) == 0
+    assert main(args + ['--cluster', 'local:2', '--json', str(tmp_path / 'two.json')]) == 0
+
+    def rows(name):
+        return [{k: v for k, v in r.items() if k != 'engine_ms'}
+                for r in json.loads((tmp_path / name).read_text())['rows']]
+    assert rows('one.json') == rows('two.json') and len(rows('one.json')) == 8

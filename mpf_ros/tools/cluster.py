@@ -53,6 +53,7 @@ def parse_cluster(spec: str) -> tuple[str, int | str]:
 def connect(spec: str):
     """A ``distributed.Client`` for ``spec``; a local cluster is shut down on exit."""
     kind, value = parse_cluster(spec)
+    logging.getLogger('distributed').setLevel(logging.WARNING)  # its INFO lines are noise here
     try:
         from distributed import Client, LocalCluster
     except ImportError as err:  # pragma: no cover - pinned in requirements.txt

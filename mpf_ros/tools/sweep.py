@@ -57,31 +57,71 @@ def transpose(gt: GroundTruth, n_ref: int) -> GroundTruth:
     return GroundTruth([frozenset(s) for s in sets])
 
 
-def cases(args):
-    """Yield ``(dataset, direction, speed, distances, ground truth)`` for every cell."""
-    from mpf_ros.core.extractor import FeatureExtractor
-    from mpf_ros.tools import speed_protocol
+_PAIRS: dict = {}       # (data, cache, dataset) -> (a, b, ground truth a->b), per process
+_EXTRACTOR: list = []   # the feature extractor of this process, built when first needed
+
+
+def _pair(data: Path, cache: Path, name: str):
     from mpf_ros.tools.traverse import extractor_config, load_or_build
-    data = Path(args.data)
-    ecfg = extractor_config()
-    cache = Path(args.cache)
-    extractor = None
-    for name in args.datasets:
+    key = (str(data), str(cache), name)
+    if key not in _PAIRS:
         a_dir, b_dir, gt_file = DATASETS[name]
+        ecfg = extractor_config()
         a = load_or_build(data / a_dir, ecfg, None, cache, label='reference')
         b = load_or_build(data / b_dir, ecfg, None, cache, label='query')
-        gt_ab = GroundTruth.from_csv(data / gt_file, b.n_templates)
-        directions = [('forward', a, b, data / b_dir, gt_ab),
-                      ('reverse', b, a, data / a_dir, transpose(gt_ab, a.n_templates))]
-        for direction, ref, query, source, gt in directions:
-            for speed in args.speeds:
-                qs, rs, prof = SPEEDS[speed]
-                ns = argparse.Namespace(query_stride=qs, reference_stride=rs, speed_profile=prof)
-                if extractor is None and prof is not None:
-                    extractor = FeatureExtractor(ecfg)
-                r2, q2, g2 = speed_protocol.apply(ref, query, gt, ns, source,
-                                                  extractor=extractor)
-                yield name, direction, speed, query_distances(r2, q2), g2
+        _PAIRS[key] = (a, b, GroundTruth.from_csv(data / gt_file, b.n_templates))
+    return _PAIRS[key]
+
+
+def cell_specs(args) -> list[tuple[str, str, str]]:
+    """Every ``(dataset, direction, speed)`` cell of the sweep, in the order it prints."""
+    return [(name, direction, speed) for name in args.datasets
+            for direction in ('forward', 'reverse') for speed in args.speeds]
+
+
+def cell_case(spec, data: Path, cache: Path):
+    """The distances and ground truth of one cell (what ``evaluate`` with the cell's flags
+    computes)."""
+    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.tools import speed_protocol
+    from mpf_ros.tools.traverse import extractor_config
+    name, direction, speed = spec
+    a, b, gt_ab = _pair(Path(data), Path(cache), name)
+    a_dir, b_dir, _ = DATASETS[name]
+    if direction == 'forward':
+        ref, query, source, gt = a, b, Path(data) / b_dir, gt_ab
+    else:
+        ref, query, source, gt = b, a, Path(data) / a_dir, transpose(gt_ab, a.n_templates)
+    qs, rs, prof = SPEEDS[speed]
+    ns = argparse.Namespace(query_stride=qs, reference_stride=rs, speed_profile=prof)
+    if prof is not None and not _EXTRACTOR:
+        _EXTRACTOR.append(FeatureExtractor(extractor_config()))
+    r2, q2, g2 = speed_protocol.apply(ref, query, gt, ns, source,
+                                      extractor=_EXTRACTOR[0] if _EXTRACTOR else None)
+    return query_distances(r2, q2), g2
+
+
+def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -> list:
+    """One cell for every preset: ``[(row, (finals, correct, n_pos) or None), ...]``. Runs in
+    this process or on a cluster worker."""
+    name, direction, speed = spec
+    dist, gt = cell_case(spec, Path(data), Path(cache))
+    out = []
+    for preset in presets:
+        cfg = engine_config_from_preset(preset)
+        keep = calibrate and preset == 'robust'
+        results, finals, ms = run_engine(dist, cfg, keep)
+        s = report(results, gt, 'standard', pr_score(cfg))
+        row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
+               'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
+               'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS}}
+        extra = None
+        if keep:
+            correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
+            n_pos = sum(gt.has_match(i) for i in range(len(results)))
+            extra = (finals, correct, n_pos)
+        out.append((row, extra))
+    return out
 
 
 def run_engine(distances, cfg, keep_finals: bool = False):
@@ -163,28 +203,38 @@ def main(args) -> int:
         if bad:
             raise MPFError(f'{kind}: unknown {bad}; expected a subset of {list(known)}')
     presets = args.presets.split(',')
-    cfgs = {p: engine_config_from_preset(p) for p in presets}
+    for p in presets:
+        engine_config_from_preset(p)  # refuse an unknown preset before any work
     rows, collected = [], {}
     print('| dataset | direction | speed | preset | R@1 | R@100%P | P accepted | R accepted | '
           'accepted (wrong) | engine ms |')
     print('|---|---|---|---|---|---|---|---|---|---|')
-    for name, direction, speed, dist, gt in cases(args):
-        for preset, cfg in cfgs.items():
-            keep = args.calibrate and preset == 'robust'
-            results, finals, ms = run_engine(dist, cfg, keep)
-            s = report(results, gt, 'standard', pr_score(cfg))
-            row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
-                   'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
-                   'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS}}
+    specs = cell_specs(args)
+    common = (str(args.data), str(args.cache), presets, bool(args.calibrate))
+
+    def show(cell) -> None:
+        for row, extra in cell:
             rows.append(row)
-            print(f'| {name} | {direction} | {speed} | {preset} | {s["recall_at_1"]:.2f} | '
-                  f'{s["recall_at_100p"]:.2f} | {s["precision_at_threshold"]:.3f} | '
-                  f'{s["recall_at_threshold"]:.2f} | {s["n_accepted"]} '
-                  f'({s["n_accepted_wrong"]}) | {ms:.2f} |', flush=True)
-            if keep:
-                correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
-                n_pos = sum(gt.has_match(i) for i in range(len(results)))
-                collected[(name, direction, speed)] = (finals, correct, n_pos)
+            print(f'| {row["dataset"]} | {row["direction"]} | {row["speed"]} | {row["preset"]} '
+                  f'| {row["recall_at_1"]:.2f} | {row["recall_at_100p"]:.2f} | '
+                  f'{row["precision_at_threshold"]:.3f} | {row["recall_at_threshold"]:.2f} | '
+                  f'{row["n_accepted"]} ({row["n_accepted_wrong"]}) | {row["engine_ms"]:.2f} |',
+                  flush=True)
+            if extra is not None:
+                collected[(row['dataset'], row['direction'], row['speed'])] = extra
+
+    if getattr(args, 'cluster', None):
+        from mpf_ros.tools.cluster import connect, parse_cluster
+        parse_cluster(args.cluster)
+        # the workers read --data and --cache at these paths (a shared file system)
+        with connect(args.cluster) as client:
+            futures = client.map(run_cell, specs, *[[c] * len(specs) for c in common],
+                                 pure=False)
+            for f in futures:  # in order, whatever order they finish in
+                show(f.result())
+    else:
+        for spec in specs:
+            show(run_cell(spec, *common))
     out = {'rows': rows}
     if args.calibrate:
         out['calibration'] = calibrate(collected, args)
@@ -206,4 +256,7 @@ def add_arguments(p) -> None:
     p.add_argument('--temperatures', default='0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.6',
                    help='candidate temperatures for --calibrate')
     p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
+    p.add_argument('--cluster', metavar='ADDRESS|local:N',
+                   help='run the cells on a Dask cluster (a scheduler address or local:N); '
+                   'the workers must read --data and --cache at the same paths')
     p.add_argument('--json', type=Path)
