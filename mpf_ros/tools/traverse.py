@@ -187,7 +187,8 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
                                 'dropped': {k: v for k, v in dropped.items() if v}}
     store.validate()
     why = ', '.join(f'{v} {k}' for k, v in dropped.items() if v) or 'none dropped'
-    log.info('%s: read %d frames, kept %d (%s)', label, n, len(r), why)
+    (log.info if dropped else log.debug)('%s: read %d frames, kept %d (%s)', label, n, len(r),
+                                         why)
     return store
 
 
