@@ -174,3 +174,17 @@ def test_same_content_gives_the_same_bytes(tmp_path, monkeypatch):
     monkeypatch.setenv('SOURCE_DATE_EPOCH', 'yesterday')
     with pytest.raises(MapFormatError, match='SOURCE_DATE_EPOCH'):
         _store()
+
+
+def test_a_corrupted_npy_header_is_a_format_error(tmp_path):
+    """Found by `fuzz`: an overwritten .npy header made numpy's header parser raise
+    tokenize.TokenError, which escaped the loader."""
+    p = tmp_path / 'map.npz'
+    _store().save(p)
+    data = bytearray(p.read_bytes())
+    i = data.index(b"{'descr'")
+    j = data.index(b'}', i)
+    data[j:j + 1] = b'('   # an unterminated bracket in the header's Python literal
+    p.write_bytes(bytes(data))
+    with pytest.raises(MapFormatError, match='unreadable or truncated map file'):
+        TemplateStore.load(p)

@@ -286,9 +286,14 @@ class TemplateStore:
                 arrays = {k: z[k] for k in z.files if k != 'header'}
         except MapFormatError:
             raise
-        except (zipfile.BadZipFile, EOFError, OSError, ValueError, KeyError,
-                UnicodeDecodeError, zipfile.LargeZipFile) as err:
-            raise MapFormatError(f'{path}: unreadable or truncated map file ({err})') from err
+        except MemoryError as err:
+            raise MapFormatError(f'{path}: a member declares more data than fits in memory '
+                                 f'(corrupted map file?) ({err})') from err
+        except Exception as err:  # noqa: BLE001 - zip, npy header (tokenize), JSON, ...: all
+            # mean the same to the caller; found by `fuzz` (an overwritten npy header raised
+            # tokenize.TokenError, which no list of expected types had)
+            raise MapFormatError(f'{path}: unreadable or truncated map file '
+                                 f'({type(err).__name__}: {err})') from err
         if not isinstance(header, dict) or header.get('format') != FORMAT_NAME:
             raise MapFormatError(f'{path}: not an mpf_ros map (format {header.get("format")!r})'
                                  if isinstance(header, dict) else f'{path}: bad header')
