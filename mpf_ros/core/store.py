@@ -336,7 +336,7 @@ class TemplateStore:
 
 
 #: Width of the stored thumbnails (pixels; the height follows the frame's aspect ratio) and
-#: their JPEG quality: about 2-3 KB a template, for the debug image only.
+#: their JPEG quality: about 2-4 KB a template, for the debug image only.
 THUMB_WIDTH, THUMB_QUALITY = 128, 80
 
 
