@@ -53,3 +53,20 @@ def test_sweep_on_a_local_cluster_gives_the_same_rows(tmp_path):
         return [{k: v for k, v in r.items() if k != 'engine_ms'}
                 for r in json.loads((tmp_path / name).read_text())['rows']]
     assert rows('one.json') == rows('two.json') and len(rows('one.json')) == 8
+
+
+def test_ablation_on_a_local_cluster_gives_the_same_rows(tmp_path):
+    import json
+    from pathlib import Path
+    data = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'corridor'
+    if not data.is_dir():
+        pytest.skip('../shared/data/corridor is not here')
+    args = ['ablation', '--reference', str(data / 'ref'), '--query', str(data / 'query'),
+            '--gt', str(data / 'ground_truth.csv'), '--cache', str(tmp_path / 'cache')]
+    assert main(args + ['--json', str(tmp_path / 'one.json')]) == 0
+    assert main(args + ['--cluster', 'local:2', '--json', str(tmp_path / 'two.json')]) == 0
+
+    def rows(name):
+        return {label: {k: v for k, v in r.items() if not k.endswith('_ms')}
+                for label, r in json.loads((tmp_path / name).read_text()).items()}
+    assert rows('one.json') == rows('two.json') and len(rows('one.json')) >= 20

@@ -85,6 +85,14 @@ def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> No
     print(f'{label:45s} ' + ' / '.join(f'{s[k]:.2f}' for k in METRICS) + note, flush=True)
 
 
+def ablation_row(distances, gt, preset: str, overrides: dict) -> tuple[dict, float]:
+    """One row: the report of ``preset`` with ``overrides`` over precomputed distances, and
+    its engine time (runs in this process or on a cluster worker)."""
+    cfg = engine_config_from_preset(preset, **overrides)
+    res, engine_ms = run_engine(distances, cfg)
+    return report(res, gt, 'standard', pr_score(cfg)), engine_ms
+
+
 def main(args) -> int:
     from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.table import load_dataset
@@ -95,10 +103,18 @@ def main(args) -> int:
         ref, query, gt, args, None if is_store(Path(args.query)) else Path(args.query))
     results, curves = {}, {}
     distances = query_distances(ref, query)
-    for label, preset, overrides, flags in ROWS:
-        cfg = engine_config_from_preset(preset, **overrides)
-        res, engine_ms = run_engine(distances, cfg)
-        s = report(res, gt, 'standard', pr_score(cfg))
+    if getattr(args, 'cluster', None):
+        from mpf_ros.tools.cluster import connect, parse_cluster
+        parse_cluster(args.cluster)
+        with connect(args.cluster) as client:
+            d, g = client.scatter([distances, gt], broadcast=True)
+            futures = [client.submit(ablation_row, d, g, preset, overrides, pure=False)
+                       for _, preset, overrides, _ in ROWS]
+            rows = [f.result() for f in futures]  # in order, whatever order they finish in
+    else:
+        rows = [ablation_row(distances, gt, preset, overrides)
+                for _, preset, overrides, _ in ROWS]
+    for (label, preset, overrides, flags), (s, engine_ms) in zip(ROWS, rows):
         _row(results, label, s, {'flags': flags, 'engine_ms': engine_ms},
              f'   engine {engine_ms:.2f} ms')
         if label.startswith('paper'):
@@ -122,3 +138,5 @@ def add_arguments(p) -> None:
     from mpf_ros.tools.table import add_arguments as table_arguments
     table_arguments(p)
     speed_protocol.add_arguments(p)
+    p.add_argument('--cluster', metavar='ADDRESS|local:N',
+                   help='run the rows on a Dask cluster (a scheduler address or local:N)')
