@@ -48,7 +48,7 @@ mpf_localizer:
     publish_pose: true
     # Also publish the pose there (e.g. '/initialpose' for Nav2 relocalisation), at most once per initialpose_period seconds; '' = off.
     initialpose_topic: ''
-    # Seconds between two poses on initialpose_topic.
+    # Seconds between two poses on initialpose_topic. (changeable at run time)
     initialpose_period: 10.0
     # Publish /mpf/debug_image (sensor_msgs/Image rgb8): the query frame beside the matched template, with the match drawn on it.
     publish_debug_image: false

@@ -68,7 +68,8 @@ PARAMS: tuple[Param, ...] = (
           '--pose-topic); covariance from the template spacing and the confidence.'),
     Param('initialpose_topic', '', "Also publish the pose there (e.g. '/initialpose' for Nav2 "
           "relocalisation), at most once per initialpose_period seconds; '' = off."),
-    Param('initialpose_period', 10.0, 'Seconds between two poses on initialpose_topic.'),
+    Param('initialpose_period', 10.0, 'Seconds between two poses on initialpose_topic.',
+          runtime=True),
     Param('publish_debug_image', False, 'Publish /mpf/debug_image (sensor_msgs/Image rgb8): '
           'the query frame beside the matched template, with the match drawn on it.'),
     Param('autostart', False, 'Configure and activate at start-up (no lifecycle manager '
