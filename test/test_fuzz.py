@@ -120,3 +120,17 @@ def test_soak_map_check_finds_a_match_from_the_old_map():
     bad = [(0, 2, 'A/0', 0, True), (0, 1, 'A/1', 5, True), (0, 9, 'A/0', 0, False)]
     found = check_maps(bad, sent, epochs, names, sizes)
     assert len(found) == 3 and 'another map' in found[0]
+
+
+def test_soak_map_check_with_shared_names_checks_the_index_range_only():
+    from mpf_ros.tools.soak import check_maps
+    names = {'A': {'0.png', '1.png', '2.png'}, 'B': {'0.png', '1.png'}}
+    sizes = {'A': 3, 'B': 2}
+    sent = {1: (0.0, 1, True), 2: (0.1, 2, True)}
+    epochs = {1: 'A', 2: 'B'}
+    assert check_maps([(0, 1, '2.png', 2, True), (0, 2, '1.png', 1, True)], sent, epochs, names,
+                      sizes) == []
+    found = check_maps([(0, 2, '2.png', 2, True)], sent, epochs, names, sizes)
+    assert len(found) == 1 and 'another map' in found[0]  # a name only the old map has
+    found = check_maps([(0, 2, '1.png', 2, True)], sent, epochs, names, sizes)
+    assert len(found) == 1 and 'outside their map' in found[0]  # shared name, index beyond B

@@ -150,8 +150,9 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
     sizes = {k: int(header_of(p)['n_templates']) for k, p in maps.items()}
     names = {k: set(header_of(p)['names']) for k, p in maps.items()}
     if names['A'] & names['B']:
-        log.warning('the two maps share template names: a match after a swap cannot always be '
-                    'told apart by name; the index range is still checked')
+        log.warning('the two maps share %d template names: a match to a shared name cannot be '
+                    'told apart by name (only its index range is checked); build them with '
+                    'distinct names for the full check', len(names['A'] & names['B']))
 
     from rosbags.rosbag2 import Reader
     from mpf_ros.bags import image_connections
@@ -330,9 +331,11 @@ def check_maps(matches, sent: dict, epoch_map: dict, names: dict, sizes: dict) -
         _, epoch, active = sent[stamp]
         if not localized:
             continue
-        owner = next((k for k in names if name in names[k]), None)
-        if active and owner != epoch_map.get(epoch):
+        expected = epoch_map.get(epoch)
+        owners = [k for k in names if name in names[k]]  # both, when the maps share names
+        if active and expected is not None and owners and expected not in owners:
             wrong_map += 1
+        owner = expected if expected in owners else (owners[0] if owners else None)
         if owner is None or not 0 <= index < sizes[owner]:
             out_of_range += 1
     out = []
