@@ -25,10 +25,12 @@ def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
     g_col = np.zeros_like(img)
     g_row[1:-1, :] = img[2:, :] - img[:-2, :]
     g_col[:, 1:-1] = img[:, 2:] - img[:, :-2]
-    # np.hypot, not cv2.magnitude: OpenCV's result changes in the last bit with the number
-    # of threads of the process (its SIMD chunks move), which made a map built with one torch
-    # thread count differ from the same map built with another (found by the cluster build)
-    mag = np.hypot(g_col, g_row)
+    # numpy, not cv2.magnitude: OpenCV's result changes in the last bit with the number of
+    # threads of the process (its SIMD chunks move), which made a map built with one torch
+    # thread count differ from the same map built with another (found by the cluster build).
+    # sqrt(x*x + y*y) is correctly rounded per element, so chunking cannot change it; it costs
+    # 0.2 ms at 640x320 where np.hypot costs 1.2 ms (cv2.magnitude 0.07 ms).
+    mag = np.sqrt(g_col * g_col + g_row * g_row)
     ori = np.arctan2(g_row, g_col)
     ori *= np.float32(180.0 / np.pi)
     ori[ori < 0] += np.float32(180.0)
