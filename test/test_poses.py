@@ -296,3 +296,12 @@ def test_evaluate_reference_min_change_refuses_bad_values():
     args.reference_stride, args.reference_min_change = 1, -3.0
     with pytest.raises(MPFError, match='--min-change: expected grey levels 0..255'):
         speed_protocol.validate(args)
+
+
+def test_template_spacing_and_heading_spread_use_the_known_neighbours():
+    from mpf_ros.core.poses import heading_spread, template_spacing
+    pos = np.array([[0, 0], [1, 0], [3, 0], [np.nan, np.nan], [6, 0]], float)
+    assert np.allclose(template_spacing(pos, 'xy'), [1.0, 1.5, 2.0, np.nan, np.nan],
+                       equal_nan=True)
+    spread = heading_spread([3.1, -3.1, -3.0, 0.0])
+    assert np.allclose(spread, [2 * math.pi - 6.2, 0.1, 3.0, 3.0])  # across +-pi, not 6.2

@@ -172,14 +172,35 @@ class KeyframeByChange:
         return np.array([i for i, d in enumerate(sad_descriptors) if changer.keep(d)], int)
 
 
-def local_spacing(position: np.ndarray, kind: str, index: int) -> float:
-    """Mean metric distance from template ``index`` to its neighbours (NaN if none known)."""
-    n = len(position)
-    d = []
-    for j in (index - 1, index + 1):
-        if 0 <= j < n and np.isfinite(position[j]).all() and np.isfinite(position[index]).all():
-            d.append(distance(position[index], position[j], kind))
-    return float(np.mean(d)) if d else float('nan')
+def _neighbour_mean_max(steps: np.ndarray):
+    """Per template, the mean and the max of the (finite) steps to its two neighbours:
+    template i has the steps i-1 (to i-1) and i (to i+1) of ``steps`` (length N-1)."""
+    n = len(steps) + 1
+    both = np.full((n, 2), np.nan)
+    both[1:, 0] = steps
+    both[:-1, 1] = steps
+    ok = np.isfinite(both)
+    count = ok.sum(axis=1)
+    total = np.where(ok, both, 0.0).sum(axis=1)
+    mean = np.where(count > 0, total / np.maximum(count, 1), np.nan)
+    peak = np.where(count > 0, np.where(ok, both, -np.inf).max(axis=1), np.nan)
+    return mean, peak
+
+
+def template_spacing(position: np.ndarray, kind: str) -> np.ndarray:
+    """``(N,)`` mean metric distance from each template to its neighbours (NaN if none known)."""
+    p = np.asarray(position, float)
+    if len(p) < 2:
+        return np.full(len(p), np.nan)
+    return _neighbour_mean_max(metric_steps(p, kind))[0]
+
+
+def heading_spread(yaw: np.ndarray) -> np.ndarray:
+    """``(N,)`` largest heading change (radians) from each template to its neighbours."""
+    y = np.asarray(yaw, float)
+    if len(y) < 2:
+        return np.full(len(y), np.nan)
+    return _neighbour_mean_max(np.abs(wrap_angle(np.diff(y))))[1]
 
 
 #: Variance given to the pose components a place match says nothing about (z, roll, pitch,

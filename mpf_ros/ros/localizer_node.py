@@ -192,15 +192,9 @@ class LocalizerNode(LifecycleNode):
                                           'expected x, y poses (build-map --pose-topic TOPIC)')
             return None
         n = store.n_templates
-        pos = np.asarray(store.positions, float)
-        spacing = np.array([pose_model.local_spacing(pos, 'xy', i) for i in range(n)])
-        spread = np.full(n, np.nan)
-        if store.yaw is not None:
-            yaw = np.asarray(store.yaw, float)
-            for i in range(n):
-                d = [abs(float(pose_model.wrap_angle(yaw[j] - yaw[i]))) for j in (i - 1, i + 1)
-                     if 0 <= j < n and np.isfinite(yaw[j]) and np.isfinite(yaw[i])]
-                spread[i] = max(d) if d else np.nan
+        spacing = pose_model.template_spacing(store.positions, 'xy')
+        spread = np.full(n, np.nan) if store.yaw is None else \
+            pose_model.heading_spread(store.yaw)
         recorded = store.frame_ids[0] if store.frame_ids else 'unknown'
         self.get_logger().info(
             f'poses: {n} templates, median spacing {np.nanmedian(spacing):.2f} m, heading '

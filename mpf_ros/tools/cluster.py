@@ -78,13 +78,18 @@ def connect(spec: str):
             cluster.close()
 
 
-def _extract_batch(config: str, frames: list[np.ndarray]) -> list[Descriptors]:
-    """Runs on a worker: the descriptors of ``frames`` (the extractor is built once per
-    worker process and configuration)."""
+def _worker_extractor(config: str) -> FeatureExtractor:
+    """The extractor of this worker process for ``config`` (JSON), built once."""
     ex = _WORKER_EXTRACTORS.get(config)
     if ex is None:
         ex = FeatureExtractor(ExtractorConfig.from_dict(json.loads(config)))
         _WORKER_EXTRACTORS[config] = ex
+    return ex
+
+
+def _extract_batch(config: str, frames: list[np.ndarray]) -> list[Descriptors]:
+    """Runs on a worker: the descriptors of ``frames``."""
+    ex = _worker_extractor(config)
     return [ex.extract(f) for f in frames]
 
 
@@ -142,8 +147,4 @@ class ClusterExtractor:
 
 
 def _identity(config: str) -> dict:
-    ex = _WORKER_EXTRACTORS.get(config)
-    if ex is None:
-        ex = FeatureExtractor(ExtractorConfig.from_dict(json.loads(config)))
-        _WORKER_EXTRACTORS[config] = ex
-    return ex.network_identity()
+    return _worker_extractor(config).network_identity()
