@@ -18,8 +18,9 @@ def _build_map(args) -> int:
                               label='build-map', pose_topic=args.pose_topic,
                               max_pose_gap=args.max_pose_gap, min_spacing=args.min_spacing,
                               min_change=args.min_change, stamp_source=args.stamp_source,
-                              thumbnails=not args.no_thumbnails, cluster=args.cluster)
-    store.save(Path(args.output))
+                              thumbnails=args.thumbnails and not args.no_thumbnails,
+                              cluster=args.cluster)
+    store.save(Path(args.output), codec=args.map_codec)
     kf = store.stats.get('keyframes', {})
     why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
     print(f'build-map: kept {kf.get("kept", store.n_templates)} of '
@@ -84,8 +85,14 @@ def build_parser() -> argparse.ArgumentParser:
                    help='extract on a Dask cluster: a scheduler address (tcp://host:8786) or '
                    'local:N for N local worker processes; the map is the same (byte for byte '
                    'with SOURCE_DATE_EPOCH set)')
+    p.add_argument('--map-codec', choices=['compact', 'lossless'], default='compact',
+                   help='compact (default, about 7.5 KB a template: HOG in 4 bits, CNN in '
+                   'float16) or lossless (descriptors as extracted, about 31 KB)')
+    p.add_argument('--thumbnails', action='store_true',
+                   help="also store a small JPEG of each template (about 2.8 KB) for the "
+                   "node's debug image")
     p.add_argument('--no-thumbnails', action='store_true',
-                   help='do not store the small JPEG of each template used by the debug image')
+                   help='no thumbnails (the default; kept for older scripts)')
     p.set_defaults(func=_build_map)
 
     from mpf_ros.tools.evaluate import add_arguments

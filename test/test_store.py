@@ -188,3 +188,86 @@ def test_a_corrupted_npy_header_is_a_format_error(tmp_path):
     p.write_bytes(bytes(data))
     with pytest.raises(MapFormatError, match='unreadable or truncated map file'):
         TemplateStore.load(p)
+
+
+# --- issue 10: compact maps, memory-mapped loading, version 1 maps -------------------------
+
+def _cosine(a, b):
+    a = a / np.linalg.norm(a, axis=1, keepdims=True)
+    b = b / np.linalg.norm(b, axis=1, keepdims=True)
+    return 1.0 - a @ b.T
+
+
+def test_compact_map_is_small_and_near_lossless(tmp_path, demo_stores):
+    ref, query = demo_stores
+    ref.save(tmp_path / 'c.npz', codec='compact')
+    ref.save(tmp_path / 'l.npz', codec='lossless')
+    c, lossless = TemplateStore.load(tmp_path / 'c.npz'), TemplateStore.load(tmp_path / 'l.npz')
+    n = ref.n_templates
+    assert (tmp_path / 'c.npz').stat().st_size / n <= 8192
+    assert (tmp_path / 'l.npz').stat().st_size / n > 30000
+    assert c.codec == 'compact' and lossless.codec == 'lossless'
+    for m in ('sad', 'cnnd'):  # stored exactly
+        np.testing.assert_array_equal(c.descriptors[m], ref.descriptors[m])
+        np.testing.assert_array_equal(lossless.descriptors[m], ref.descriptors[m])
+    np.testing.assert_array_equal(lossless.descriptors['hog'], ref.descriptors['hog'])
+    q = query.descriptors['hog'].astype(np.float64)
+    exact = _cosine(q, ref.descriptors['hog'].astype(np.float64))
+    approx = _cosine(q, c.descriptors['hog'].astype(np.float64))
+    assert np.abs(approx - exact).mean() < 2e-3 < exact.std()
+    assert np.mean(approx.argmin(axis=1) == exact.argmin(axis=1)) >= 0.9
+    np.testing.assert_allclose(c.descriptors['cnn'], ref.descriptors['cnn'], rtol=2e-3,
+                               atol=2e-3 * float(np.abs(ref.descriptors['cnn']).max()))
+    # saving a loaded compact map keeps its bytes (no second quantisation)
+    c.save(tmp_path / 'c2.npz')
+    assert (tmp_path / 'c2.npz').read_bytes() == (tmp_path / 'c.npz').read_bytes()
+
+
+def test_map_loads_memory_mapped_and_aligned(tmp_path):
+    s = _store(n=40)
+    s.save(tmp_path / 'map.npz', codec='compact')
+    t = TemplateStore.load(tmp_path / 'map.npz')
+    for m in t.methods:
+        for part in t.stored(m).members.values():
+            assert isinstance(part, np.memmap) and part.ctypes.data % 64 == 0
+    rows = t.stored('hog').rows(np.array([3, 17, 5]))
+    np.testing.assert_array_equal(rows, t.descriptors['hog'][[3, 17, 5]])
+    u = TemplateStore.load(tmp_path / 'map.npz', mmap=False)
+    assert not any(isinstance(p, np.memmap) for p in u.stored('hog').members.values())
+    np.testing.assert_array_equal(u.descriptors['hog'], t.descriptors['hog'])
+
+
+def test_flipped_byte_in_a_compact_map_is_detected(tmp_path):
+    p = tmp_path / 'map.npz'
+    _store(n=40).save(p, codec='compact')
+    data = p.read_bytes()
+    for where in (len(data) // 4, len(data) // 2):
+        bad = bytearray(data)
+        bad[where] ^= 0x10
+        p.write_bytes(bytes(bad))
+        for mmap in (True, False):
+            with pytest.raises(MapFormatError):
+                TemplateStore.load(p, mmap=mmap)
+
+
+def test_version_1_maps_still_load(tmp_path):
+    """A map as the previous release wrote it (format 1: raw members, no codec)."""
+    s = _store()
+    p = tmp_path / 'v1.npz'
+    s.save(p, codec='lossless')
+    with np.load(p) as z:
+        arrays = {k: z[k] for k in z.files}
+    header = json.loads(bytes(arrays['header']))
+    header['format_version'] = 1
+    del header['codec'], header['descriptor_shapes']
+    arrays['header'] = np.frombuffer(json.dumps(header).encode(), np.uint8)
+    np.savez(p, **arrays)  # numpy's own writer: unaligned members
+    t = TemplateStore.load(p)
+    for m in s.descriptors:
+        np.testing.assert_array_equal(t.descriptors[m], s.descriptors[m])
+    assert t.codec == 'lossless'
+
+
+def test_unknown_codec_is_refused(tmp_path):
+    with pytest.raises(MapFormatError, match='codec'):
+        _store().save(tmp_path / 'm.npz', codec='zip')

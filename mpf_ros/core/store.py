@@ -1,15 +1,19 @@
 """The template store: a reference map on disk.
 
-File format (``FORMAT_VERSION`` 1): an uncompressed NumPy ``.npz`` (a zip archive, every member
-CRC-checked by zip) written with ``allow_pickle=False`` and read the same way. Members:
+File format (``FORMAT_VERSION`` 2; version 1 maps still load): an uncompressed NumPy ``.npz``
+(a zip archive of ``.npy`` members, each starting on a 64-byte boundary so that it can be
+memory-mapped) written with ``allow_pickle=False`` and read the same way. Members:
 
 * ``header``: UTF-8 JSON as a uint8 array: ``format``, ``format_version``, ``n_templates``,
   ``methods``, ``extractor`` (the full ``ExtractorConfig``), ``network`` (identity, weights
   SHA-256, channels, grid), ``names``, ``position_kind``, ``source``, ``created``,
   ``frame_size`` (width, height of the reference frames; optional, absent in older maps), and
   for each other member its shape, dtype and SHA-256.
-* ``desc_<method>``: the descriptors, ``(N, ...)``: sad ``(N, 2048)`` uint8, hog ``(N, 6156)``
-  float32, cnn ``(N, 5C)`` float32 (raw, unstandardised), cnnd ``(N, C, 2)`` int16.
+* ``desc_<method>[_<part>]``: the descriptors, stored as the header's ``codec`` says
+  (``core/codec.py``): ``raw`` as extracted (sad ``(N, 2048)`` uint8, hog ``(N, 6156)`` float32,
+  cnn ``(N, 5C)`` float32, raw and unstandardised, cnnd ``(N, C, 2)`` int16; version 1 maps hold
+  only these), ``q4`` (hog: ``desc_hog_q4``, ``desc_hog_scale``, ``desc_hog_levels``), ``f16``
+  (cnn: ``desc_cnn_f16``), ``u8`` (cnnd: ``desc_cnnd_u8``).
 * ``timestamps`` ``(N,)`` float64 seconds (NaN when unknown), ``positions`` ``(N, 2)`` float64
   (x, y in metres or lat, lon in degrees; NaN when unknown), ``yaw`` ``(N,)`` float64 radians
   (optional: maps built with poses from a bag), ``frame_ids`` in the header (optional: the
@@ -29,6 +33,7 @@ import hashlib
 import io
 import json
 import os
+import struct
 import tempfile
 import time
 import zipfile
@@ -38,11 +43,16 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
+from mpf_ros.core.codec import CODECS, ENCODINGS, StoredDescriptors, can_encode, encode
 from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
 from mpf_ros.core.errors import ImageError, MapCompatibilityError, MapFormatError
 
 FORMAT_NAME = 'mpf_ros.template_store'
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+#: Versions this release reads (1: every descriptor raw, no ``codec`` in the header).
+READABLE_VERSIONS = (1, 2)
+#: Members start on multiples of this many bytes (memory-mapped arrays are then aligned).
+ALIGN = 64
 #: Largest relative difference of aspect ratio between a frame and the map's frames (5 %: a
 #: few rows of cropping or letterboxing pass, 4:3 against 16:9 does not).
 ASPECT_TOLERANCE = 0.05
@@ -52,13 +62,85 @@ _DTYPES = {'sad': np.uint8, 'hog': np.float32, 'cnn': np.float32, 'cnnd': np.int
 def _write_npz(f, arrays: Mapping[str, np.ndarray]) -> None:
     """What ``np.savez`` writes (an uncompressed zip of ``.npy`` members, which ``np.load``
     reads), with every member dated 1980-01-01: the same map content gives the same bytes,
-    whenever and wherever it is written (``np.savez`` stamps members with the wall clock)."""
+    whenever and wherever it is written (``np.savez`` stamps members with the wall clock).
+    Each member's local header is padded (an extra field, which zip readers skip) so that its
+    ``.npy`` data starts on a multiple of ``ALIGN`` bytes: numpy pads the ``.npy`` header to
+    64 bytes, so the array data is aligned too and can be memory-mapped as it is."""
     with zipfile.ZipFile(f, 'w', compression=zipfile.ZIP_STORED, allowZip64=True) as zf:
         for name, a in arrays.items():
             info = zipfile.ZipInfo(f'{name}.npy', date_time=(1980, 1, 1, 0, 0, 0))
             info.compress_type = zipfile.ZIP_STORED
+            # local header: 30 bytes + name + extra + 20 (the zip64 field zipfile adds)
+            start = zf.fp.tell() + 30 + len(info.filename.encode()) + 20 + 4
+            info.extra = struct.pack('<HH', _PAD_FIELD, (-start) % ALIGN) + \
+                b'\0' * ((-start) % ALIGN)
             with zf.open(info, 'w', force_zip64=True) as member:
                 np.lib.format.write_array(member, np.asanyarray(a), allow_pickle=False)
+
+
+_PAD_FIELD = 0xD935  # the extra-field id Android's zipalign uses for the same purpose
+
+
+def _read_members(path: Path, mmap: bool) -> tuple[dict[str, Any], dict[str, np.ndarray],
+                                                    dict[str, tuple[int, int]]]:
+    """The header and every array of a map file: ``(header, arrays, spans)``, ``spans[k]`` the
+    byte range of member ``k``'s array data. With ``mmap`` the arrays are read-only
+    memory maps of the file (nothing is read until used), else they are read into memory."""
+    size = path.stat().st_size
+    arrays: dict[str, np.ndarray] = {}
+    spans: dict[str, tuple[int, int]] = {}
+    with zipfile.ZipFile(path) as zf, open(path, 'rb') as fh:
+        for info in zf.infolist():
+            if not info.filename.endswith('.npy'):
+                raise MapFormatError(f'{path}: unexpected member {info.filename!r}')
+            if info.compress_type != zipfile.ZIP_STORED:
+                raise MapFormatError(f'{path}: member {info.filename!r} is compressed; '
+                                     'rebuild the map with build-map')
+            fh.seek(info.header_offset)
+            local = fh.read(30)
+            if len(local) != 30 or local[:4] != b'PK\x03\x04':
+                raise MapFormatError(f'{path}: member {info.filename!r}: bad local header')
+            name_len, extra_len = struct.unpack('<HH', local[26:30])
+            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            version = np.lib.format.read_magic(fh)
+            read = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
+                np.lib.format.read_array_header_2_0
+            shape, fortran, dtype = read(fh)
+            if dtype.hasobject or fortran:
+                raise MapFormatError(f'{path}: member {info.filename!r} is not a plain array')
+            offset = fh.tell()
+            nbytes = int(np.prod(shape, dtype=np.int64)) * dtype.itemsize
+            if offset + nbytes > size:
+                raise MapFormatError(f'{path}: member {info.filename!r} runs past the end of '
+                                     f'the file ({offset + nbytes} > {size} bytes): truncated')
+            key = info.filename[:-4]
+            spans[key] = (offset, nbytes)
+            if mmap and nbytes > 0 and offset % dtype.alignment == 0:
+                arrays[key] = np.memmap(path, dtype=dtype, mode='r', offset=offset, shape=shape)
+            else:
+                data = fh.read(nbytes)
+                if len(data) != nbytes:
+                    raise MapFormatError(f'{path}: member {info.filename!r} is truncated')
+                arrays[key] = np.frombuffer(data, dtype=dtype).reshape(shape).copy()
+    if 'header' not in arrays:
+        raise MapFormatError(f'{path}: not an mpf_ros map (no header)')
+    header = json.loads(bytes(np.asarray(arrays.pop('header'))).decode('utf-8'))
+    return header, arrays, spans
+
+
+def _sha_span(path: Path, span: tuple[int, int], chunk: int = 1 << 24) -> str:
+    """SHA-256 of ``span`` (offset, length) of a file, read in chunks (bounded memory)."""
+    h = hashlib.sha256()
+    offset, left = span
+    with open(path, 'rb') as f:
+        f.seek(offset)
+        while left > 0:
+            data = f.read(min(chunk, left))
+            if not data:
+                break
+            h.update(data)
+            left -= len(data)
+    return h.hexdigest()
 
 
 def build_time() -> float:
@@ -76,6 +158,32 @@ def build_time() -> float:
 
 def _sha(a: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+
+
+class DescriptorMap(Mapping):
+    """``method -> (N, ...) descriptors`` of a loaded map, decoded on first access and kept.
+
+    A map of 100 000 templates holds its HOG in 4-bit codes (300 MB); decoded it would be
+    2.4 GB of float32. What must not hold everything at once (the matchers, the fast path)
+    reads rows through ``stored(method)`` instead, which decodes only the rows asked for."""
+
+    def __init__(self, stored: Mapping[str, StoredDescriptors]) -> None:
+        self._stored = dict(stored)
+        self._cache: dict[str, np.ndarray] = {}
+
+    def __getitem__(self, method: str) -> np.ndarray:
+        if method not in self._cache:
+            self._cache[method] = self._stored[method].array()
+        return self._cache[method]
+
+    def __iter__(self):
+        return iter(self._stored)
+
+    def __len__(self) -> int:
+        return len(self._stored)
+
+    def stored(self, method: str) -> StoredDescriptors:
+        return self._stored[method]
 
 
 @dataclass
@@ -96,6 +204,16 @@ class TemplateStore:
     yaw: np.ndarray | None = None               # (N,) radians, maps with poses
     frame_ids: list[str] | None = None          # pose frame of each template
     thumbnails: tuple[np.ndarray, np.ndarray] | None = None  # (jpeg bytes, offsets (N + 1,))
+    codec: str = 'lossless'                     # how ``save`` stores the descriptors
+    path: Path | None = None                    # the file it was loaded from, if any
+
+    def stored(self, method: str) -> StoredDescriptors:
+        """Method ``method``'s descriptors as stored, read by rows (``StoredDescriptors``)."""
+        d = self.descriptors
+        if isinstance(d, DescriptorMap):
+            return d.stored(method)
+        a = d[method]
+        return StoredDescriptors(method, 'raw', {'': a}, a.shape)
 
     def check_frame(self, width: int, height: int, tolerance: float = ASPECT_TOLERANCE) -> None:
         """Refuse a frame whose aspect ratio is not the reference camera's (a frame of another
@@ -129,13 +247,15 @@ class TemplateStore:
         """The templates ``index`` (a slice or index array) selects, as a new store."""
         names = np.asarray(self.names, dtype=object)[index]
         rows = np.arange(self.n_templates)[index]
+        if isinstance(index, slice):
+            index = rows
         thumbs = None
         if self.thumbnails is not None:
             parts = [self.thumbnail_bytes(int(i)) for i in rows]
             thumbs = pack_thumbnails(parts)
         return dataclasses.replace(
-            self, descriptors={m: np.ascontiguousarray(a[index])
-                               for m, a in self.descriptors.items()},
+            self, descriptors={m: np.ascontiguousarray(self.stored(m).rows(index))
+                               for m in self.descriptors},
             names=[str(n) for n in names], timestamps=np.asarray(self.timestamps)[index],
             positions=None if self.positions is None else np.asarray(self.positions)[index],
             yaw=None if self.yaw is None else np.asarray(self.yaw)[index],
@@ -155,7 +275,8 @@ class TemplateStore:
         return self.positions is not None and self.position_kind == 'xy'
 
     def bytes_per_template(self) -> float:
-        total = sum(a.nbytes for a in self.descriptors.values())
+        """Descriptor bytes per template as held (encoded, for a loaded compact map)."""
+        total = sum(self.stored(m).nbytes_stored for m in self.descriptors)
         return total / max(self.n_templates, 1)
 
     def validate(self) -> None:
@@ -169,9 +290,10 @@ class TemplateStore:
         if channels:
             expected['cnn'] = (n, 5 * int(channels))
             expected['cnnd'] = (n, int(channels), 2)
-        for m, a in self.descriptors.items():
+        for m in self.descriptors:
             if m not in _DTYPES:
                 raise MapFormatError(f'unknown method {m!r} in map')
+            a = self.stored(m)
             if a.dtype != _DTYPES[m]:
                 raise MapFormatError(f'{m}: expected dtype {np.dtype(_DTYPES[m])}, found {a.dtype}')
             if m in expected and a.shape != expected[m]:
@@ -225,12 +347,30 @@ class TemplateStore:
                         f'the map was built with another network: {key} is '
                         f'{self.network.get(key)!r} in the map, {network.get(key)!r} now')
 
-    def save(self, path: Path) -> None:
-        """Write atomically (temp file + fsync + rename)."""
+    def save(self, path: Path, codec: str | None = None) -> None:
+        """Write atomically (temp file + fsync + rename). ``codec``: ``'compact'`` (about
+        6.5 KB a template) or ``'lossless'`` (descriptors as extracted, about 31 KB); the
+        store's own ``codec`` when None (``core/codec.py``)."""
+        codec = self.codec if codec is None else codec
+        if codec not in CODECS:
+            raise MapFormatError(f'codec: expected one of {CODECS}, got {codec!r}')
         self.validate()
         path = Path(path)
-        arrays: dict[str, np.ndarray] = {f'desc_{m}': np.ascontiguousarray(a)
-                                         for m, a in self.descriptors.items()}
+        arrays: dict[str, np.ndarray] = {}
+        encodings: dict[str, str] = {}
+        for m in self.descriptors:
+            held = self.stored(m)
+            enc = ENCODINGS[codec][m]
+            if held.encoding == enc:  # already stored so: keep the bytes as they are
+                parts = held.members
+            else:
+                a = held.array()
+                if not can_encode(m, a, enc):
+                    enc = 'raw'
+                parts = encode(m, a, enc)
+            encodings[m] = enc
+            for suffix, a in parts.items():
+                arrays[f'desc_{m}_{suffix}' if suffix else f'desc_{m}'] = np.ascontiguousarray(a)
         arrays['timestamps'] = np.asarray(self.timestamps, dtype=np.float64)
         if self.positions is not None:
             arrays['positions'] = np.asarray(self.positions, dtype=np.float64)
@@ -247,6 +387,8 @@ class TemplateStore:
             'source': self.source, 'created': self.created, 'stats': dict(self.stats),
             'frame_size': list(self.frame_size) if self.frame_size else None,
             'frame_ids': list(self.frame_ids) if self.frame_ids is not None else None,
+            'codec': encodings,
+            'descriptor_shapes': {m: list(self.stored(m).shape) for m in self.descriptors},
             'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
                        for k, a in arrays.items()},
         }
@@ -273,17 +415,18 @@ class TemplateStore:
             pass
 
     @classmethod
-    def load(cls, path: Path) -> 'TemplateStore':
-        """Read and verify a map; raises ``MapFormatError`` saying what is wrong."""
+    def load(cls, path: Path, mmap: bool = True) -> 'TemplateStore':
+        """Read and verify a map; raises ``MapFormatError`` saying what is wrong.
+
+        With ``mmap`` (the default) the descriptor arrays are memory maps of the file: every
+        member's SHA-256 is checked by reading the file once in 16 MB chunks, and afterwards
+        only the pages that matching touches are read (a map of 100 000 templates loads in
+        bounded memory). Without it, every member is read into memory."""
         path = Path(path)
         if not path.is_file():
             raise MapFormatError(f'map file {path} does not exist')
         try:
-            with np.load(path, allow_pickle=False) as z:
-                if 'header' not in z.files:
-                    raise MapFormatError(f'{path}: not an mpf_ros map (no header)')
-                header = json.loads(bytes(z['header']).decode('utf-8'))
-                arrays = {k: z[k] for k in z.files if k != 'header'}
+            header, arrays, spans = _read_members(path, mmap)
         except MapFormatError:
             raise
         except MemoryError as err:
@@ -298,11 +441,13 @@ class TemplateStore:
             raise MapFormatError(f'{path}: not an mpf_ros map (format {header.get("format")!r})'
                                  if isinstance(header, dict) else f'{path}: bad header')
         version = header.get('format_version')
-        if version != FORMAT_VERSION:
+        if version not in READABLE_VERSIONS:
             raise MapCompatibilityError(
-                f'{path}: map format version {version}, this mpf_ros reads version '
-                f'{FORMAT_VERSION}; rebuild the map with build-map')
+                f'{path}: map format version {version}, this mpf_ros reads versions '
+                f'{", ".join(map(str, READABLE_VERSIONS))}; rebuild the map with build-map')
         meta = header.get('arrays', {})
+        if not isinstance(meta, dict):
+            raise MapFormatError(f'{path}: bad header (arrays)')
         for k, info in meta.items():
             if k not in arrays:
                 raise MapFormatError(f'{path}: member {k!r} is missing')
@@ -310,13 +455,35 @@ class TemplateStore:
             if list(a.shape) != info['shape'] or str(a.dtype) != info['dtype']:
                 raise MapFormatError(f'{path}: member {k!r} has shape {a.shape} {a.dtype}, '
                                      f'header says {info["shape"]} {info["dtype"]}')
-            if _sha(a) != info['sha256']:
+            digest = _sha_span(path, spans[k]) if isinstance(a, np.memmap) else _sha(a)
+            if digest != info['sha256']:
                 raise MapFormatError(f'{path}: member {k!r} is corrupted (checksum mismatch)')
+        unlisted = [k for k in arrays if k not in meta]
+        if unlisted:
+            raise MapFormatError(f'{path}: members {unlisted} are not in the header')
+        try:
+            codec = header.get('codec') or {k[5:]: 'raw' for k in arrays
+                                            if k.startswith('desc_')}
+            shapes = header.get('descriptor_shapes') or {}
+            stored = {}
+            for m, enc in codec.items():
+                prefix = f'desc_{m}'
+                members = {k[len(prefix) + 1:]: v for k, v in arrays.items()
+                           if k.startswith(prefix + '_')}
+                if prefix in arrays:
+                    members[''] = arrays[prefix]
+                shape = shapes.get(m) or members[''].shape
+                stored[m] = StoredDescriptors(m, enc, members, tuple(shape))
+                _check_members(path, stored[m])
+            descriptors = DescriptorMap(stored)
+            kind = 'compact' if any(e != 'raw' for e in codec.values()) else 'lossless'
+        except (KeyError, TypeError, ValueError, AttributeError) as err:
+            raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         try:
             store = cls(
                 extractor=ExtractorConfig.from_dict(header['extractor']),
                 network=dict(header.get('network', {})),
-                descriptors={k[5:]: v for k, v in arrays.items() if k.startswith('desc_')},
+                descriptors=descriptors,
                 names=list(header['names']), timestamps=arrays['timestamps'],
                 positions=arrays.get('positions'),
                 position_kind=header.get('position_kind', ''),
@@ -328,11 +495,34 @@ class TemplateStore:
                 frame_ids=[str(f) for f in header['frame_ids']]
                 if header.get('frame_ids') is not None else None,
                 thumbnails=(arrays['thumbs_jpeg'], arrays['thumbs_offsets'])
-                if 'thumbs_jpeg' in arrays and 'thumbs_offsets' in arrays else None)
+                if 'thumbs_jpeg' in arrays and 'thumbs_offsets' in arrays else None,
+                codec=kind, path=path)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         store.validate()
         return store
+
+
+def _check_members(path: Path, held: StoredDescriptors) -> None:
+    """The parts of one method's stored descriptors fit its shape (a forged header could
+    otherwise declare shapes that decode out of bounds)."""
+    n = held.shape[0]
+    m = held.members
+    need = {'raw': {''}, 'q4': {'q4', 'scale', 'levels'}, 'f16': {'f16'}, 'u8': {'u8'}}
+    if held.encoding not in need or set(m) != need[held.encoding]:
+        raise MapFormatError(f'{path}: {held.method}: encoding {held.encoding!r} with members '
+                             f'{sorted(m)}')
+    if held.encoding == 'q4':
+        d = held.shape[1]
+        if m['q4'].shape != (n, (d + 1) // 2) or m['scale'].shape != (n,) or \
+                m['levels'].shape != (16,) or m['q4'].dtype != np.uint8:
+            raise MapFormatError(f'{path}: {held.method}: 4-bit codes of shape '
+                                 f'{m["q4"].shape} do not fit descriptors of shape {held.shape}')
+    else:
+        part = m[held.encoding if held.encoding != 'raw' else '']
+        if tuple(part.shape) != held.shape:
+            raise MapFormatError(f'{path}: {held.method}: stored shape {part.shape} is not '
+                                 f'the declared {held.shape}')
 
 
 #: Width of the stored thumbnails (pixels; the height follows the frame's aspect ratio) and

@@ -162,8 +162,8 @@ class LocalizerNode(LifecycleNode):
             self._debug_pub = self.create_lifecycle_publisher(Image, '/mpf/debug_image', 2)
             if store.thumbnails is None:
                 self.get_logger().warning('publish_debug_image: the map holds no thumbnails '
-                                          '(built with --no-thumbnails or before they '
-                                          'existed): the template side stays empty')
+                                          '(build-map stores them with --thumbnails): the '
+                                          'template side stays empty')
         if store.positions is not None and store.position_kind == 'xy':
             self._pos_pub = self.create_lifecycle_publisher(PointStamped, '/mpf/position', 10)
         elif store.positions is not None and store.position_kind == 'latlon':
