@@ -162,6 +162,18 @@ class StoredDescriptors:
             out[s:s + chunk] = self.rows(slice(s, s + chunk))
         return out
 
+    def release(self) -> None:
+        """Drop the memory-mapped pages read so far from this process (they stay in the
+        page cache): a pass over the whole map at load time does not stay in the RSS."""
+        import mmap
+        for part in self.members.values():
+            handle = getattr(part, '_mmap', None)
+            if handle is not None and hasattr(handle, 'madvise'):
+                try:
+                    handle.madvise(mmap.MADV_DONTNEED)
+                except (OSError, ValueError):
+                    pass
+
     def chunks(self, chunk: int = 8192):
         """``(start, decoded rows)`` over the whole array, ``chunk`` rows at a time."""
         for s in range(0, self.shape[0], chunk):

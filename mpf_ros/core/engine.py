@@ -70,16 +70,28 @@ class MatchResult:
         return self.status == LOCALIZED
 
 
-def build_matchers(descriptors: Mapping[str, np.ndarray], methods: Iterable[str],
+def build_matchers(descriptors, methods: Iterable[str],
                    cnnd_grid: tuple[int, int] | None = None, hog_storage: str = 'int8'):
     """Distance functions over the reference descriptors, one per method (in ``methods`` order).
+
+    ``descriptors``: a mapping of ``(N, ...)`` arrays, or a ``TemplateStore`` (then HOG and
+    CNN are read from the map a chunk of rows at a time, never decoded whole: a compact map
+    of 100 000 templates would otherwise need 2.4 GB of float32 HOG on the way).
     """
     out = {}
+    store = None
+    if hasattr(descriptors, 'stored'):
+        store, descriptors = descriptors, descriptors.descriptors
     for m in methods:
         if m not in descriptors:
             raise MapCompatibilityError(
                 f'method {m!r} requested but the map holds only {sorted(descriptors)}')
-        t = descriptors[m]
+        if store is None:
+            t = descriptors[m]
+        elif m in ('hog', 'cnn'):
+            t = store.stored(m)
+        else:
+            t = store.stored(m).array()
         if m == 'sad':
             out[m] = SADMatcher(t)
         elif m == 'hog':
@@ -90,6 +102,8 @@ def build_matchers(descriptors: Mapping[str, np.ndarray], methods: Iterable[str]
             if cnnd_grid is None:
                 raise MapCompatibilityError('cnnd needs the feature-map grid size of the map')
             out[m] = CNNDMatcher(t, cnnd_grid)
+        if store is not None:
+            store.stored(m).release()
     return out
 
 

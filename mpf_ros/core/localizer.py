@@ -15,6 +15,7 @@ from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import MatchResult, MPFEngine, build_matchers
 from mpf_ros.core.errors import MapCompatibilityError
 from mpf_ros.core.extractor import Descriptors, FeatureExtractor
+from mpf_ros.core.fast import FastEngine, resolve_search
 from mpf_ros.core.seqslam import SeqSLAMConfig, SeqSLAMEngine
 from mpf_ros.core.store import TemplateStore
 
@@ -35,12 +36,16 @@ class Localizer:
     threads : torch intra-op threads for the CNN (None or 0: torch's default).
     check_frame_aspect : refuse frames whose aspect ratio is not the map's reference frames'
         (``TemplateStore.check_frame``, raises ``ImageError``); on by default.
+    search : ``'exact'`` (every template every frame), ``'fast'`` (a candidate set per frame,
+        ``core/fast.py``) or ``'auto'`` (fast from ``fast.AUTO_FROM`` templates on).
+    fast_options : ``candidates``, ``sample``, ``beam``, ``coarse_dims`` of the fast path.
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,
                  extractor: FeatureExtractor | None = None, baseline: str | None = None,
                  hog_storage: str = 'int8', load_extractor: bool = True,
-                 threads: int | None = None, check_frame_aspect: bool = True) -> None:
+                 threads: int | None = None, check_frame_aspect: bool = True,
+                 search: str = 'exact', fast_options: Mapping | None = None) -> None:
         self.store = store
         self.check_frame_aspect = check_frame_aspect
         self.config = config
@@ -55,8 +60,16 @@ class Localizer:
         self.extractor = None
         if extractor is not None or load_extractor:
             self.load_extractor(extractor)
-        self.matchers = build_matchers(store.descriptors, methods, store.cnnd_grid, hog_storage)
-        if baseline == 'seqslam':
+        self.search = 'exact' if baseline else resolve_search(search, store.n_templates, config)
+        self.fast = None
+        if self.search == 'fast':
+            self.matchers = {}
+            self.fast = self.engine = FastEngine(store, config, **dict(fast_options or {}))
+        else:
+            self.matchers = build_matchers(store, methods, store.cnnd_grid, hog_storage)
+        if self.fast is not None:
+            pass
+        elif baseline == 'seqslam':
             self.engine = SeqSLAMEngine(store.n_templates, SeqSLAMConfig())
         elif baseline:
             raise MapCompatibilityError(f"baseline: expected 'seqslam', got {baseline!r}")
@@ -91,7 +104,10 @@ class Localizer:
 
     def process_descriptors(self, desc: Descriptors) -> MatchResult:
         t0 = time.perf_counter()
-        result = self.engine.step(self.distances(desc))
+        if self.fast is not None:
+            result = self.fast.step(desc)
+        else:
+            result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
         return result
 

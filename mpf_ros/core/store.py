@@ -176,6 +176,9 @@ class DescriptorMap(Mapping):
             self._cache[method] = self._stored[method].array()
         return self._cache[method]
 
+    def __contains__(self, method) -> bool:  # Mapping's own would decode the method
+        return method in self._stored
+
     def __iter__(self):
         return iter(self._stored)
 

@@ -8,6 +8,7 @@ shapes and dtypes (random values do not change the work done).
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import os
@@ -52,6 +53,8 @@ def synthetic_descriptors(n: int, channels: int, grid: tuple[int, int], rng) -> 
 
 
 def main(args) -> int:
+    if args.child_map:
+        return child(args)
     rng = np.random.default_rng(0)
     ecfg = ExtractorConfig(methods=args.methods)
     if args.threads:
@@ -78,42 +81,186 @@ def main(args) -> int:
         ext['cnn_pool_and_argmax'] = _time(lambda: (pooled_max(fmap), argmax_coordinates(fmap)),
                                            r)
     ext['all_four'] = _time(lambda: ex.extract(frame), r)
-    desc = ex.extract(frame)
-    channels = ex.backbone.channels if ex.backbone else 112
-    grid = ex.backbone.grid if ex.backbone else (14, 14)
-    per_template = {'sad': 2048, 'hog': 6156 * 4, 'cnn': 5 * channels * 4, 'cnnd': channels * 4}
-    map_bytes = sum(per_template[m] for m in cfg.methods)
 
     out = {'machine': {'cpu': platform.processor() or platform.machine(),
                        'cores': os.cpu_count(), 'python': platform.python_version()},
            'methods': list(cfg.methods), 'fusion': cfg.fusion, 'hog_storage': args.hog_storage,
-           'preset': args.preset,
+           'preset': args.preset, 'map_codec': args.map_codec, 'search': args.search,
            'extraction_ms': ext, 'matching_ms': {}, 'engine_ms': {}, 'engine_ms_by_preset': {},
            'end_to_end_ms': {}, 'peak_rss_mb': {},
-           'matcher_memory_mb': {}, 'map_bytes_per_template': map_bytes}
+           'matcher_memory_mb': {}, 'map_bytes_per_template': {}, 'search_used': {},
+           'by_search': {}}
     print('extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
+    modes = ['exact', 'fast'] if args.search == 'both' else [args.search]
+    import tempfile
     for n in args.n:
-        base = _rss_mb()
-        templates = synthetic_descriptors(n, channels, grid, rng)
-        matchers = build_matchers(templates, cfg.methods, grid, args.hog_storage)
-        del templates
-        mem = _rss_mb() - base
-        engine = MPFEngine(n, cfg)
-        queries = [synthetic_descriptors(1, channels, grid, rng) for _ in range(4)]
+        with tempfile.TemporaryDirectory(dir=args.workdir) as tmp:
+            map_path = Path(tmp) / 'map.npz'
+            t0 = time.perf_counter()
+            write_synthetic_map(map_path, n, ecfg, ex, args.map_codec, rng)
+            size = map_path.stat().st_size
+            out['map_bytes_per_template'][str(n)] = size / n
+            print(f'N={n:7d}: synthetic {args.map_codec} map {size / 2 ** 20:.0f} MB '
+                  f'({size / n:.0f} bytes/template) written in {time.perf_counter() - t0:.0f} s',
+                  flush=True)
+            for mode in modes:
+                res = run_child(args, map_path, n, mode)
+                if res is None:
+                    continue
+                out['by_search'].setdefault(mode, {})[str(n)] = res
+                print(f'          {res["search"]:5s}: matching {res["matching_ms"]:7.2f} ms, end '
+                      f'to end {res["end_to_end_ms"]:7.2f} ms ({res["end_to_end_ms"] / ext["all_four"]:.2f}x '
+                      f'extraction), matcher memory {res["matcher_memory_mb"]:7.1f} MB, peak RSS '
+                      f'{res["peak_rss_mb"]:7.0f} MB, load {res["load_s"]:.1f} s'
+                      + (f', {res["active_templates"]:.0f} templates scored a frame'
+                         if res.get('active_templates') else ''), flush=True)
+                if res.get('engine_ms_by_preset'):
+                    print('          engine alone (best of 5 interleaved rounds): ' + ', '.join(
+                        f'{k} {v:.2f} ms' for k, v in res['engine_ms_by_preset'].items()),
+                        flush=True)
+            chosen = out['by_search'].get(_default_mode(args, n, cfg, modes), {}).get(str(n))
+            if chosen:
+                out['search_used'][str(n)] = chosen['search']
+                for key in ('matching_ms', 'end_to_end_ms', 'peak_rss_mb', 'matcher_memory_mb'):
+                    out[key][str(n)] = chosen[key]
+                if chosen.get('engine_ms') is not None:
+                    out['engine_ms'][str(n)] = chosen['engine_ms']
+                for name, t in (chosen.get('engine_ms_by_preset') or {}).items():
+                    out['engine_ms_by_preset'].setdefault(name, {})[str(n)] = t
+                if chosen.get('contention'):
+                    out['contention'] = chosen['contention']
+    if args.json:
+        Path(args.json).write_text(json.dumps(out, indent=1))
+    return 0
 
-        def match(i=[0]):
-            q = queries[i[0] % 4]
-            i[0] += 1
-            engine.step({m: matchers[m].distances(q[m][0]) for m in cfg.methods})
 
-        for _ in range(cfg.s_max + 1):
-            match()
-        reps = max(10, min(r, int(4e5 // n) + 5))
-        t_match = _time(match, reps, warmup=0)
+def _default_mode(args, n, cfg, modes) -> str:
+    """Which run's figures fill the top-level keys: what ``--search`` picks at this N."""
+    from mpf_ros.core.fast import resolve_search
+    if len(modes) == 1:
+        return modes[0]
+    return resolve_search('auto', n, cfg)
+
+
+def write_synthetic_map(path: Path, n: int, ecfg, ex, codec: str, rng) -> None:
+    """A map of ``n`` templates with random descriptors of the real shapes, written as
+    ``build-map`` writes one (``codec``), generated directly in its stored form."""
+    from mpf_ros.core.codec import StoredDescriptors
+    from mpf_ros.core.store import DescriptorMap, TemplateStore
+    channels = ex.backbone.channels if ex.backbone else 112
+    grid = ex.backbone.grid if ex.backbone else (14, 14)
+    stored = {}
+    methods = ecfg.methods
+    if 'sad' in methods:
+        a = rng.integers(0, 256, (n, 2048), dtype=np.uint8)
+        stored['sad'] = StoredDescriptors('sad', 'raw', {'': a}, a.shape)
+    if 'hog' in methods:
+        if codec == 'compact':
+            stored['hog'] = StoredDescriptors('hog', 'q4', {
+                'q4': rng.integers(0, 256, (n, 3078), dtype=np.uint8),
+                'scale': (0.3 + 0.4 * rng.random(n)).astype(np.float32),
+                'levels': ((np.arange(16) / 15.0) ** 2).astype(np.float32)}, (n, 6156))
+        else:
+            a = rng.random((n, 6156), dtype=np.float32) * 0.2
+            stored['hog'] = StoredDescriptors('hog', 'raw', {'': a}, a.shape)
+    if 'cnn' in methods:
+        a = rng.random((n, 5 * channels), dtype=np.float32)
+        if codec == 'compact':
+            stored['cnn'] = StoredDescriptors('cnn', 'f16', {'f16': a.astype(np.float16)},
+                                              a.shape)
+        else:
+            stored['cnn'] = StoredDescriptors('cnn', 'raw', {'': a}, a.shape)
+        del a
+    if 'cnnd' in methods:
+        a = np.stack([rng.integers(0, grid[0], (n, channels)),
+                      rng.integers(0, grid[1], (n, channels))], axis=2)
+        enc = 'u8' if codec == 'compact' else 'raw'
+        part = a.astype(np.uint8 if enc == 'u8' else np.int16)
+        stored['cnnd'] = StoredDescriptors('cnnd', enc, {'u8' if enc == 'u8' else '': part},
+                                           a.shape)
+    store = TemplateStore(extractor=ecfg, network=ex.network_identity(),
+                          descriptors=DescriptorMap(stored), names=[f's{i}' for i in range(n)],
+                          timestamps=np.arange(n, dtype=np.float64), source='bench (synthetic)',
+                          frame_size=(640, 480), codec=codec)
+    store.save(path, codec=codec)
+
+
+def run_child(args, map_path: Path, n: int, mode: str) -> dict | None:
+    """Time one map size and search in a fresh process (its peak RSS is its own)."""
+    import subprocess
+    import sys
+    result = Path(str(map_path) + f'.{mode}.json')
+    cmd = [sys.executable, '-m', 'mpf_ros', 'bench', '--child-map', str(map_path),
+           '--child-search', mode, '--child-json', str(result), '--n', str(n),
+           '--methods', ','.join(args.methods) if not isinstance(args.methods, str)
+           else args.methods, '--preset', args.preset, '--compare', args.compare,
+           '--hog-storage', args.hog_storage, '--repeat', str(args.repeat),
+           '--threads', str(args.threads), '--contention', str(args.contention)]
+    if args.fusion:
+        cmd += ['--fusion', args.fusion]
+    if args.image:
+        cmd += ['--image', str(args.image)]
+    proc = subprocess.run(cmd, capture_output=True, text=True)
+    if proc.returncode != 0 or not result.is_file():
+        print(f'          {mode}: failed (exit {proc.returncode}): {proc.stderr[-2000:]}',
+              flush=True)
+        return None
+    return json.loads(result.read_text())
+
+
+def child(args) -> int:
+    """One map size and search (``run_child``): load the map as the node does, match."""
+    from mpf_ros.core.localizer import Localizer
+    from mpf_ros.core.store import TemplateStore
+    rng = np.random.default_rng(1)
+    ecfg = ExtractorConfig(methods=args.methods)
+    if args.threads:
+        ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn, threads=args.threads))
+    cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
+    ex = FeatureExtractor(ecfg)
+    frame = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
+    if args.image:
+        from mpf_ros.core.imageops import load_rgb
+        frame = resize(load_rgb(Path(args.image)), 640, 480, 'area')
+    ex.extract(frame)
+    base = _rss_mb()
+    t0 = time.perf_counter()
+    store = TemplateStore.load(Path(args.child_map))
+    loc = Localizer(store, cfg, extractor=ex, hog_storage=args.hog_storage,
+                    search=args.child_search, check_frame_aspect=False)
+    load_s = time.perf_counter() - t0
+    mem = _rss_mb() - base
+    n = store.n_templates
+    channels = ex.backbone.channels if ex.backbone else 112
+    grid = ex.backbone.grid if ex.backbone else (14, 14)
+    queries = [_synthetic_query(channels, grid, rng) for _ in range(4)]
+    active = []
+
+    def match(i=[0]):
+        loc.process_descriptors(queries[i[0] % 4])
+        i[0] += 1
+        if loc.fast is not None:
+            active.append(loc.fast.last_active)
+
+    for _ in range(cfg.s_max + 1):
+        match()
+    r = args.repeat
+    reps = max(10, min(r, int(4e5 // n) + 5))
+    t_match = _time(match, reps, warmup=0)
+
+    def e2e():
+        loc.process(frame)
+    t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
+    res = {'search': loc.search, 'n': n, 'matching_ms': t_match, 'end_to_end_ms': t_e2e,
+           'matcher_memory_mb': mem, 'load_s': load_s,
+           'active_templates': float(np.mean(active)) if active else None}
+    if args.contention:
+        res['contention'] = contention(e2e, args.contention, max(3, reps // 2))
+    if loc.search == 'exact' and n <= ENGINE_TIMING_UP_TO:
         # The engine alone (normalisation, fusion, Viterbi, quality) on precomputed distances,
         # for this preset and the paper preset in turn (interleaved rounds, best round each):
         # the one part of a frame where presets differ, timed so that host noise hits both.
-        dists = [{m: matchers[m].distances(q[m][0]) for m in cfg.methods} for q in queries]
+        dists = [loc.distances(q) for q in queries]
         engines = {name: MPFEngine(n, engine_config_from_preset(
             name, methods=args.methods, fusion=args.fusion)) for name in dict.fromkeys(
                 ['paper', *args.compare.split(','), args.preset]) if name}
@@ -124,31 +271,23 @@ def main(args) -> int:
                     eng.step(dists[i[0] % 4])
                     i[0] += 1
                 best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
-        t_engine = best[args.preset]
-        for name, t in best.items():
-            out['engine_ms_by_preset'].setdefault(name, {})[str(n)] = t
-
-        def e2e():
-            d = ex.extract(frame)
-            engine.step({m: matchers[m].distances(d[m] if m in d else desc[m])
-                         for m in cfg.methods})
-        t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
-        if args.contention and n == args.n[0]:
-            out['contention'] = contention(e2e, args.contention, max(3, reps // 2))
-        out['matching_ms'][str(n)] = t_match
-        out['engine_ms'][str(n)] = t_engine
-        out['end_to_end_ms'][str(n)] = t_e2e
-        out['matcher_memory_mb'][str(n)] = mem
-        out['peak_rss_mb'][str(n)] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
-        print(f'N={n:6d}: matching {t_match:7.2f} ms, end to end {t_e2e:7.2f} ms, matcher '
-              f'memory {mem:7.1f} MB, peak RSS {out["peak_rss_mb"][str(n)]:7.0f} MB', flush=True)
-        print('          engine alone (best of 5 interleaved rounds): ' + ', '.join(
-            f'{name} {t:.2f} ms' for name, t in best.items()), flush=True)
-        del matchers, engine, engines
-    print(f'map bytes per template: {map_bytes}')
-    if args.json:
-        Path(args.json).write_text(json.dumps(out, indent=1))
+        res['engine_ms'] = best[args.preset]
+        res['engine_ms_by_preset'] = best
+    res['peak_rss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    Path(args.child_json).write_text(json.dumps(res))
     return 0
+
+
+#: The engine alone is timed per preset up to this map size (it needs every distance).
+ENGINE_TIMING_UP_TO = 100000
+
+
+def _synthetic_query(channels: int, grid, rng) -> dict:
+    return {'sad': rng.integers(0, 256, 2048, dtype=np.uint8),
+            'hog': rng.random(6156, dtype=np.float32) * 0.2,
+            'cnn': rng.random(5 * channels, dtype=np.float32),
+            'cnnd': np.stack([rng.integers(0, grid[0], channels),
+                              rng.integers(0, grid[1], channels)], axis=1).astype(np.int16)}
 
 
 def contention(step, busy: int, reps: int, rounds: int = 3) -> dict:
@@ -191,6 +330,17 @@ def add_arguments(p) -> None:
     p.add_argument('--threads', type=int, default=0, help="torch threads for the CNN and the "
                    "matchers' products (0 = torch's default, all cores; the node's cnn_threads "
                    'default is 1)')
+    p.add_argument('--search', choices=['exact', 'fast', 'auto', 'both'], default='both',
+                   help='which matching to time per map size: both (default; the top-level '
+                   "figures are then auto's choice: exact below 30000 templates, fast from "
+                   'there), exact, fast or auto')
+    p.add_argument('--map-codec', choices=['compact', 'lossless'], default='compact',
+                   help="how the synthetic map is stored (build-map's default: compact)")
+    p.add_argument('--workdir', type=Path, help='folder for the synthetic maps (default: the '
+                   'system temp folder; 1 000 000 templates take 7.5 GB)')
+    p.add_argument('--child-map', help=argparse.SUPPRESS)
+    p.add_argument('--child-search', help=argparse.SUPPRESS)
+    p.add_argument('--child-json', help=argparse.SUPPRESS)
     p.add_argument('--contention', type=int, default=0, metavar='N', help='also time end to '
                    'end at the first map size beside N processes that each keep a core busy, '
                    'alternating with runs alone, and print both')

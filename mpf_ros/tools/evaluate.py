@@ -32,10 +32,11 @@ class RunOutput:
 
 
 def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineConfig,
-                       baseline: str | None = None, hog_storage: str = 'int8') -> RunOutput:
+                       baseline: str | None = None, hog_storage: str = 'int8',
+                       search: str = 'exact', fast_options=None) -> RunOutput:
     """Stream every query frame's stored descriptors through a ``Localizer``."""
     loc = Localizer(ref, config, baseline=baseline, hog_storage=hog_storage,
-                    load_extractor=False)
+                    load_extractor=False, search=search, fast_options=fast_options)
     ref.check_compatible(query.extractor, query.network or None, loc.methods,
                          query.frame_size)
     results = []
@@ -213,7 +214,10 @@ def main(args) -> int:
     query_source = None if is_store(Path(args.query)) else Path(args.query)
     ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic,
                                           schedule=schedule)
-    out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage)
+    if args.map_codec == 'compact' and ref.codec != 'compact':
+        ref = compact_copy(ref)
+    out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage, args.search,
+                             fast_options(args))
     score = args.pr_score or ('quality' if args.baseline else pr_score(cfg))
     summary = report(out.results, gt, args.recall, score)
     label = 'seqslam' if args.baseline else \
@@ -224,6 +228,7 @@ def main(args) -> int:
         'fusion': cfg.fusion, 'baseline': args.baseline, 'preset': args.preset,
         'engine': cfg.to_dict(), 'extractor': ref.extractor.to_dict(),
         'network': ref.network, 'hog_storage': args.hog_storage,
+        'search': args.search, 'fast_options': fast_options(args), 'map_codec': args.map_codec,
         'matching_ms_per_frame': out.match_ms, 'extraction_ms_per_frame': out.extract_ms,
         'ms_per_frame': out.match_ms + (out.extract_ms if np.isfinite(out.extract_ms) else 0.0),
         'n_templates': ref.n_templates, **speed_protocol.describe(args),
@@ -251,8 +256,48 @@ def main(args) -> int:
     return 0
 
 
+def fast_options(args) -> dict:
+    """The fast path's sizes given on the command line (the defaults of ``core/fast.py``
+    otherwise)."""
+    return {k: getattr(args, k) for k in ('candidates', 'sample', 'beam', 'coarse_dims')
+            if getattr(args, k, None) is not None}
+
+
+def compact_copy(store: TemplateStore) -> TemplateStore:
+    """The map as ``build-map`` stores it by default (``--map-codec compact``): saved and
+    loaded again, so the run sees exactly the descriptors a compact map holds."""
+    import tempfile
+    with tempfile.TemporaryDirectory() as tmp:
+        store.save(Path(tmp) / 'map.npz', codec='compact')
+        return TemplateStore.load(Path(tmp) / 'map.npz', mmap=False)
+
+
 def _finite(x: float) -> float | None:
     return float(x) if np.isfinite(x) else None
+
+
+def _positive(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f'expected an integer >= 1, got {text!r}') from None
+    if v < 1:
+        raise argparse.ArgumentTypeError(f'expected an integer >= 1, got {v}')
+    return v
+
+
+def add_search_arguments(p) -> None:
+    p.add_argument('--search', choices=['exact', 'fast', 'auto'], default='exact',
+                   help='exact: every template every frame (default); fast: a candidate set '
+                   'per frame (core/fast.py); auto: fast from 30000 templates on')
+    p.add_argument('--candidates', type=_positive, help='fast path: templates taken from the '
+                   'coarse index per frame (default 256)')
+    p.add_argument('--sample', type=_positive, help='fast path: random templates scored '
+                   'every frame for the statistics over the map (default 512)')
+    p.add_argument('--beam', type=_positive, help='fast path: best templates whose '
+                   'successors stay in the set (default 32)')
+    p.add_argument('--coarse-dims', type=_positive, help='fast path: principal components '
+                   'of the coarse index (default 64)')
 
 
 def add_arguments(p) -> None:
@@ -287,6 +332,10 @@ def add_arguments(p) -> None:
     p.add_argument('--resize', choices=['pil-lanczos', 'area'])
     p.add_argument('--crop-bottom', type=int, help='rows removed from the bottom of each frame')
     p.add_argument('--hog-storage', choices=['int8', 'float32'], default='int8')
+    add_search_arguments(p)
+    p.add_argument('--map-codec', choices=['lossless', 'compact'], default='lossless',
+                   help='how the reference map is stored: lossless (default here: the '
+                   'descriptors as extracted) or compact (what build-map writes by default)')
     for name, typ in (('--r-window', int), ('--s-min', int), ('--s-max', int), ('--q-t', float),
                       ('--v-max', int), ('--accept-threshold', float)):
         p.add_argument(name, type=typ)

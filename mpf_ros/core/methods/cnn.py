@@ -60,10 +60,28 @@ class CNNMatcher:
 
     name = 'cnn'
 
-    def __init__(self, templates: np.ndarray) -> None:
-        ref = np.asarray(templates, dtype=np.float64)
-        z = _standardise(ref, ref.mean(axis=0), ref.std(axis=0))
-        self.templates = np.ascontiguousarray(_unit_rows(z), dtype=np.float32)
+    def __init__(self, templates, chunk: int = 8192) -> None:
+        """``templates``: ``(N, 5C)`` array, or stored descriptors read by ``chunks()``."""
+        if hasattr(templates, 'chunks') and templates.shape[0] * templates.shape[1] * 8 <= \
+                64 * 2 ** 20:
+            templates = templates.array()  # small enough: at once, bit for bit as before
+        if not hasattr(templates, 'chunks'):
+            ref = np.asarray(templates, dtype=np.float64)
+            z = _standardise(ref, ref.mean(axis=0), ref.std(axis=0))
+            self.templates = np.ascontiguousarray(_unit_rows(z), dtype=np.float32)
+        else:  # two passes over the stored rows: statistics, then unit rows
+            n, dim = templates.shape
+            s1, s2 = np.zeros(dim), np.zeros(dim)
+            for _, rows in templates.chunks(chunk):
+                r = rows.astype(np.float64)
+                s1 += r.sum(axis=0)
+                s2 += (r * r).sum(axis=0)
+            mean = s1 / max(n, 1)
+            std = np.sqrt(np.maximum(s2 / max(n, 1) - mean * mean, 0.0))
+            self.templates = np.empty((n, dim), np.float32)
+            for s, rows in templates.chunks(chunk):
+                self.templates[s:s + len(rows)] = _unit_rows(
+                    _standardise(rows.astype(np.float64), mean, std))
         # The product runs in torch, whose thread pool the CNN already uses: NumPy's BLAS
         # would start a second pool whose spinning threads slow the next CNN forward 3x.
         import torch

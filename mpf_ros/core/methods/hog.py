@@ -60,6 +60,11 @@ def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
     return (blocks / norm).astype(np.float32).ravel()
 
 
+#: Maps up to this many bytes of float32 HOG are quantised in one piece (bit for bit what
+#: earlier releases computed); larger ones a chunk of rows at a time.
+WHOLE_BYTES = 128 * 2 ** 20
+
+
 class HOGMatcher:
     """Cosine distance from one HOG descriptor to all N templates.
 
@@ -71,18 +76,32 @@ class HOGMatcher:
 
     name = 'hog'
 
-    def __init__(self, templates: np.ndarray, storage: str = 'int8') -> None:
-        t = np.asarray(templates, dtype=np.float32)
-        norms = np.linalg.norm(t, axis=1, keepdims=True)
-        unit = np.ascontiguousarray(np.where(norms > 0, t / np.where(norms > 0, norms, 1), 0.0),
-                                    dtype=np.float32)
+    def __init__(self, templates, storage: str = 'int8', chunk: int = 2048) -> None:
+        """``templates``: ``(N, 6156)`` array, or stored descriptors read by ``chunks()``
+        (``codec.StoredDescriptors``): then no float32 copy of the whole map is made."""
+        from mpf_ros.core.codec import StoredDescriptors
+        if hasattr(templates, 'chunks') and templates.shape[0] * templates.shape[1] * 4 <= \
+                WHOLE_BYTES:
+            templates = templates.array()  # small enough: decoded at once, as before
+        whole = not hasattr(templates, 'chunks')
+        if whole:
+            templates = StoredDescriptors('hog', 'raw', {'': np.asarray(templates)},
+                                          np.shape(templates))
+            chunk = max(templates.shape[0], 1)
         self.storage = storage
-        self._n = unit.shape[0]
+        self._n = templates.shape[0]
         import torch  # one thread pool with the CNN (see CNNMatcher)
         self._torch = torch
-        if storage == 'int8':
+
+        def unit_rows(rows):
+            t = np.asarray(rows, dtype=np.float32)
+            norms = np.linalg.norm(t, axis=1, keepdims=True)
+            return np.ascontiguousarray(np.where(norms > 0, t / np.where(norms > 0, norms, 1),
+                                                 0.0), dtype=np.float32)
+        if storage == 'int8' and whole:
             import warnings
 
+            unit = unit_rows(templates.array())
             peak = np.abs(unit).max(axis=1)
             scales = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
             with warnings.catch_warnings():
@@ -91,7 +110,26 @@ class HOGMatcher:
                                                torch.zeros(self._n, dtype=torch.long), 0,
                                                torch.qint8)
                 self._packed = torch.ops.quantized.linear_prepack(w, None)
+        elif storage == 'int8':
+            import warnings
+
+            # one packed weight per chunk of rows: never more than one chunk unpacked
+            self._chunks = []
+            for s, rows in templates.chunks(chunk):
+                unit = unit_rows(rows)
+                peak = np.abs(unit).max(axis=1)
+                sc = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
+                with warnings.catch_warnings():
+                    warnings.simplefilter('ignore')  # quantised tensors are deprecated
+                    w = torch.quantize_per_channel(torch.from_numpy(unit), sc,
+                                                   torch.zeros(len(rows), dtype=torch.long), 0,
+                                                   torch.qint8)
+                    self._chunks.append(torch.ops.quantized.linear_prepack(w, None))
+                del w, unit
         else:
+            unit = np.empty(templates.shape, np.float32)
+            for s, rows in templates.chunks(chunk):
+                unit[s:s + len(rows)] = unit_rows(rows)
             self._t = torch.from_numpy(unit)
 
     def reset(self) -> None:
@@ -106,7 +144,11 @@ class HOGMatcher:
         q = q / np.float32(qn)
         if self.storage == 'int8':
             x = self._torch.from_numpy(q)[None]
-            cos = self._torch.ops.quantized.linear_dynamic(x, self._packed, True)[0].numpy()
+            lin = self._torch.ops.quantized.linear_dynamic
+            if hasattr(self, '_chunks'):
+                cos = np.concatenate([lin(x, p, True)[0].numpy() for p in self._chunks])
+            else:
+                cos = lin(x, self._packed, True)[0].numpy()
         else:
             cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
         return 1.0 - cos.astype(np.float64)

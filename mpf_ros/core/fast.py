@@ -1,0 +1,672 @@
+"""The fast path for large maps (issue 10): exact scores over a small set of templates per frame.
+
+The exact path computes every method's distance to all N templates for every frame, and runs
+the sequence model over all N. At 100 000 templates that is 600 MB of descriptors read per
+frame. The fast path reads a few hundred templates' descriptors instead:
+
+1. **Which templates** (``active`` set, sorted template indices), the union of
+   * the ``candidates`` templates closest to the frame in a coarse index: the CNN method's
+     standardised descriptor projected on its first ``coarse_dims`` principal components
+     (fitted on the map; cosine in that space ranks like the CNN method's own distance);
+   * the places the sequence model already follows: the successors ``k .. k + v_max`` of
+     the ``beam`` best templates of the previous frame (where the robot can be now);
+   * a fixed random ``sample`` of the map, scored every frame: the statistics over all N
+     templates that the exact path takes from every template (each method's range for the
+     observation, the frame's mean and variance for template standardisation, the rival
+     mass in the confidence) are estimated from it.
+2. **Exact distances** of every method to the active templates only (rows gathered from the
+   memory-mapped map; HOG from an int8 copy in memory, 6 KB a template).
+3. **The same observation, fusion and sequence model** over the active set: the velocity-state
+   filter (``motion_model='speed'``, the robust preset) runs on the active states only; a
+   state outside them is worth the jump from the best state, which is what the exact
+   filter gives a template no path leads to. The paper's window model (``'window'``) gets
+   the full emission column with every template outside the active set at the floor
+   ``log eps`` per method (the value the paper's ``O_thresh`` gives every template below half
+   of the range), so its Viterbi, dynamic start and quality run as on the exact path.
+
+Template standardisation needs each template's mean and variance over all query frames, but a
+template is scored only in some frames: for the frames it was not scored in, its distance is
+imputed with that frame's mean and variance over the map (from the sample), so the statistics
+are not biased towards the frames where the template looked like the query (which would make
+the right template look ordinary exactly where it should stand out).
+
+Everything else (normalisation, fusion rules, confidence, quality, acceptance) is the exact
+path's, computed over the active set. ``README`` (Speed, Fast path) shows when it is used and
+what it costs in accuracy.
+"""
+
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.engine import (LOCALIZED, NOT_LOCALIZED, MatchResult, MPFEngine,
+                                 evidence_share)
+from mpf_ros.core.errors import ConfigError, MapCompatibilityError
+from mpf_ros.core.hmm import SpeedFilter, local_contrast
+from mpf_ros.core.methods.cnn import _standardise, _unit_rows
+from mpf_ros.core.config import CODE_RULE_PRIORITY
+
+#: Default sizes of the fast path (per frame): what measured within 0.01 of the exact path on
+#: every development dataset (README, Fast path).
+CANDIDATES, SAMPLE, BEAM, COARSE_DIMS = 256, 512, 256, 64
+#: Above this many HOG values (N x 6156) the fast path reads HOG from the memory-mapped 4-bit
+#: codes instead of an int8 copy in memory (1 GB: about 170 000 templates).
+HOG_INT8_BUDGET = 2 ** 30
+#: Templates per method kept in the set because they were the farthest from the last frame.
+FAR = 4
+#: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
+#: is fast enough: 25 ms matching at N = 20 000 on the development VM).
+AUTO_FROM = 30000
+
+
+class _Rows:
+    """Exact distances of one query to chosen rows of the map, per method."""
+
+    def __init__(self, store, methods, chunk: int = 1024) -> None:
+        self.methods = methods
+        self.n = store.n_templates
+        self._sad = self._hog = self._cnn = self._cnnd = None
+        import torch
+        self._torch = torch
+        if 'sad' in methods:
+            self._sad = store.stored('sad')
+        if 'hog' in methods:
+            held = store.stored('hog')
+            d = held.shape[1]
+            import torch
+            self._torch = torch
+            self._hog_lut = None
+            if held.encoding == 'q4' and self.n * d > HOG_INT8_BUDGET:
+                # too many templates for an int8 copy in memory: decode the rows asked for
+                # from the memory-mapped 4-bit codes (two table lookups a byte, OpenCV SIMD)
+                levels = np.asarray(held.members['levels'], np.float32)
+                b = np.arange(256)
+                self._hog_lut = (levels[b & 15].reshape(1, 256), levels[b >> 4].reshape(1, 256))
+                self._hog_held = held
+                norms = np.empty(self.n, np.float32)
+                for s, rows in held.chunks(chunk):
+                    norms[s:s + len(rows)] = np.linalg.norm(rows, axis=1)
+                self._hog_scale = (np.asarray(held.members['scale'], np.float32) /
+                                   np.where(norms > 0, norms, 1.0)).astype(np.float32)
+            else:
+                self._hog_codes = np.empty((self.n, d), np.int8)
+                self._hog_scale = np.empty(self.n, np.float32)
+                for s, rows in held.chunks(chunk):
+                    unit = _unit_rows(rows.astype(np.float32)).astype(np.float32)
+                    peak = np.abs(unit).max(axis=1)
+                    scale = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
+                    self._hog_codes[s:s + len(rows)] = np.rint(unit / scale[:, None]).astype(
+                        np.int8)
+                    self._hog_scale[s:s + len(rows)] = scale
+                self._hog_t = torch.from_numpy(self._hog_codes)
+        if 'cnn' in methods:
+            held = store.stored('cnn')
+            dim = held.shape[1]
+            s1, s2 = np.zeros(dim), np.zeros(dim)
+            for _, rows in held.chunks(chunk):
+                r = rows.astype(np.float64)
+                s1 += r.sum(axis=0)
+                s2 += (r * r).sum(axis=0)
+            self._cnn_mean = s1 / self.n
+            self._cnn_std = np.sqrt(np.maximum(s2 / self.n - self._cnn_mean ** 2, 0.0))
+            self._cnn = held
+            # the standardised unit rows, as int8 with one scale a row (1 byte a value):
+            # cosine within about 1e-3, and no per-frame standardisation of the rows
+            self._cnn_codes = np.empty((self.n, dim), np.int8)
+            self._cnn_scale = np.empty(self.n, np.float32)
+            for s, _ in held.chunks(chunk):
+                unit = self.cnn_rows(slice(s, s + chunk))
+                peak = np.abs(unit).max(axis=1)
+                scale = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
+                self._cnn_codes[s:s + len(unit)] = np.rint(unit / scale[:, None]).astype(np.int8)
+                self._cnn_scale[s:s + len(unit)] = scale
+        if 'cnnd' in methods:
+            grid = store.cnnd_grid
+            if grid is None:
+                raise MapCompatibilityError('cnnd needs the feature-map grid size of the map')
+            self._cnnd = store.stored('cnnd')
+            h, w = grid
+            self._grid = grid
+            rr, cc = np.divmod(np.arange(h * w), w)
+            channels = self._cnnd.shape[1]
+            self._lut = (np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) /
+                         channels).astype(np.float32)
+        self.reset()
+
+    def reset(self) -> None:
+        if self._cnn is not None:
+            dim = self._cnn.shape[1]
+            self._q_count, self._q_mean, self._q_m2 = 0, np.zeros(dim), np.zeros(dim)
+
+    def cnn_rows(self, index) -> np.ndarray:
+        """Standardised unit CNN descriptors of the templates ``index`` (float32)."""
+        rows = self._cnn.rows(index).astype(np.float64)
+        return _unit_rows(_standardise(rows, self._cnn_mean, self._cnn_std)).astype(np.float32)
+
+    def prepare(self, desc) -> dict:
+        """Per-frame query state (the CNN's running standardisation is updated here, once)."""
+        out = {}
+        if self._sad is not None:
+            out['sad'] = np.asarray(desc['sad'], np.uint8).ravel()
+        if 'hog' in self.methods:
+            q = np.asarray(desc['hog'], np.float32)
+            qn = float(np.linalg.norm(q))
+            out['hog'] = None if qn == 0 else q / np.float32(qn)
+        if self._cnn is not None:
+            x = np.asarray(desc['cnn'], np.float64)
+            self._q_count += 1
+            delta = x - self._q_mean
+            self._q_mean += delta / self._q_count
+            self._q_m2 += delta * (x - self._q_mean)
+            std = np.sqrt(np.maximum(self._q_m2, 0.0) / self._q_count)
+            out['cnn'] = _unit_rows(_standardise(x, self._q_mean, std)).astype(np.float32)
+        if self._cnnd is not None:
+            pos = np.asarray(desc['cnnd'], np.int64)
+            out['cnnd'] = self._lut[pos[:, 0] * self._grid[1] + pos[:, 1]]  # (C, HW)
+        return out
+
+    def distances(self, q: dict, idx: np.ndarray) -> dict[str, np.ndarray]:
+        out = {}
+        for m in self.methods:
+            if m == 'sad':
+                rows = np.ascontiguousarray(self._sad.rows(idx))
+                tile = np.broadcast_to(q['sad'], rows.shape)
+                diff = cv2.absdiff(rows, np.ascontiguousarray(tile))
+                out[m] = cv2.reduce(diff, 1, cv2.REDUCE_SUM, dtype=cv2.CV_32S).ravel() / \
+                    float(rows.shape[1])
+            elif m == 'hog':
+                if q['hog'] is None:
+                    out[m] = np.ones(idx.shape[0])
+                    continue
+                torch = self._torch
+                if self._hog_lut is not None:
+                    codes = np.ascontiguousarray(self._hog_held.members['q4'][idx])
+                    qh = q['hog']
+                    even = torch.from_numpy(cv2.LUT(codes, self._hog_lut[0]))
+                    odd = torch.from_numpy(cv2.LUT(codes, self._hog_lut[1]))
+                    qe = np.zeros(codes.shape[1], np.float32)
+                    qo = np.zeros(codes.shape[1], np.float32)
+                    qe[:(qh.shape[0] + 1) // 2] = qh[0::2]
+                    qo[:qh.shape[0] // 2] = qh[1::2]
+                    cos = (torch.mv(even, torch.from_numpy(qe)) +
+                           torch.mv(odd, torch.from_numpy(qo))).numpy() * self._hog_scale[idx]
+                else:
+                    rows = torch.index_select(self._hog_t, 0, torch.from_numpy(idx)).float()
+                    cos = torch.mv(rows, torch.from_numpy(q['hog'])).numpy() * \
+                        self._hog_scale[idx]
+                out[m] = 1.0 - cos.astype(np.float64)
+            elif m == 'cnn':
+                # torch, not NumPy's BLAS: a second thread pool would slow the CNN forward
+                rows = torch_from(self._cnn_codes[idx].astype(np.float32))
+                cos = self._torch.mv(rows, torch_from(q['cnn'])).numpy() * self._cnn_scale[idx]
+                out[m] = 1.0 - cos.astype(np.float64)
+            elif m == 'cnnd':
+                pos = self._cnnd.rows(idx).astype(np.int64)  # (n, C, 2)
+                flat = pos[:, :, 0] * self._grid[1] + pos[:, :, 1]
+                lut = q['cnnd']
+                out[m] = lut[np.arange(lut.shape[0])[None, :], flat].sum(axis=1, dtype=np.float64)
+        return out
+
+
+class CoarseIndex:
+    """Cosine in the first ``dims`` principal components of the standardised CNN descriptor
+    (or of HOG, or SAD, when the CNN is not in use): a ranking of all N templates for the
+    cost of an ``(N, dims)`` float32 product."""
+
+    def __init__(self, store, rows: _Rows, methods, dims: int = COARSE_DIMS,
+                 chunk: int = 4096, fit_rows: int = 8192) -> None:
+        n = store.n_templates
+        self.method = next(m for m in ('cnn', 'hog', 'sad') if m in methods)
+        self._rows = rows
+        self._store = store
+        feat = self._features
+        take = np.linspace(0, n - 1, min(n, fit_rows)).astype(np.int64)
+        x = feat(np.unique(take)).astype(np.float64)
+        self.mean = x.mean(axis=0)
+        x -= self.mean
+        dims = max(1, min(dims, x.shape[1], x.shape[0]))
+        # principal axes from the covariance (deterministic: eigh, signs fixed below)
+        w, v = np.linalg.eigh(x.T @ x)
+        axes = v[:, np.argsort(w)[::-1][:dims]]
+        axes *= np.where(axes[np.abs(axes).argmax(axis=0), np.arange(dims)] < 0, -1.0, 1.0)
+        self.axes = axes.astype(np.float32)
+        self.codes = np.empty((n, dims), np.float32)
+        for s in range(0, n, chunk):
+            part = np.arange(s, min(n, s + chunk))
+            self.codes[s:s + len(part)] = _unit_rows(
+                (feat(part).astype(np.float32) - self.mean.astype(np.float32)) @ self.axes)
+        import torch
+        self._torch = torch
+        self._codes_t = torch.from_numpy(self.codes)
+
+    def _features(self, idx: np.ndarray) -> np.ndarray:
+        if self.method == 'cnn':
+            return self._rows.cnn_rows(idx)
+        rows = self._store.stored(self.method).rows(idx).astype(np.float32)
+        if self.method == 'sad':
+            rows = rows - rows.mean(axis=1, keepdims=True)
+        return _unit_rows(rows)
+
+    def query_feature(self, q: dict, desc) -> np.ndarray | None:
+        if self.method == 'cnn':
+            f = q['cnn']
+        elif self.method == 'hog':
+            f = q.get('hog')
+            if f is None:
+                return None
+        else:
+            f = np.asarray(desc['sad'], np.float32)
+            f = _unit_rows(f - f.mean())
+        centred = torch_from((f - self.mean).astype(np.float32))
+        return _unit_rows(self._torch.mv(torch_from(self.axes.T), centred).numpy()).astype(
+            np.float32)
+
+    def top(self, f: np.ndarray | None, k: int) -> np.ndarray:
+        n = self.codes.shape[0]
+        if f is None or k <= 0:
+            return np.empty(0, np.int64)
+        scores = self._torch.mv(self._codes_t, self._torch.from_numpy(f)).numpy()
+        if k >= n:
+            return np.arange(n)
+        return np.argpartition(-scores, k)[:k].astype(np.int64)
+
+
+class _SparseFilter:
+    """``hmm.SpeedFilter`` over the active templates of each frame only (see module doc)."""
+
+    def __init__(self, n: int, config: EngineConfig) -> None:
+        proto = SpeedFilter(1, tuple(v * config.reference_speed for v in config.speed_classes),
+                            config.v_max, config.speed_change_cost, config.speed_jitter_cost,
+                            1.0 - 1.0 / config.s_max, config.eps, config.s_max)
+        self.states, self.entries = proto.states, proto.entries
+        self.state_speed = proto.state_speed
+        self.prev_state = np.array([p for _, _, p in self.states])
+        self.mu = proto.change_cost
+        self.memory = proto.memory
+        self.log_eps = float(np.log(config.eps / max(n, 1)))
+        self.history = config.s_max
+        self.reset()
+
+    def reset(self) -> None:
+        self.t = -1
+        self._idx: list = [None] * self.history
+        self._scores: list = [None] * self.history
+        self._jump = np.zeros((self.history, 2), np.int64)  # (state, template) of the best
+
+    def step(self, idx: np.ndarray, emission: np.ndarray) -> np.ndarray:
+        self.t += 1
+        h = self.history
+        s = len(self.states)
+        if self.t == 0:
+            cur = np.repeat(emission[None, :], s, axis=0)
+        else:
+            pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
+            kept = np.maximum(prev[self.prev_state], prev.max(axis=0)[None, :] - self.mu)
+            cur = np.full((s, idx.shape[0]), -np.inf)
+            lookup = {}
+            for d in {d for e in self.entries for d, _ in e}:
+                pos = np.searchsorted(pidx, idx - d)
+                pos_c = np.minimum(pos, pidx.shape[0] - 1)
+                lookup[d] = (pos_c, pidx[pos_c] == idx - d)
+            for i, entries in enumerate(self.entries):
+                row = cur[i]
+                for d, cost in entries:
+                    pos_c, ok = lookup[d]
+                    np.maximum(row, np.where(ok, kept[i, pos_c], -np.inf) + cost, out=row)
+            js, jk = self._jump[(self.t - 1) % h]
+            jpos = int(np.searchsorted(pidx, jk))
+            np.maximum(cur, prev[js, jpos] + self.log_eps, out=cur)
+            cur *= self.memory
+            cur += emission[None, :]
+        self._idx[self.t % h], self._scores[self.t % h] = idx, cur
+        st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
+        self._jump[self.t % h] = (st, int(idx[pos]))
+        return cur
+
+    def jump_level(self) -> float:
+        """What a template no path leads to scores now, before its own emission."""
+        h = self.history
+        js, jk = self._jump[self.t % h]
+        idx, cur = self._idx[self.t % h], self._scores[self.t % h]
+        return self.memory * (float(cur[js, int(np.searchsorted(idx, jk))]) + self.log_eps)
+
+    def backtrack(self, match_pos: int, length: int):
+        h = self.history
+        length = max(1, min(length, self.t + 1, h))
+        path = np.empty(length, np.int64)
+        state = np.empty(length, np.int64)
+        idx, cur = self._idx[self.t % h], self._scores[self.t % h]
+        path[-1], state[-1] = int(idx[match_pos]), int(np.argmax(cur[:, match_pos]))
+        mu = self.mu
+        for back in range(1, length):
+            i = length - back
+            pidx, prev = self._idx[(self.t - back) % h], self._scores[(self.t - back) % h]
+            k, s = int(path[i]), int(state[i])
+            best_v, best = -np.inf, None
+            p = self.states[s][2]
+            for d, cost in self.entries[s]:
+                j = k - d
+                jp = int(np.searchsorted(pidx, j))
+                if jp >= pidx.shape[0] or pidx[jp] != j:
+                    continue
+                col = prev[:, jp]
+                c2 = int(np.argmax(col))
+                v, src = (prev[p, jp], p) if prev[p, jp] >= col[c2] - mu else (col[c2] - mu, c2)
+                if v + cost > best_v:
+                    best_v, best = v + cost, (j, src)
+            js, jk = self._jump[(self.t - back) % h]
+            jpos = int(np.searchsorted(pidx, jk))
+            if best is None or prev[js, jpos] + self.log_eps > best_v:
+                best = (int(jk), int(js))
+            path[i - 1], state[i - 1] = best
+        return path, np.array([self.state_speed[s] for s in state])
+
+
+class FastEngine:
+    """Per-frame matching over an active set of templates (module doc). ``step(desc)`` takes
+    a frame's descriptors (``extractor.extract`` output) and returns a ``MatchResult`` like
+    ``MPFEngine.step`` does with the exact distances."""
+
+    def __init__(self, store, config: EngineConfig, candidates: int = CANDIDATES,
+                 sample: int = SAMPLE, beam: int = BEAM, coarse_dims: int = COARSE_DIMS,
+                 seed: int = 0) -> None:
+        for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
+                        ('coarse_dims', coarse_dims)):
+            if not isinstance(v, (int, np.integer)) or v < 1:
+                raise ConfigError(f'fast path {name}: expected an integer >= 1, got {v!r}')
+        if config.contrast_window:
+            raise ConfigError('the fast path does not support contrast_window (it needs every '
+                              "template's neighbours); use search='exact'")
+        self.config = config
+        self.methods = config.methods
+        n = self.n = store.n_templates
+        self.candidates, self.beam = int(candidates), int(beam)
+        self.rows = _Rows(store, self.methods)
+        self.coarse = CoarseIndex(store, self.rows, self.methods, coarse_dims)
+        for m in store.descriptors:  # the passes above read the whole map once
+            store.stored(m).release()
+        rng = np.random.default_rng(seed)
+        self._perm = rng.permutation(n)
+        self._sample_size = min(n, int(sample))
+        self.sample = np.sort(self._perm[:self._sample_size])
+        m = len(self.methods)
+        self._window = None
+        if config.motion_model == 'speed':
+            self._filter = _SparseFilter(n, config)
+        else:
+            self._filter = None
+            self._window = MPFEngine(n, config)
+        from mpf_ros.core.fusion import RULES
+        self._rule = RULES[config.fusion]
+        self._keep = np.zeros((config.s_max, m))
+        self._ts = config.template_standardise
+        if self._ts:
+            # per method and template: over the frames it was sampled in, the sums of
+            # d - mu_f and d^2 - mu_f^2, and their count (see _standardise)
+            self._sums = np.zeros((3, m, n))
+        self.reset()
+        self.last_active = 0
+
+    def reset(self) -> None:
+        self._frame = -1
+        self._count = 0
+        self.rows.reset()
+        self._tracked = np.empty(0, np.int64)
+        self._far = np.empty(0, np.int64)
+        if self._filter is not None:
+            self._filter.reset()
+        if self._window is not None:
+            self._window.reset()
+        if self._ts:
+            self._sums[:] = 0.0
+            self._t1 = np.zeros(len(self.methods))
+            self._t2 = np.zeros(len(self.methods))
+            self._t3 = np.zeros(len(self.methods))
+
+    @property
+    def frames_seen(self) -> int:
+        return self._frame + 1
+
+    # -- which templates -------------------------------------------------------------------
+    def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray]:
+        """``(active templates sorted, mask of those that are only in the sample)``."""
+        top = self.coarse.top(self.coarse.query_feature(q, desc), self.candidates)
+        # the sample walks through a fixed random order of the map, a new block every frame:
+        # an unbiased sample each frame, and every template visited every N / sample frames
+        s, n = self._sample_size, self.n
+        start = ((self._frame + 1) * s) % n
+        block = self._perm[start:start + s]
+        if block.shape[0] < s:
+            block = np.concatenate([block, self._perm[:s - block.shape[0]]])
+        self.sample = np.sort(block)
+        others = np.concatenate([top, self._tracked, self._far])
+        idx = np.unique(np.concatenate([self.sample, others]))
+        pure = np.isin(idx, self.sample) & ~np.isin(idx, others)
+        return idx, pure
+
+    # -- observation -----------------------------------------------------------------------
+    def _standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray):
+        """Template standardisation (``MPFEngine._standardise_templates``) from the frames a
+        template was in the *sample* (not the frames it was a candidate in: those are the
+        frames where it looked like the query, a biased view of its statistics).
+
+        With ``mu_f`` the frame's mean distance over the map (estimated from the sample), a
+        template's mean over all frames is ``E_all[mu] + E_vis[d - mu]`` and its second
+        moment ``E_all[mu^2] + E_vis[d^2 - mu^2]``, ``E_vis`` over the frames it was sampled
+        in. Both equal the exact ones when every template is sampled every frame; a template
+        not sampled yet takes the frame's statistics (its residual is 0). The exact path's
+        prior, worth ``template_prior`` frames of the current frame's statistics, follows."""
+        t = self._frame + 1
+        ds = d[in_sample]
+        mu, var = float(ds.mean()), float(ds.var())
+        self._t1[i] += mu
+        self._t2[i] += mu * mu
+        self._t3[i] += var
+        s = self._sums[:, i]
+        vis = idx[in_sample]
+        s[0, vis] += ds - mu
+        s[1, vis] += ds * ds - mu * mu
+        s[2, vis] += 1.0
+        n_vis = s[2, idx]
+        seen = n_vis > 0
+        safe = np.where(seen, n_vis, 1.0)
+        mean = self._t1[i] / t + np.where(seen, s[0, idx] / safe, 0.0)
+        second = self._t2[i] / t + np.where(seen, s[1, idx] / safe, self._t3[i] / t)
+        m2 = np.maximum(second - mean * mean, 0.0) * t
+        w0 = self.config.template_prior
+        mean_eff = (t * mean + w0 * mu) / (t + w0)
+        var_eff = (m2 + w0 * var) / (t + w0)
+        std = np.sqrt(var_eff)
+        return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
+
+    def _normalise(self, d: np.ndarray, in_sample: np.ndarray) -> np.ndarray:
+        """Eq. 2 (or the robust quantile form) with the range over all N estimated: the
+        minimum over the active set (it holds the closest templates), the maximum (or the
+        quantile) over the active set and the sample."""
+        cfg = self.config
+        eps = cfg.eps
+        if not np.all(np.isfinite(d)):
+            return np.full(d.shape, 1.0 - eps)
+        lo = float(d.min())
+        if cfg.normalisation == 'robust':
+            ds = d[in_sample]
+            hi = float(np.quantile(ds, cfg.robust_quantile)) if ds.size else float(d.max())
+        else:
+            hi = float(d.max())
+        if hi <= lo:
+            return np.full(d.shape, 1.0 - eps)
+        o = np.minimum((hi - d) / (hi - lo), 1.0) - eps
+        o[o < cfg.o_thresh] = eps
+        return np.maximum(o, eps)
+
+    def _fuse(self, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """The fusion rules of ``core/fusion.py`` with template indices (not positions in the
+        active set) as the rules' "best index"."""
+        cfg, methods = self.config, self.methods
+        m = obs.shape[0]
+        keep = np.ones(m, dtype=bool)
+        if cfg.fusion == 'none' or m < 3:
+            return keep
+        best_pos = obs.argmax(axis=1)
+        best = idx[best_pos].astype(np.float64)
+        if cfg.fusion == 'mpf':
+            keep[int(np.argmax(np.abs(best - best.mean())))] = False
+            return keep
+        if cfg.fusion == 'mpf-code':
+            close = np.abs(best[:, None] - best[None, :]) <= cfg.r_window
+            scores = close.sum(axis=1) - 1
+            if np.all(scores == 0) or np.all(scores == m - 1):
+                return keep
+            top = scores.max()
+            order = [methods.index(p) for p in CODE_RULE_PRIORITY if p in methods]
+            winner = next(i for i in order if scores[i] == top)
+            others = [i for i in range(m) if i != winner]
+            keep[others[int(np.argmin(obs[others, best_pos[winner]]))]] = False
+            return keep
+        # weighted: 1 - the quality ratio of each method's own log observation
+        logs = np.log(obs)
+        w = np.array([max(0.0, 1.0 - _ratio(row, idx, int(np.argmax(row)), cfg.r_window))
+                      for row in logs])
+        if w.sum() <= 0:
+            return np.ones(m)
+        return w * (m / w.sum())
+
+    # -- one frame -------------------------------------------------------------------------
+    def step(self, desc) -> MatchResult:
+        cfg = self.config
+        q = self.rows.prepare(desc)
+        idx, pure = self.active_set(q, desc)
+        in_sample = np.isin(idx, self.sample)
+        self.last_active = int(idx.shape[0])
+        self._frame += 1
+        dist = self.rows.distances(q, idx)
+        obs = np.empty((len(self.methods), idx.shape[0]))
+        far = []
+        for i, m in enumerate(self.methods):
+            d = np.asarray(dist[m], np.float64)
+            if self._ts:
+                d = self._standardise(i, d, idx, in_sample)
+            obs[i] = self._normalise(d, in_sample)
+            x = min(FAR, d.shape[0])
+            far.append(idx[np.argpartition(-d, x - 1)[:x]])
+        # the templates farthest from this frame stay in the next frame's set: eq. 2 scales
+        # by max(D) over all N, and the farthest templates (blank frames, other scenes) are
+        # the same from one frame to the next, so the range is taken over the same extremes
+        self._far = np.unique(np.concatenate(far))
+        keep = self._fuse(obs, idx)
+        if keep.dtype == bool:
+            emission = np.log(obs[keep]).sum(axis=0)
+            floor = float(keep.sum()) * math.log(cfg.eps)
+        else:
+            emission = keep @ np.log(obs)
+            floor = float(keep.sum()) * math.log(cfg.eps)
+        if self._window is not None:
+            # a template outside the active set: a typical template of this frame (the
+            # median emission of the sample's templates outside the candidates and beam)
+            typical = emission[pure] if pure.any() else emission[in_sample]
+            full = np.full(self.n, float(np.median(typical)) if typical.size else floor)
+            full[idx] = emission
+            result = self._window.push(full, keep)
+            self._track_from(self._window.final_scores() if result.localized else full)
+            return result
+        slot = self._frame % cfg.s_max
+        self._keep[slot] = keep
+        cur = self._filter.step(idx, emission)
+        self._count = min(self._count + 1, cfg.s_max)
+        final = cur.max(axis=0)
+        self._track(idx, final)
+        if self._count < cfg.s_min:
+            return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
+        pos = int(np.argmax(final))
+        path, speeds = self._filter.backtrack(pos, self._count)
+        match = int(idx[pos])
+        outside = _max_outside(final, idx, match, cfg.r_window)
+        quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
+        if cfg.quality_measure != 'sequence':
+            raise ConfigError("the fast path with motion_model 'speed' scores the quality "
+                              "as 'sequence'")
+        evidence = 1.0
+        if cfg.stationary_discount > 0:
+            evidence = evidence_share(path, cfg.stationary_discount)
+            if 0.0 < quality < 1.0:
+                quality = float(quality ** evidence)
+        confidence = self._confidence(final, idx, pure, pos, evidence)
+        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        kept = self._keep[order].mean(axis=0)
+        if cfg.fusion == 'weighted':
+            kept = kept / len(self.methods)
+        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
+            else quality <= cfg.accept_threshold
+        return MatchResult(
+            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
+            accepted=bool(accepted), sequence_length=len(path),
+            vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
+            path=tuple(int(p) for p in path), confidence=confidence, speed=float(speeds[-1]))
+
+    def _confidence(self, final, idx, pure, pos, evidence) -> float:
+        """``hmm.posterior_confidence`` over all N: the active templates exactly, the
+        others as the sample's templates outside the candidates and beam stand for them."""
+        cfg = self.config
+        z = np.exp((final - final[pos]) * (evidence / cfg.confidence_temperature))
+        match = int(idx[pos])
+        r = cfg.confidence_radius
+        near = (idx >= match - r) & (idx <= match + r)
+        total = float(z.sum())
+        rest = self.n - idx.shape[0]
+        if rest > 0 and pure.any():
+            total += rest * float(z[pure].mean())
+        if not np.isfinite(total) or total <= 0.0:
+            return 0.0
+        return float(min(1.0, z[near].sum() / total))
+
+    def _track(self, idx: np.ndarray, final: np.ndarray) -> None:
+        """Keep the templates whose score is above what the jump from the best state gives
+        every template (``best + log eps/N``): below it a state's own past no longer
+        counts (the filter takes the jump instead), so dropping it loses nothing. At most
+        ``beam`` of them, the best."""
+        alive = np.flatnonzero(final > final.max() + self._filter.log_eps)
+        if alive.shape[0] > self.beam:
+            alive = alive[np.argpartition(-final[alive], self.beam - 1)[:self.beam]]
+        self._successors(idx[alive])
+
+    def _track_from(self, final_full: np.ndarray) -> None:
+        """The window model's version of ``_track`` (its jump costs ``log eps``)."""
+        alive = np.flatnonzero(final_full > final_full.max() + math.log(self.config.eps))
+        if alive.shape[0] > self.beam:
+            alive = alive[np.argpartition(-final_full[alive], self.beam - 1)[:self.beam]]
+        self._successors(alive)
+
+    def _successors(self, best: np.ndarray) -> None:
+        steps = np.arange(-1, self.config.v_max + 1)
+        nxt = (best[:, None] + steps[None, :]).ravel()
+        self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
+
+
+def torch_from(a: np.ndarray):
+    import torch
+    return torch.from_numpy(np.ascontiguousarray(a))
+
+
+def _max_outside(values: np.ndarray, idx: np.ndarray, k: int, r: int) -> float:
+    out = (idx < k - r) | (idx > k + r)
+    return float(values[out].max()) if out.any() else -np.inf
+
+
+def _ratio(row: np.ndarray, idx: np.ndarray, pos: int, r: int) -> float:
+    outside = _max_outside(row, idx, int(idx[pos]), r)
+    if not np.isfinite(outside) or outside == 0.0:
+        return 1.0
+    return float(row[pos] / outside)
+
+
+def resolve_search(search: str, n_templates: int, config: EngineConfig) -> str:
+    """``'exact'``, ``'fast'``, or ``'auto'``: fast from ``AUTO_FROM`` templates on."""
+    if search not in ('exact', 'fast', 'auto'):
+        raise ConfigError(f"search: expected 'exact', 'fast' or 'auto', got {search!r}")
+    if search == 'auto':
+        return 'fast' if n_templates >= AUTO_FROM and not config.contrast_window else 'exact'
+    return search

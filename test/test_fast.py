@@ -1,0 +1,90 @@
+"""The fast path for large maps (issue 10): ``core/fast.py`` against the exact path."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from mpf_ros.core.config import engine_config_from_preset
+from mpf_ros.core.errors import ConfigError
+from mpf_ros.core.fast import AUTO_FROM, FastEngine, resolve_search
+from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.store import TemplateStore
+from mpf_ros.tools.evaluate import report, run_on_descriptors
+
+
+def _run(ref, query, preset, search, **options):
+    cfg = engine_config_from_preset(preset)
+    return run_on_descriptors(ref, query, cfg, search=search, fast_options=options).results
+
+
+@pytest.mark.parametrize('preset', ['paper', 'robust'])
+def test_fast_path_covering_the_map_is_the_exact_path(demo_stores, preset):
+    """With every template in the set every frame nothing is estimated: the answers are the
+    exact path's up to the fast path's int8 rows (HOG and CNN: cosine within about 1e-3)."""
+    ref, query = demo_stores
+    n = ref.n_templates
+    exact = _run(ref, query, preset, 'exact')[:80]
+    fast = _run(ref, query, preset, 'fast', candidates=n, sample=n, beam=n)[:80]
+    same = [a.template == b.template for a, b in zip(fast, exact)]
+    assert np.mean(same) >= 0.95
+    assert all(abs(a.template - b.template) <= 2 for a, b in zip(fast, exact))
+    conf = [(a.confidence, b.confidence) for a, b, s in zip(fast, exact, same)
+            if s and b.localized]
+    assert np.allclose(*zip(*conf), atol=0.02)
+
+
+@pytest.mark.parametrize('preset', ['paper', 'robust'])
+def test_fast_path_scoring_a_quarter_of_the_map_keeps_the_accuracy(demo_route, demo_stores,
+                                                                   preset):
+    """Each frame scores about 60 of the 240 templates (16 from the coarse index, a sample
+    of 24 and the successors of the 4 best): R@1 and AUC within 0.03 of the exact path."""
+    ref, query = demo_stores
+    gt = GroundTruth(demo_route.ground_truth)
+    score = 'confidence' if preset == 'robust' else 'quality'
+    exact = report(_run(ref, query, preset, 'exact'), gt, 'standard', score)
+    fast = report(_run(ref, query, preset, 'fast', candidates=16, sample=24, beam=4), gt,
+                  'standard', score)
+    assert fast['recall_at_1'] >= exact['recall_at_1'] - 0.03
+    assert fast['auc'] >= exact['auc'] - 0.03
+    assert fast['recall_at_1'] >= 0.8
+
+
+def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_stores):
+    ref, query = demo_stores
+    cfg = engine_config_from_preset('robust')
+    eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4)
+    hits = []
+    for i in range(query.n_templates):
+        r = eng.step({m: query.descriptors[m][i] for m in cfg.methods})
+        assert eng.last_active <= 16 + 24 + 4 * 7 + 4 * 4
+        if r.localized and i > 30:
+            hits.append(r.template in demo_route.ground_truth[i])
+    assert np.mean(hits) >= 0.85
+
+
+def test_fast_path_on_a_memory_mapped_compact_map(tmp_path, demo_stores):
+    ref, query = demo_stores
+    ref.save(tmp_path / 'map.npz', codec='compact')
+    mapped = TemplateStore.load(tmp_path / 'map.npz')
+    inmem = TemplateStore.load(tmp_path / 'map.npz', mmap=False)
+    a = _run(mapped, query, 'robust', 'fast', candidates=16, sample=24, beam=4)
+    b = _run(inmem, query, 'robust', 'fast', candidates=16, sample=24, beam=4)
+    assert [r.template for r in a] == [r.template for r in b]
+
+
+def test_search_choice_and_bad_values():
+    cfg = engine_config_from_preset('robust')
+    assert resolve_search('auto', AUTO_FROM - 1, cfg) == 'exact'
+    assert resolve_search('auto', AUTO_FROM, cfg) == 'fast'
+    assert resolve_search('exact', 10 ** 6, cfg) == 'exact'
+    with pytest.raises(ConfigError, match='search'):
+        resolve_search('fastest', 10, cfg)
+
+
+def test_bad_fast_path_sizes_are_refused(demo_stores):
+    ref, _ = demo_stores
+    with pytest.raises(ConfigError, match='candidates'):
+        FastEngine(ref, engine_config_from_preset('robust'), candidates=0)
+    with pytest.raises(ConfigError, match='contrast_window'):
+        FastEngine(ref, engine_config_from_preset('paper', contrast_window=10))
