@@ -34,6 +34,14 @@ mpf_localizer:
     cnn_threads: 1
     # int8 (fast) | float32 (exact) HOG matching.
     hog_storage: 'int8'
+    # exact (every template every frame) | fast (a candidate set per frame, for large maps: see the README, Fast path) | auto (fast from 30000 templates on).
+    search: 'auto'
+    # Fast path: templates taken from the coarse indices per frame (1..100000).
+    fast_candidates: 256
+    # Fast path: random templates scored every frame for the map's statistics (1..100000).
+    fast_sample: 512
+    # Fast path: at most this many live templates whose successors stay in the set (1..100000).
+    fast_beam: 128
     # Skip (and count as rejected) frames whose aspect ratio differs from the map's reference frames by more than 5 % (another camera, crop or rotation); any resolution at the same aspect is fine.
     check_frame_aspect: true
     # reliable | best_effort, for the image subscription.

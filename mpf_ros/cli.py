@@ -111,6 +111,13 @@ def build_parser() -> argparse.ArgumentParser:
     table_args(p)
     p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
 
+    from mpf_ros.tools.fast_check import add_arguments as fast_check_args
+    p = sub.add_parser('fast-check', help='the fast path and the compact map against the '
+                       'exact path on every dataset, both directions, both presets')
+    fast_check_args(p)
+    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.fast_check',
+                                             fromlist=['main']).main(a))
+
     from mpf_ros.tools.sweep import add_arguments as sweep_args
     p = sub.add_parser('sweep', help='every dataset, both directions, every speed of the '
                        'speed protocol; --calibrate fits the confidence temperature '

@@ -7,7 +7,7 @@ import pytest
 
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.fast import AUTO_FROM, FastEngine, resolve_search
+from mpf_ros.core.fast import AUTO_FROM, FAR, HUBS, FastEngine, resolve_search
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.core.store import TemplateStore
 from mpf_ros.tools.evaluate import report, run_on_descriptors
@@ -57,7 +57,8 @@ def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_st
     hits = []
     for i in range(query.n_templates):
         r = eng.step({m: query.descriptors[m][i] for m in cfg.methods})
-        assert eng.last_active <= 16 + 24 + 4 * 7 + 4 * 4
+        # candidates + sample + the beam's successors + the farthest per method + hubs
+        assert eng.last_active <= 16 + 24 + 4 * 7 + FAR * 4 + HUBS
         if r.localized and i > 30:
             hits.append(r.template in demo_route.ground_truth[i])
     assert np.mean(hits) >= 0.85
@@ -66,7 +67,7 @@ def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_st
 def test_fast_path_on_a_memory_mapped_compact_map(tmp_path, demo_stores):
     ref, query = demo_stores
     ref.save(tmp_path / 'map.npz', codec='compact')
-    mapped = TemplateStore.load(tmp_path / 'map.npz')
+    mapped = TemplateStore.load(tmp_path / 'map.npz', mmap=True)
     inmem = TemplateStore.load(tmp_path / 'map.npz', mmap=False)
     a = _run(mapped, query, 'robust', 'fast', candidates=16, sample=24, beam=4)
     b = _run(inmem, query, 'robust', 'fast', candidates=16, sample=24, beam=4)
@@ -88,3 +89,35 @@ def test_bad_fast_path_sizes_are_refused(demo_stores):
         FastEngine(ref, engine_config_from_preset('robust'), candidates=0)
     with pytest.raises(ConfigError, match='contrast_window'):
         FastEngine(ref, engine_config_from_preset('paper', contrast_window=10))
+
+
+@pytest.mark.parametrize('bad', [{'search': 'fastest'}, {'fast_candidates': 0},
+                                 {'fast_sample': -3}, {'fast_beam': 10 ** 7}])
+def test_node_parameters_of_the_fast_path_are_checked(bad):
+    from mpf_ros.ros.params import PARAMS, validate
+    values = {p.name: p.default for p in PARAMS}
+    validate(values)
+    values.update(bad)
+    with pytest.raises(ConfigError, match=next(iter(bad))):
+        validate(values)
+
+
+def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
+    """``evaluate --search fast --candidates ...`` runs, says what it used, and refuses a
+    size below 1 with the reason."""
+    import json
+    import subprocess
+    import sys
+    ref, query = demo_stores
+    ref.save(tmp_path / 'ref.npz')
+    query.save(tmp_path / 'query.npz')
+    cmd = [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(tmp_path / 'ref.npz'),
+           '--query', str(tmp_path / 'query.npz'), '--tolerance', '3', '--preset', 'robust',
+           '--search', 'fast', '--candidates', '16', '--sample', '24', '--beam', '4',
+           '--map-codec', 'compact', '--json', str(tmp_path / 'out.json')]
+    subprocess.run(cmd, check=True, capture_output=True)
+    out = json.loads((tmp_path / 'out.json').read_text())
+    assert out['search'] == 'fast' and out['map_codec'] == 'compact'
+    assert out['fast_options'] == {'candidates': 16, 'sample': 24, 'beam': 4}
+    bad = subprocess.run(cmd[:-2] + ['--candidates', '0'], capture_output=True, text=True)
+    assert bad.returncode != 0 and 'expected an integer >= 1' in bad.stderr

@@ -226,13 +226,13 @@ def test_compact_map_is_small_and_near_lossless(tmp_path, demo_stores):
 def test_map_loads_memory_mapped_and_aligned(tmp_path):
     s = _store(n=40)
     s.save(tmp_path / 'map.npz', codec='compact')
-    t = TemplateStore.load(tmp_path / 'map.npz')
+    t = TemplateStore.load(tmp_path / 'map.npz', mmap=True)
     for m in t.methods:
         for part in t.stored(m).members.values():
             assert isinstance(part, np.memmap) and part.ctypes.data % 64 == 0
     rows = t.stored('hog').rows(np.array([3, 17, 5]))
     np.testing.assert_array_equal(rows, t.descriptors['hog'][[3, 17, 5]])
-    u = TemplateStore.load(tmp_path / 'map.npz', mmap=False)
+    u = TemplateStore.load(tmp_path / 'map.npz')  # small: read into memory by default
     assert not any(isinstance(p, np.memmap) for p in u.stored('hog').members.values())
     np.testing.assert_array_equal(u.descriptors['hog'], t.descriptors['hog'])
 

@@ -78,10 +78,18 @@ class _Scaled:
 
 
 def decode_q4(codes: np.ndarray, scale: np.ndarray, levels: np.ndarray, d: int) -> np.ndarray:
-    """Inverse of ``encode_q4`` for the rows given: ``(n, d)`` float32."""
-    codes = np.asarray(codes)
-    pair = _pair_table(levels)
-    out = pair[codes].reshape(codes.shape[0], -1)[:, :d]
+    """Inverse of ``encode_q4`` for the rows given: ``(n, d)`` float32 (two OpenCV table
+    lookups a byte, then the row scales)."""
+    import cv2
+    codes = np.ascontiguousarray(codes, dtype=np.uint8)
+    n, half = codes.shape
+    b = np.arange(256)
+    lv = np.asarray(levels, np.float32)
+    out = np.empty((n, 2 * half), np.float32)
+    if n:
+        out[:, 0::2] = cv2.LUT(codes, lv[b & 15].reshape(1, 256))
+        out[:, 1::2] = cv2.LUT(codes, lv[b >> 4].reshape(1, 256))
+    out = out[:, :d]
     out *= np.asarray(scale, np.float32)[:, None]
     return out
 

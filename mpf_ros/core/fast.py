@@ -5,15 +5,19 @@ the sequence model over all N. At 100 000 templates that is 600 MB of descriptor
 frame. The fast path reads a few hundred templates' descriptors instead:
 
 1. **Which templates** (``active`` set, sorted template indices), the union of
-   * the ``candidates`` templates closest to the frame in a coarse index: the CNN method's
-     standardised descriptor projected on its first ``coarse_dims`` principal components
-     (fitted on the map; cosine in that space ranks like the CNN method's own distance);
+   * the ``candidates`` templates closest to the frame in coarse indices, one per
+     descriptor (CNN, HOG, SAD: each projected on its first ``coarse_dims`` principal
+     components, fitted on the map) and one for their sum, a share each;
    * the places the sequence model already follows: the successors ``k .. k + v_max`` of
      the ``beam`` best templates of the previous frame (where the robot can be now);
-   * a fixed random ``sample`` of the map, scored every frame: the statistics over all N
+   * a random ``sample`` of the map, a new block of a fixed random order every frame (so
+     every template is visited every N / sample frames): the statistics over all N
      templates that the exact path takes from every template (each method's range for the
      observation, the frame's mean and variance for template standardisation, the rival
-     mass in the confidence) are estimated from it.
+     mass in the confidence) are estimated from it;
+   * the ``FAR`` templates farthest from the last frame per method (eq. 2's maximum is over
+     all N, and the farthest templates stay the farthest) and the ``HUBS`` templates closest
+     to every query on average (``FastEngine._note_hubs``).
 2. **Exact distances** of every method to the active templates only (rows gathered from the
    memory-mapped map; HOG from an int8 copy in memory, 6 KB a template).
 3. **The same observation, fusion and sequence model** over the active set: the velocity-state
@@ -25,10 +29,12 @@ frame. The fast path reads a few hundred templates' descriptors instead:
    of the range), so its Viterbi, dynamic start and quality run as on the exact path.
 
 Template standardisation needs each template's mean and variance over all query frames, but a
-template is scored only in some frames: for the frames it was not scored in, its distance is
-imputed with that frame's mean and variance over the map (from the sample), so the statistics
-are not biased towards the frames where the template looked like the query (which would make
-the right template look ordinary exactly where it should stand out).
+template is scored only in some frames. Its statistics are taken from the frames it was scored
+in for reasons that do not depend on the frame (the sample's visits, and every frame while it
+is a hub: a template close to every query), as offsets from those frames' statistics over the
+map; not from the frames where it was a candidate, which would bias them towards the frames
+where it looked like the query (and make the right template look ordinary exactly where it
+should stand out). ``FastEngine._standardise`` has the formulas.
 
 Everything else (normalisation, fusion rules, confidence, quality, acceptance) is the exact
 path's, computed over the active set. ``README`` (Speed, Fast path) shows when it is used and
@@ -52,10 +58,14 @@ from mpf_ros.core.config import CODE_RULE_PRIORITY
 
 #: Default sizes of the fast path (per frame): what measured within 0.01 of the exact path on
 #: every development dataset (README, Fast path).
-CANDIDATES, SAMPLE, BEAM, COARSE_DIMS = 256, 512, 256, 64
+CANDIDATES, SAMPLE, BEAM, COARSE_DIMS = 256, 512, 128, 64
 #: Above this many HOG values (N x 6156) the fast path reads HOG from the memory-mapped 4-bit
 #: codes instead of an int8 copy in memory (1 GB: about 170 000 templates).
 HOG_INT8_BUDGET = 2 ** 30
+#: Rows of int8 HOG turned into float32 at a time (about 3 MB: stays in cache).
+BLOCK = 128
+#: Hubs scored every frame (``FastEngine._note_hubs``), chosen anew every HUB_EVERY frames.
+HUBS, HUB_EVERY = 64, 8
 #: Templates per method kept in the set because they were the farthest from the last frame.
 FAR = 4
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
@@ -135,6 +145,14 @@ class _Rows:
             channels = self._cnnd.shape[1]
             self._lut = (np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) /
                          channels).astype(np.float32)
+            # each template's cell (row * W + col) per channel, and the channels' offsets in
+            # the query's (C, H * W) table of distances
+            cell_type = np.uint8 if h * w <= 256 else np.uint16 if h * w <= 65536 else np.int32
+            self._cnnd_cells = np.empty((self.n, channels), cell_type)
+            for s, rows in self._cnnd.chunks(chunk * 8):
+                r = rows.astype(np.int64)
+                self._cnnd_cells[s:s + len(r)] = r[:, :, 0] * w + r[:, :, 1]
+            self._cnnd_offsets = (np.arange(channels, dtype=np.int32) * (h * w))[None, :]
         self.reset()
 
     def reset(self) -> None:
@@ -195,9 +213,13 @@ class _Rows:
                     cos = (torch.mv(even, torch.from_numpy(qe)) +
                            torch.mv(odd, torch.from_numpy(qo))).numpy() * self._hog_scale[idx]
                 else:
-                    rows = torch.index_select(self._hog_t, 0, torch.from_numpy(idx)).float()
-                    cos = torch.mv(rows, torch.from_numpy(q['hog'])).numpy() * \
-                        self._hog_scale[idx]
+                    rows = torch.index_select(self._hog_t, 0, torch.from_numpy(idx))
+                    qt = torch.from_numpy(q['hog'])
+                    cos = np.empty(idx.shape[0], np.float32)
+                    ct = torch.from_numpy(cos)
+                    for a in range(0, idx.shape[0], BLOCK):  # float blocks that stay in cache
+                        ct[a:a + BLOCK] = torch.mv(rows[a:a + BLOCK].float(), qt)
+                    cos *= self._hog_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnn':
                 # torch, not NumPy's BLAS: a second thread pool would slow the CNN forward
@@ -205,50 +227,60 @@ class _Rows:
                 cos = self._torch.mv(rows, torch_from(q['cnn'])).numpy() * self._cnn_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnnd':
-                pos = self._cnnd.rows(idx).astype(np.int64)  # (n, C, 2)
-                flat = pos[:, :, 0] * self._grid[1] + pos[:, :, 1]
-                lut = q['cnnd']
-                out[m] = lut[np.arange(lut.shape[0])[None, :], flat].sum(axis=1, dtype=np.float64)
+                cells = self._cnnd_cells[idx].astype(np.int32) + self._cnnd_offsets
+                out[m] = np.take(q['cnnd'].ravel(), cells).sum(axis=1, dtype=np.float64)
         return out
 
 
 class CoarseIndex:
-    """Cosine in the first ``dims`` principal components of the standardised CNN descriptor
-    (or of HOG, or SAD, when the CNN is not in use): a ranking of all N templates for the
-    cost of an ``(N, dims)`` float32 product."""
+    """Cosine in the first ``dims`` principal components of one method's descriptor (the
+    standardised CNN, unit HOG, or centred SAD): a ranking of all N templates for the cost
+    of an ``(N, dims)`` float32 product. The components come from a randomised SVD (range
+    finder with two power iterations, fixed seed) of up to ``fit_rows`` evenly spaced
+    templates: deterministic, and cheap for HOG's 6156 dimensions."""
 
-    def __init__(self, store, rows: _Rows, methods, dims: int = COARSE_DIMS,
-                 chunk: int = 4096, fit_rows: int = 8192) -> None:
+    def __init__(self, store, rows: _Rows, method: str, dims: int = COARSE_DIMS,
+                 chunk: int = 4096, fit_rows: int = 4096) -> None:
         n = store.n_templates
-        self.method = next(m for m in ('cnn', 'hog', 'sad') if m in methods)
+        self.method = method
         self._rows = rows
         self._store = store
         feat = self._features
-        take = np.linspace(0, n - 1, min(n, fit_rows)).astype(np.int64)
-        x = feat(np.unique(take)).astype(np.float64)
+        take = np.unique(np.linspace(0, n - 1, min(n, fit_rows)).astype(np.int64))
+        x = feat(take).astype(np.float64)
         self.mean = x.mean(axis=0)
         x -= self.mean
         dims = max(1, min(dims, x.shape[1], x.shape[0]))
-        # principal axes from the covariance (deterministic: eigh, signs fixed below)
-        w, v = np.linalg.eigh(x.T @ x)
-        axes = v[:, np.argsort(w)[::-1][:dims]]
+        rng = np.random.default_rng(0)
+        q, _ = np.linalg.qr(x @ rng.standard_normal((x.shape[1], min(dims + 16, x.shape[1]))))
+        for _ in range(2):
+            q, _ = np.linalg.qr(x @ (x.T @ q))
+        _, _, vt = np.linalg.svd(q.T @ x, full_matrices=False)
+        axes = vt[:dims].T
         axes *= np.where(axes[np.abs(axes).argmax(axis=0), np.arange(dims)] < 0, -1.0, 1.0)
-        self.axes = axes.astype(np.float32)
+        self.axes = np.ascontiguousarray(axes, dtype=np.float32)
         self.codes = np.empty((n, dims), np.float32)
+        mean32 = self.mean.astype(np.float32)
+        # SAD is an L1 distance between raw grey levels: ranked by Euclidean distance in the
+        # components (no per-row normalisation); HOG and the CNN by cosine
+        self.euclid = method == 'sad'
         for s in range(0, n, chunk):
             part = np.arange(s, min(n, s + chunk))
-            self.codes[s:s + len(part)] = _unit_rows(
-                (feat(part).astype(np.float32) - self.mean.astype(np.float32)) @ self.axes)
+            c = (feat(part).astype(np.float32) - mean32) @ self.axes
+            self.codes[s:s + len(part)] = c if self.euclid else _unit_rows(c)
+        self._half_sq = 0.5 * (self.codes.astype(np.float64) ** 2).sum(axis=1) \
+            if self.euclid else None
         import torch
         self._torch = torch
         self._codes_t = torch.from_numpy(self.codes)
+        self._axes_t = torch.from_numpy(np.ascontiguousarray(self.axes.T))
 
     def _features(self, idx: np.ndarray) -> np.ndarray:
         if self.method == 'cnn':
             return self._rows.cnn_rows(idx)
         rows = self._store.stored(self.method).rows(idx).astype(np.float32)
         if self.method == 'sad':
-            rows = rows - rows.mean(axis=1, keepdims=True)
+            return rows / 255.0
         return _unit_rows(rows)
 
     def query_feature(self, q: dict, desc) -> np.ndarray | None:
@@ -259,20 +291,22 @@ class CoarseIndex:
             if f is None:
                 return None
         else:
-            f = np.asarray(desc['sad'], np.float32)
-            f = _unit_rows(f - f.mean())
+            f = np.asarray(desc['sad'], np.float32).ravel() / 255.0
         centred = torch_from((f - self.mean).astype(np.float32))
-        return _unit_rows(self._torch.mv(torch_from(self.axes.T), centred).numpy()).astype(
-            np.float32)
+        c = self._torch.mv(self._axes_t, centred).numpy()
+        return c.astype(np.float32) if self.euclid else _unit_rows(c).astype(np.float32)
+
+    def scores(self, f: np.ndarray | None) -> np.ndarray | None:
+        """Similarity of every template to the query feature ``f`` (higher = closer)."""
+        if f is None:
+            return None
+        scores = self._torch.mv(self._codes_t, self._torch.from_numpy(f)).numpy()
+        if self.euclid:  # -|c - q|^2 / 2 up to the query's own norm
+            scores = scores - self._half_sq
+        return scores
 
     def top(self, f: np.ndarray | None, k: int) -> np.ndarray:
-        n = self.codes.shape[0]
-        if f is None or k <= 0:
-            return np.empty(0, np.int64)
-        scores = self._torch.mv(self._codes_t, self._torch.from_numpy(f)).numpy()
-        if k >= n:
-            return np.arange(n)
-        return np.argpartition(-scores, k)[:k].astype(np.int64)
+        return _top(self.scores(f), k)
 
 
 class _SparseFilter:
@@ -366,6 +400,219 @@ class _SparseFilter:
         return path, np.array([self.state_speed[s] for s in state])
 
 
+class SparseColumn:
+    """A column over all N templates held sparsely: ``values`` at the sorted template indices
+    ``idx``, and ``fill`` at every other template (``-inf`` when ``idx`` covers the map)."""
+
+    __slots__ = ('idx', 'values', 'fill', 'n', '_seeds')
+
+    def __init__(self, idx: np.ndarray, values: np.ndarray, fill: float, n: int) -> None:
+        self.idx, self.values, self.n = idx, values, int(n)
+        self.fill = float(fill) if idx.shape[0] < n else -np.inf
+        self._seeds = None
+
+    def seeds(self, log_eps: float) -> 'SparseColumn':
+        """The templates whose emission can start a path above the jump level: within
+        ``-log eps`` of the column's best (any other one, entered by the jump, stays below
+        it). Used for the columns before the newest one in ``sparse_viterbi``."""
+        if self._seeds is None:
+            keep = self.values > self.values.max() + log_eps
+            self._seeds = SparseColumn(self.idx[keep], self.values[keep], self.fill, self.n)
+            self._seeds.fill = self.fill
+        return self._seeds
+
+    @property
+    def n_fill(self) -> int:
+        return self.n - self.idx.shape[0]
+
+    def at(self, k: int) -> float:
+        p = int(np.searchsorted(self.idx, k))
+        if p < self.idx.shape[0] and self.idx[p] == k:
+            return float(self.values[p])
+        return self.fill
+
+    def argmax(self) -> int:
+        p = int(np.argmax(self.values))
+        if self.values[p] >= self.fill:
+            return int(self.idx[p])
+        listed = np.zeros(self.n, bool)  # a template outside idx is the best (rare)
+        listed[self.idx] = True
+        return int(np.argmin(listed))
+
+    def max(self) -> float:
+        return max(float(self.values.max()), self.fill)
+
+    def max_outside(self, k: int, r: int) -> float:
+        """``hmm.max_outside``: the largest value outside ``[k - r, k + r]``."""
+        lo, hi = max(0, k - r), min(self.n, k + r + 1)
+        a, b = np.searchsorted(self.idx, lo), np.searchsorted(self.idx, hi)
+        out = -np.inf
+        if a > 0:
+            out = float(self.values[:a].max())
+        if b < self.idx.shape[0]:
+            out = max(out, float(self.values[b:].max()))
+        fill_outside = self.n_fill - ((hi - lo) - (b - a))
+        if fill_outside > 0:
+            out = max(out, self.fill)
+        return out
+
+    def ratio_at(self, k: int, r: int) -> float:
+        """``hmm.ratio_at``."""
+        outside = self.max_outside(k, r)
+        if not np.isfinite(outside) or outside == 0.0:
+            return 1.0
+        return float(self.at(k) / outside)
+
+
+def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | None = None):
+    """``hmm.viterbi`` over sparse columns (oldest first): returns ``(path, score columns)``.
+
+    A template outside a column's set has that column's ``fill`` emission. Scores are kept
+    for the templates whose score is above the jump level ``best + log eps`` (the jump from
+    the best template reaches every template at that level, so below it a template's own
+    past does not count) and for the column's own set; every other template's score is one
+    number per column, the background ``fill + jump level`` (the jump, or its background
+    predecessor)."""
+    log_eps = float(np.log(eps))
+    n = cols[0].n
+    sc = np.zeros(v_max + 1) if step_cost is None else np.asarray(step_cost, float)
+    sc_best = float(sc.max())
+    first = cols[0]
+    scores = [SparseColumn(first.idx, first.values.copy(), first.fill, n)]
+    jumps = []
+    steps = np.arange(v_max + 1)
+    for i in range(1, len(cols)):
+        prev, col = scores[-1], cols[i]
+        # only the newest column's every score is read afterwards; before it, a template
+        # needs a score if it can be above the jump level: a seed or a live one's successor
+        starts = col.seeds(log_eps).idx if i < len(cols) - 1 else col.idx
+        g_pos = int(np.argmax(prev.values))
+        best_prev = float(prev.values[g_pos])
+        jump = best_prev + log_eps
+        jumps.append((int(prev.idx[g_pos]), jump))
+        live = prev.values > jump
+        a_idx, a_val = prev.idx[live], prev.values[live]
+        succ = (a_idx[:, None] + steps[None, :]).ravel()
+        u = np.unique(np.concatenate([starts, succ[succ < n]]))
+        pos = np.searchsorted(col.idx, u)
+        pos_c = np.minimum(pos, max(col.idx.shape[0] - 1, 0))
+        listed = col.idx[pos_c] == u if col.idx.shape[0] else np.zeros(u.shape, bool)
+        e = np.where(listed, col.values[pos_c], col.fill)
+        local = np.full(u.shape[0], -np.inf)
+        found = np.zeros(u.shape[0], np.int64)
+        for d in range(v_max + 1):
+            p = np.searchsorted(a_idx, u - d)
+            p_c = np.minimum(p, max(a_idx.shape[0] - 1, 0))
+            ok = (a_idx[p_c] == u - d) if a_idx.shape[0] else np.zeros(u.shape, bool)
+            found += ok
+            np.maximum(local, np.where(ok, a_val[p_c], -np.inf) + sc[d], out=local)
+        window = np.minimum(u, v_max) + 1  # predecessors that exist
+        background = prev.fill if prev.n_fill > 0 else -np.inf
+        # a predecessor in the window that is not live is worth at most the jump: the
+        # jump below covers it
+        local = np.where(found < window, np.maximum(local, min(background, jump) + sc_best),
+                         local)
+        values = e + np.maximum(local, jump)
+        fill = col.fill + max(background + sc_best, jump)
+        scores.append(SparseColumn(u, values, fill, n))
+    # backtrack
+    tau = len(cols)
+    path = np.empty(tau, np.int64)
+    path[-1] = scores[-1].argmax()
+    for i in range(tau - 1, 0, -1):
+        k = int(path[i])
+        prev = scores[i - 1]
+        g, jump = jumps[i - 1]
+        best_v, best_j = -np.inf, -1
+        for d in range(min(v_max, k), -1, -1):  # the smallest j first, as hmm.viterbi
+            v = prev.at(k - d) + sc[d]
+            if v > best_v:
+                best_v, best_j = v, k - d
+        path[i - 1] = g if jump > best_v or (jump == best_v and g < best_j) else best_j
+    return path, scores
+
+
+class _SparseWindow:
+    """``MPFEngine.push`` for the paper's window model over sparse emission columns."""
+
+    def __init__(self, n: int, config: EngineConfig) -> None:
+        self.n, self.config = n, config
+        self._step_cost = None if config.step_penalty == 0 else \
+            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self.reset()
+
+    def reset(self) -> None:
+        cfg = self.config
+        self._cols: list = [None] * cfg.s_max
+        self._keep = np.zeros((cfg.s_max, len(cfg.methods)))
+        self._col_quality = np.ones(cfg.s_max)
+        self._count = 0
+        self._frame = -1
+        self.final = None
+
+    def sequence_start(self, col_quality: np.ndarray) -> int:
+        return MPFEngine.sequence_start(self, col_quality)
+
+    def push(self, col: SparseColumn, keep: np.ndarray) -> MatchResult:
+        cfg = self.config
+        self._frame += 1
+        slot = self._frame % cfg.s_max
+        self._cols[slot] = col
+        self._keep[slot] = keep
+        self._col_quality[slot] = col.ratio_at(col.argmax(), cfg.r_window)
+        self._count = min(self._count + 1, cfg.s_max)
+        if self._count < cfg.s_min:
+            return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
+        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        start = self.sequence_start(self._col_quality[order])
+        em = [self._cols[o] for o in order[start:]]
+        path, scores = sparse_viterbi(em, cfg.v_max, cfg.eps, self._step_cost)
+        final = self.final = scores[-1]
+        match = int(path[-1])
+        speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
+        if cfg.quality_measure == 'sequence':
+            outside = final.max_outside(match, cfg.r_window)
+            quality = 1.0 if not np.isfinite(outside) else \
+                float(np.exp(-(final.at(match) - outside)))
+        else:
+            values = em if cfg.quality_source == 'emission' else scores
+            quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
+                                     for i in range(len(path))]))
+        evidence = 1.0
+        if cfg.stationary_discount > 0:
+            evidence = evidence_share(path, cfg.stationary_discount)
+            if 0.0 < quality < 1.0:
+                quality = float(quality ** evidence)
+        confidence = sparse_confidence(final, match, cfg.confidence_radius,
+                                       cfg.confidence_temperature, evidence)
+        kept = self._keep[order[start:]].mean(axis=0)
+        if cfg.fusion == 'weighted':
+            kept = kept / len(cfg.methods)
+        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
+            else quality <= cfg.accept_threshold
+        return MatchResult(
+            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
+            accepted=bool(accepted), sequence_length=len(path),
+            vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
+            path=tuple(int(p) for p in path), confidence=confidence, speed=speed)
+
+
+def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
+                      evidence: float) -> float:
+    """``hmm.posterior_confidence`` over a sparse score column."""
+    top = final.at(match)
+    scale = evidence / temperature
+    z = np.exp((final.values - top) * scale)
+    zf = float(np.exp((final.fill - top) * scale)) if final.n_fill > 0 else 0.0
+    lo, hi = max(0, match - r), min(final.n, match + r + 1)
+    a, b = np.searchsorted(final.idx, lo), np.searchsorted(final.idx, hi)
+    near = float(z[a:b].sum()) + zf * ((hi - lo) - (b - a))
+    total = float(z.sum()) + zf * final.n_fill
+    if not np.isfinite(total) or total <= 0.0:
+        return 0.0
+    return float(min(1.0, near / total))
+
+
 class FastEngine:
     """Per-frame matching over an active set of templates (module doc). ``step(desc)`` takes
     a frame's descriptors (``extractor.extract`` output) and returns a ``MatchResult`` like
@@ -386,7 +633,12 @@ class FastEngine:
         n = self.n = store.n_templates
         self.candidates, self.beam = int(candidates), int(beam)
         self.rows = _Rows(store, self.methods)
-        self.coarse = CoarseIndex(store, self.rows, self.methods, coarse_dims)
+        # one coarse index per descriptor the methods use (CNN-D shares the CNN's): each
+        # method's own nearest templates are in the set, as its own best template is what
+        # the fusion rule and the observation's range are taken from
+        # (CNN-D alone has none: its candidates are the sample and the live states)
+        kinds = [m for m in ('cnn', 'hog', 'sad') if m in self.methods]
+        self.coarse = [CoarseIndex(store, self.rows, m, coarse_dims) for m in kinds]
         for m in store.descriptors:  # the passes above read the whole map once
             store.stored(m).release()
         rng = np.random.default_rng(seed)
@@ -399,7 +651,7 @@ class FastEngine:
             self._filter = _SparseFilter(n, config)
         else:
             self._filter = None
-            self._window = MPFEngine(n, config)
+            self._window = _SparseWindow(n, config)
         from mpf_ros.core.fusion import RULES
         self._rule = RULES[config.fusion]
         self._keep = np.zeros((config.s_max, m))
@@ -417,6 +669,9 @@ class FastEngine:
         self.rows.reset()
         self._tracked = np.empty(0, np.int64)
         self._far = np.empty(0, np.int64)
+        self._hubs = np.empty(0, np.int64)
+        self._hub_sum = np.zeros(self.n)
+        self._hub_count = np.zeros(self.n)
         if self._filter is not None:
             self._filter.reset()
         if self._window is not None:
@@ -434,7 +689,16 @@ class FastEngine:
     # -- which templates -------------------------------------------------------------------
     def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray]:
         """``(active templates sorted, mask of those that are only in the sample)``."""
-        top = self.coarse.top(self.coarse.query_feature(q, desc), self.candidates)
+        # each method's own nearest templates, and the nearest by all of them together (the
+        # sum of the methods' standardised similarities: what the fused emission rewards)
+        per = max(1, self.candidates // (len(self.coarse) + 1))
+        scores = [c.scores(c.query_feature(q, desc)) for c in self.coarse]
+        scores = [x for x in scores if x is not None]
+        parts = [np.empty(0, np.int64)] + [_top(x, per) for x in scores]
+        if len(scores) > 1:
+            total = sum((x - x.mean()) / (x.std() + 1e-12) for x in scores)
+            parts.append(_top(total, per))
+        top = np.concatenate(parts)
         # the sample walks through a fixed random order of the map, a new block every frame:
         # an unbiased sample each frame, and every template visited every N / sample frames
         s, n = self._sample_size, self.n
@@ -443,13 +707,14 @@ class FastEngine:
         if block.shape[0] < s:
             block = np.concatenate([block, self._perm[:s - block.shape[0]]])
         self.sample = np.sort(block)
-        others = np.concatenate([top, self._tracked, self._far])
+        others = np.concatenate([top, self._tracked, self._far, self._hubs])
         idx = np.unique(np.concatenate([self.sample, others]))
         pure = np.isin(idx, self.sample) & ~np.isin(idx, others)
         return idx, pure
 
     # -- observation -----------------------------------------------------------------------
-    def _standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray):
+    def _standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray,
+                     steady: np.ndarray):
         """Template standardisation (``MPFEngine._standardise_templates``) from the frames a
         template was in the *sample* (not the frames it was a candidate in: those are the
         frames where it looked like the query, a biased view of its statistics).
@@ -467,15 +732,22 @@ class FastEngine:
         self._t2[i] += mu * mu
         self._t3[i] += var
         s = self._sums[:, i]
-        vis = idx[in_sample]
-        s[0, vis] += ds - mu
-        s[1, vis] += ds * ds - mu * mu
+        vis, dv = idx[steady], d[steady]
+        s[0, vis] += dv - mu
+        s[1, vis] += dv * dv - mu * mu
         s[2, vis] += 1.0
         n_vis = s[2, idx]
         seen = n_vis > 0
-        safe = np.where(seen, n_vis, 1.0)
+        # a template's own visits are few (one frame in N / sample): shrink its residuals
+        # towards the map's (0 and the frame variance) by the exact path's prior, worth
+        # template_prior frames, counted in visits (rho = sample / N of a frame); no
+        # shrinking when every template is sampled every frame (rho = 1: exact)
+        rho = self._sample_size / self.n
+        c = self.config.template_prior * rho * (1.0 - rho)
+        safe = np.where(seen, n_vis, 1.0) + c
         mean = self._t1[i] / t + np.where(seen, s[0, idx] / safe, 0.0)
-        second = self._t2[i] / t + np.where(seen, s[1, idx] / safe, self._t3[i] / t)
+        second = self._t2[i] / t + np.where(seen, (s[1, idx] + c * self._t3[i] / t) / safe,
+                                            self._t3[i] / t)
         m2 = np.maximum(second - mean * mean, 0.0) * t
         w0 = self.config.template_prior
         mean_eff = (t * mean + w0 * mu) / (t + w0)
@@ -544,12 +816,18 @@ class FastEngine:
         self.last_active = int(idx.shape[0])
         self._frame += 1
         dist = self.rows.distances(q, idx)
+        # templates scored for reasons that do not depend on this frame (the sample, the
+        # hubs chosen before it): their distances are fair samples of their statistics
+        steady = in_sample | np.isin(idx, self._hubs)
         obs = np.empty((len(self.methods), idx.shape[0]))
         far = []
+        closeness = np.zeros(int(in_sample.sum()))
         for i, m in enumerate(self.methods):
             d = np.asarray(dist[m], np.float64)
+            ds = d[in_sample]
+            closeness += (ds.mean() - ds) / (ds.std() + 1e-12)
             if self._ts:
-                d = self._standardise(i, d, idx, in_sample)
+                d = self._standardise(i, d, idx, in_sample, steady)
             obs[i] = self._normalise(d, in_sample)
             x = min(FAR, d.shape[0])
             far.append(idx[np.argpartition(-d, x - 1)[:x]])
@@ -564,14 +842,15 @@ class FastEngine:
         else:
             emission = keep @ np.log(obs)
             floor = float(keep.sum()) * math.log(cfg.eps)
+        self._note_hubs(idx[in_sample], closeness)
         if self._window is not None:
             # a template outside the active set: a typical template of this frame (the
             # median emission of the sample's templates outside the candidates and beam)
             typical = emission[pure] if pure.any() else emission[in_sample]
-            full = np.full(self.n, float(np.median(typical)) if typical.size else floor)
-            full[idx] = emission
-            result = self._window.push(full, keep)
-            self._track_from(self._window.final_scores() if result.localized else full)
+            col = SparseColumn(idx, emission, float(np.median(typical)) if typical.size
+                               else floor, self.n)
+            result = self._window.push(col, keep)
+            self._track_from(self._window.final if result.localized else col)
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
@@ -623,6 +902,25 @@ class FastEngine:
             return 0.0
         return float(min(1.0, z[near].sum() / total))
 
+    def _note_hubs(self, idx: np.ndarray, closeness: np.ndarray) -> None:
+        """Hubs: templates that are closer than the map's average to every query (a generic
+        view, a blank frame), scored by ``closeness``, the sum over the methods of
+        ``(mean - d) / std`` of this frame's sampled distances, from the sample's visits
+        only (a candidate is scored because it looked close, which says nothing about the
+        other frames). No single frame puts a hub among a method's nearest, but over a
+        sequence its steady, fair emission can add up to the best path (the exact path
+        lets it win; template standardisation in the robust preset, which needs its
+        statistics, makes it ordinary). The ``HUBS`` with the highest mean closeness
+        (shrunk by a prior of 4 visits at 0) are scored every frame; they are chosen anew
+        every ``HUB_EVERY`` frames (an O(N) pass)."""
+        self._hub_sum[idx] += closeness
+        self._hub_count[idx] += 1.0
+        if self._frame % HUB_EVERY == 0:
+            excess = self._hub_sum / (self._hub_count + 4.0)
+            h = min(HUBS, self.n)
+            top = np.argpartition(-excess, h - 1)[:h] if h < self.n else np.arange(self.n)
+            self._hubs = top[excess[top] > 0].astype(np.int64)
+
     def _track(self, idx: np.ndarray, final: np.ndarray) -> None:
         """Keep the templates whose score is above what the jump from the best state gives
         every template (``best + log eps/N``): below it a state's own past no longer
@@ -633,17 +931,27 @@ class FastEngine:
             alive = alive[np.argpartition(-final[alive], self.beam - 1)[:self.beam]]
         self._successors(idx[alive])
 
-    def _track_from(self, final_full: np.ndarray) -> None:
+    def _track_from(self, final: SparseColumn) -> None:
         """The window model's version of ``_track`` (its jump costs ``log eps``)."""
-        alive = np.flatnonzero(final_full > final_full.max() + math.log(self.config.eps))
+        v = final.values
+        alive = np.flatnonzero(v > final.max() + math.log(self.config.eps))
         if alive.shape[0] > self.beam:
-            alive = alive[np.argpartition(-final_full[alive], self.beam - 1)[:self.beam]]
-        self._successors(alive)
+            alive = alive[np.argpartition(-v[alive], self.beam - 1)[:self.beam]]
+        self._successors(final.idx[alive])
 
     def _successors(self, best: np.ndarray) -> None:
         steps = np.arange(-1, self.config.v_max + 1)
         nxt = (best[:, None] + steps[None, :]).ravel()
         self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
+
+
+def _top(scores: np.ndarray | None, k: int) -> np.ndarray:
+    if scores is None or k <= 0:
+        return np.empty(0, np.int64)
+    n = scores.shape[0]
+    if k >= n:
+        return np.arange(n)
+    return np.argpartition(-scores, k)[:k].astype(np.int64)
 
 
 def torch_from(a: np.ndarray):

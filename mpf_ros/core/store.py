@@ -51,6 +51,8 @@ FORMAT_NAME = 'mpf_ros.template_store'
 FORMAT_VERSION = 2
 #: Versions this release reads (1: every descriptor raw, no ``codec`` in the header).
 READABLE_VERSIONS = (1, 2)
+#: Maps of this many bytes or more are memory-mapped by default (``TemplateStore.load``).
+MMAP_FROM = 256 * 2 ** 20
 #: Members start on multiples of this many bytes (memory-mapped arrays are then aligned).
 ALIGN = 64
 #: Largest relative difference of aspect ratio between a frame and the map's frames (5 %: a
@@ -418,16 +420,21 @@ class TemplateStore:
             pass
 
     @classmethod
-    def load(cls, path: Path, mmap: bool = True) -> 'TemplateStore':
+    def load(cls, path: Path, mmap: bool | None = None) -> 'TemplateStore':
         """Read and verify a map; raises ``MapFormatError`` saying what is wrong.
 
-        With ``mmap`` (the default) the descriptor arrays are memory maps of the file: every
-        member's SHA-256 is checked by reading the file once in 16 MB chunks, and afterwards
-        only the pages that matching touches are read (a map of 100 000 templates loads in
-        bounded memory). Without it, every member is read into memory."""
+        With ``mmap`` the descriptor arrays are memory maps of the file: every member's
+        SHA-256 is checked by reading the file once in 16 MB chunks, and afterwards only the
+        pages that matching touches are read (a map of 100 000 templates loads in bounded
+        memory). Without it, every member is read into memory. ``None`` (the default): memory
+        maps for files of ``MMAP_FROM`` bytes or more. A memory-mapped file must be replaced
+        atomically (``build-map`` writes a new file and renames it; ``mv`` does too): a file
+        truncated in place under a running process makes its next read of the map fail."""
         path = Path(path)
         if not path.is_file():
             raise MapFormatError(f'map file {path} does not exist')
+        if mmap is None:
+            mmap = path.stat().st_size >= MMAP_FROM
         try:
             header, arrays, spans = _read_members(path, mmap)
         except MapFormatError:

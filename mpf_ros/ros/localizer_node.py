@@ -142,7 +142,11 @@ class LocalizerNode(LifecycleNode):
             loc = Localizer(store, engine_config(values), device=values['device'],
                             hog_storage=values['hog_storage'],
                             threads=int(values['cnn_threads']),
-                            check_frame_aspect=bool(values['check_frame_aspect']))
+                            check_frame_aspect=bool(values['check_frame_aspect']),
+                            search=values['search'],
+                            fast_options={'candidates': int(values['fast_candidates']),
+                                          'sample': int(values['fast_sample']),
+                                          'beam': int(values['fast_beam'])})
             pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')
@@ -173,7 +177,10 @@ class LocalizerNode(LifecycleNode):
         self.get_logger().info(
             f'configured: map {values["map_path"]} ({store.n_templates} templates, methods '
             f'{",".join(loc.methods)}, network {store.network.get("identity", "-")}), fusion '
-            f'{loc.config.fusion}, loaded in {time.perf_counter() - t0:.1f} s')
+            f'{loc.config.fusion}, {store.codec} map, {loc.search} search'
+            + (f' (about {loc.fast.candidates} candidates, {loc.fast.sample.shape[0]} sampled '
+               f'templates a frame)' if loc.fast is not None else '')
+            + f', loaded in {time.perf_counter() - t0:.1f} s')
         return TransitionCallbackReturn.SUCCESS
 
     def _prepare_poses(self, store: TemplateStore, values: dict) -> dict | None:

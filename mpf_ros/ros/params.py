@@ -55,6 +55,15 @@ PARAMS: tuple[Param, ...] = (
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
           '0 = torch default (all cores).'),
     Param('hog_storage', 'int8', 'int8 (fast) | float32 (exact) HOG matching.'),
+    Param('search', 'auto', 'exact (every template every frame) | fast (a candidate set per '
+          'frame, for large maps: see the README, Fast path) | auto (fast from 30000 templates '
+          'on).'),
+    Param('fast_candidates', 256, 'Fast path: templates taken from the coarse indices per '
+          'frame (1..100000).'),
+    Param('fast_sample', 512, "Fast path: random templates scored every frame for the map's "
+          'statistics (1..100000).'),
+    Param('fast_beam', 128, 'Fast path: at most this many live templates whose successors '
+          'stay in the set (1..100000).'),
     Param('check_frame_aspect', True, "Skip (and count as rejected) frames whose aspect ratio "
           "differs from the map's reference frames by more than 5 % (another camera, crop or "
           'rotation); any resolution at the same aspect is fine.'),
@@ -99,6 +108,12 @@ def validate(values: Mapping[str, Any]) -> None:
     engine_config(values)
     if values['device'] not in ('cpu', 'cuda'):
         raise ConfigError(f"device: expected 'cpu' or 'cuda', got {values['device']!r}")
+    if values['search'] not in ('exact', 'fast', 'auto'):
+        raise ConfigError(f"search: expected 'exact', 'fast' or 'auto', got "
+                          f"{values['search']!r}")
+    for key in ('fast_candidates', 'fast_sample', 'fast_beam'):
+        if not 1 <= int(values[key]) <= 100000:
+            raise ConfigError(f'{key}: expected 1..100000, got {values[key]}')
     if values['hog_storage'] not in ('int8', 'float32'):
         raise ConfigError(f"hog_storage: expected 'int8' or 'float32', got "
                           f"{values['hog_storage']!r}")

@@ -29,6 +29,7 @@ class RunOutput:
     results: list[MatchResult]
     match_ms: float
     extract_ms: float
+    active: float | None = None  # fast path: mean templates scored a frame
 
 
 def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineConfig,
@@ -40,11 +41,15 @@ def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineC
     ref.check_compatible(query.extractor, query.network or None, loc.methods,
                          query.frame_size)
     results = []
+    active = []
     t0 = time.perf_counter()
     for i in range(query.n_templates):
         results.append(loc.process_descriptors({m: query.descriptors[m][i] for m in loc.methods}))
+        if loc.fast is not None:
+            active.append(loc.fast.last_active)
     match_ms = (time.perf_counter() - t0) * 1000.0 / max(query.n_templates, 1)
-    return RunOutput(results, match_ms, float(query.stats.get('extract_ms_mean', float('nan'))))
+    return RunOutput(results, match_ms, float(query.stats.get('extract_ms_mean', float('nan'))),
+                     float(np.mean(active)) if active else None)
 
 
 def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundTruth:
