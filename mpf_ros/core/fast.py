@@ -187,6 +187,33 @@ class _Rows:
             out['cnnd'] = self._lut[pos[:, 0] * self._grid[1] + pos[:, 1]]  # (C, HW)
         return out
 
+    _INT_MM: bool | None = None  # whether torch._int_mm runs here (checked once)
+
+    def _int8_dot(self, rows, qf: np.ndarray) -> np.ndarray:
+        """``rows (n, D) int8 @ qf (D,) float`` as float32: the query quantised to int8 too
+        (one scale) and multiplied with torch's int8 matrix product (``_int_mm``, AVX-512
+        VNNI / AVX2 kernels), else float blocks of rows that stay in cache."""
+        torch = self._torch
+        n = rows.shape[0]
+        if _Rows._INT_MM is not False and n >= 17:
+            peak = float(np.abs(qf).max())
+            if peak > 0:
+                qscale = peak / 127.0
+                qi = torch.zeros((qf.shape[0], 8), dtype=torch.int8)
+                qi[:, 0] = torch.from_numpy(np.rint(qf / qscale).astype(np.int8))
+                try:
+                    out = torch._int_mm(rows, qi)[:, 0].numpy().astype(np.float32) * qscale
+                    _Rows._INT_MM = True
+                    return out
+                except (RuntimeError, AttributeError):
+                    _Rows._INT_MM = False
+        qt = torch.from_numpy(np.ascontiguousarray(qf, np.float32))
+        out = np.empty(n, np.float32)
+        ot = torch.from_numpy(out)
+        for a in range(0, n, BLOCK):  # float blocks that stay in cache
+            ot[a:a + BLOCK] = torch.mv(rows[a:a + BLOCK].float(), qt)
+        return out
+
     def distances(self, q: dict, idx: np.ndarray) -> dict[str, np.ndarray]:
         out = {}
         for m in self.methods:
@@ -214,17 +241,12 @@ class _Rows:
                            torch.mv(odd, torch.from_numpy(qo))).numpy() * self._hog_scale[idx]
                 else:
                     rows = torch.index_select(self._hog_t, 0, torch.from_numpy(idx))
-                    qt = torch.from_numpy(q['hog'])
-                    cos = np.empty(idx.shape[0], np.float32)
-                    ct = torch.from_numpy(cos)
-                    for a in range(0, idx.shape[0], BLOCK):  # float blocks that stay in cache
-                        ct[a:a + BLOCK] = torch.mv(rows[a:a + BLOCK].float(), qt)
-                    cos *= self._hog_scale[idx]
+                    cos = self._int8_dot(rows, q['hog']) * self._hog_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnn':
                 # torch, not NumPy's BLAS: a second thread pool would slow the CNN forward
-                rows = torch_from(self._cnn_codes[idx].astype(np.float32))
-                cos = self._torch.mv(rows, torch_from(q['cnn'])).numpy() * self._cnn_scale[idx]
+                rows = torch_from(self._cnn_codes[idx])
+                cos = self._int8_dot(rows, q['cnn']) * self._cnn_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnnd':
                 cells = self._cnnd_cells[idx].astype(np.int32) + self._cnnd_offsets
@@ -268,11 +290,28 @@ class CoarseIndex:
             part = np.arange(s, min(n, s + chunk))
             c = (feat(part).astype(np.float32) - mean32) @ self.axes
             self.codes[s:s + len(part)] = c if self.euclid else _unit_rows(c)
-        self._half_sq = 0.5 * (self.codes.astype(np.float64) ** 2).sum(axis=1) \
-            if self.euclid else None
+        self._half_sq = None
+        if self.euclid:
+            import torch
+            self._half_sq = torch.from_numpy(
+                (0.5 * (self.codes.astype(np.float64) ** 2).sum(axis=1)).astype(np.float32))
+        import warnings
+
         import torch
         self._torch = torch
-        self._codes_t = torch.from_numpy(self.codes)
+        # the ranking reads (N, dims) values a frame: int8 rows (FBGEMM, one scale a row)
+        # read 4x fewer bytes than float32, and the order of the top templates is the same
+        # to within the candidates' margin
+        peak = np.abs(self.codes).max(axis=1)
+        scale = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')  # quantised tensors are marked deprecated
+            w = torch.quantize_per_channel(torch.from_numpy(self.codes), scale,
+                                           torch.zeros(n, dtype=torch.long), 0, torch.qint8)
+            self._packed = torch.ops.quantized.linear_prepack(w, None)
+        del w
+        self.codes = None  # the packed int8 copy is all the ranking needs
+        self._n = n
         self._axes_t = torch.from_numpy(np.ascontiguousarray(self.axes.T))
 
     def _features(self, idx: np.ndarray) -> np.ndarray:
@@ -296,13 +335,15 @@ class CoarseIndex:
         c = self._torch.mv(self._axes_t, centred).numpy()
         return c.astype(np.float32) if self.euclid else _unit_rows(c).astype(np.float32)
 
-    def scores(self, f: np.ndarray | None) -> np.ndarray | None:
-        """Similarity of every template to the query feature ``f`` (higher = closer)."""
+    def scores(self, f: np.ndarray | None):
+        """Similarity of every template to the query feature ``f`` (higher = closer), a
+        float32 torch tensor ``(N,)``."""
         if f is None:
             return None
-        scores = self._torch.mv(self._codes_t, self._torch.from_numpy(f)).numpy()
+        scores = self._torch.ops.quantized.linear_dynamic(
+            self._torch.from_numpy(f)[None], self._packed, True)[0]
         if self.euclid:  # -|c - q|^2 / 2 up to the query's own norm
-            scores = scores - self._half_sq
+            scores.sub_(self._half_sq)
         return scores
 
     def top(self, f: np.ndarray | None, k: int) -> np.ndarray:
@@ -696,7 +737,13 @@ class FastEngine:
         scores = [x for x in scores if x is not None]
         parts = [np.empty(0, np.int64)] + [_top(x, per) for x in scores]
         if len(scores) > 1:
-            total = sum((x - x.mean()) / (x.std() + 1e-12) for x in scores)
+            # sum of the standardised similarities; the offsets do not change the ranking,
+            # and each scale comes from the sample's templates
+            rows = torch_from(self.sample)
+            total = None
+            for x in scores:
+                w = 1.0 / (float(x.index_select(0, rows).std()) + 1e-12)
+                total = x * w if total is None else total.add_(x, alpha=w)
             parts.append(_top(total, per))
         top = np.concatenate(parts)
         # the sample walks through a fixed random order of the map, a new block every frame:
@@ -945,13 +992,15 @@ class FastEngine:
         self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
 
 
-def _top(scores: np.ndarray | None, k: int) -> np.ndarray:
+def _top(scores, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest of a torch tensor of scores."""
     if scores is None or k <= 0:
         return np.empty(0, np.int64)
     n = scores.shape[0]
     if k >= n:
         return np.arange(n)
-    return np.argpartition(-scores, k)[:k].astype(np.int64)
+    import torch
+    return torch.topk(scores, k, sorted=False).indices.numpy().astype(np.int64)
 
 
 def torch_from(a: np.ndarray):

@@ -108,11 +108,15 @@ def main(args) -> int:
                 if res is None:
                     continue
                 out['by_search'].setdefault(mode, {})[str(n)] = res
-                print(f'          {res["search"]:5s}: matching {res["matching_ms"]:7.2f} ms, end '
-                      f'to end {res["end_to_end_ms"]:7.2f} ms ({res["end_to_end_ms"] / ext["all_four"]:.2f}x '
-                      f'extraction), matcher memory {res["matcher_memory_mb"]:7.1f} MB, peak RSS '
+                print(f'          {res["search"]:5s}: matching {res["matching_ms"]:7.2f} ms '
+                      f'(lost: {res["matching_lost_ms"]:.2f}), end to end '
+                      f'{res["end_to_end_ms"]:7.2f} ms '
+                      f'({res["end_to_end_over_extraction"]:.2f}x the {res["extraction_ms"]:.1f} ms '
+                      f'extraction in the same process), matcher '
+                      f'memory {res["matcher_memory_mb"]:7.1f} MB, peak RSS '
                       f'{res["peak_rss_mb"]:7.0f} MB, load {res["load_s"]:.1f} s'
-                      + (f', {res["active_templates"]:.0f} templates scored a frame'
+                      + (f', {res["active_templates"]:.0f} templates scored a frame (lost: '
+                         f'{res["active_templates_lost"]:.0f})'
                          if res.get('active_templates') else ''), flush=True)
                 if res.get('engine_ms_by_preset'):
                     print('          engine alone (best of 5 interleaved rounds): ' + ', '.join(
@@ -121,8 +125,9 @@ def main(args) -> int:
             chosen = out['by_search'].get(_default_mode(args, n, cfg, modes), {}).get(str(n))
             if chosen:
                 out['search_used'][str(n)] = chosen['search']
-                for key in ('matching_ms', 'end_to_end_ms', 'peak_rss_mb', 'matcher_memory_mb'):
-                    out[key][str(n)] = chosen[key]
+                for key in ('matching_ms', 'end_to_end_ms', 'peak_rss_mb', 'matcher_memory_mb',
+                            'end_to_end_over_extraction'):
+                    out.setdefault(key, {})[str(n)] = chosen[key]
                 if chosen.get('engine_ms') is not None:
                     out['engine_ms'][str(n)] = chosen['engine_ms']
                 for name, t in (chosen.get('engine_ms_by_preset') or {}).items():
@@ -234,26 +239,48 @@ def child(args) -> int:
     channels = ex.backbone.channels if ex.backbone else 112
     grid = ex.backbone.grid if ex.backbone else (14, 14)
     queries = [_synthetic_query(channels, grid, rng) for _ in range(4)]
+    route = route_queries(store, rng)
     active = []
 
     def match(i=[0]):
-        loc.process_descriptors(queries[i[0] % 4])
+        """A robot on its route: query k is template start + k with sensor noise."""
+        loc.process_descriptors(route[i[0] % len(route)])
         i[0] += 1
         if loc.fast is not None:
             active.append(loc.fast.last_active)
 
-    for _ in range(cfg.s_max + 1):
-        match()
+    def match_lost(i=[0]):
+        """A robot off the map: random queries, no template close."""
+        loc.process_descriptors(queries[i[0] % 4])
+        i[0] += 1
+
     r = args.repeat
     reps = max(10, min(r, int(4e5 // n) + 5))
+    loc.reset()
+    for _ in range(cfg.s_max + 1):
+        match()
     t_match = _time(match, reps, warmup=0)
+    active_route = float(np.mean(active)) if active else None
 
     def e2e():
-        loc.process(frame)
+        """Extraction of the real frame (its cost does not depend on what it shows), then
+        matching the next frame of the route."""
+        ex.extract(frame)
+        match()
     t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
+    t_ext = _time(lambda: ex.extract(frame), max(3, reps // 2), warmup=1)
+    loc.reset()
+    active.clear()
+    for _ in range(cfg.s_max + 1):
+        match_lost()
+    t_lost = _time(match_lost, reps, warmup=0)
+    if loc.fast is not None:
+        active.append(loc.fast.last_active)
     res = {'search': loc.search, 'n': n, 'matching_ms': t_match, 'end_to_end_ms': t_e2e,
-           'matcher_memory_mb': mem, 'load_s': load_s,
-           'active_templates': float(np.mean(active)) if active else None}
+           'extraction_ms': t_ext, 'end_to_end_over_extraction': t_e2e / t_ext,
+           'matching_lost_ms': t_lost, 'matcher_memory_mb': mem, 'load_s': load_s,
+           'active_templates': active_route,
+           'active_templates_lost': float(np.mean(active)) if active else None}
     if args.contention:
         res['contention'] = contention(e2e, args.contention, max(3, reps // 2))
     if loc.search == 'exact' and n <= ENGINE_TIMING_UP_TO:
@@ -280,6 +307,27 @@ def child(args) -> int:
 
 #: The engine alone is timed per preset up to this map size (it needs every distance).
 ENGINE_TIMING_UP_TO = 100000
+
+
+def route_queries(store, rng, length: int = 64) -> list[dict]:
+    """``length`` consecutive templates of the map as queries, each with sensor noise: the
+    descriptors of a robot driving along its route (synthetic maps have no other structure)."""
+    start = int(rng.integers(0, max(1, store.n_templates - length)))
+    rows = np.arange(start, min(store.n_templates, start + length))
+    out = []
+    for k in rows:
+        q = {}
+        for m in store.methods:
+            a = store.stored(m).rows(np.array([k]))[0]
+            if m == 'sad':
+                q[m] = np.clip(a.astype(np.int16) + rng.integers(-12, 13, a.shape), 0,
+                               255).astype(np.uint8)
+            elif m == 'cnnd':
+                q[m] = a.copy()
+            else:
+                q[m] = (a * (1.0 + 0.1 * rng.standard_normal(a.shape))).astype(np.float32)
+        out.append(q)
+    return out
 
 
 def _synthetic_query(channels: int, grid, rng) -> dict:
