@@ -735,17 +735,21 @@ class FastEngine:
         per = max(1, self.candidates // (len(self.coarse) + 1))
         scores = [c.scores(c.query_feature(q, desc)) for c in self.coarse]
         scores = [x for x in scores if x is not None]
-        parts = [np.empty(0, np.int64)] + [_top(x, per) for x in scores]
-        if len(scores) > 1:
-            # sum of the standardised similarities; the offsets do not change the ranking,
-            # and each scale comes from the sample's templates
-            rows = torch_from(self.sample)
-            total = None
-            for x in scores:
-                w = 1.0 / (float(x.index_select(0, rows).std()) + 1e-12)
-                total = x * w if total is None else total.add_(x, alpha=w)
-            parts.append(_top(total, per))
-        top = np.concatenate(parts)
+        top = np.empty(0, np.int64)
+        if scores:
+            import torch
+            table = torch.stack(scores)  # (k, N)
+            if len(scores) > 1:
+                # sum of the standardised similarities; the offsets do not change the
+                # ranking, and each scale comes from the sample's templates
+                at = table.index_select(1, torch_from(self.sample))
+                w = 1.0 / (at.std(dim=1) + 1e-12)
+                table = torch.cat([table, (w[:, None] * table).sum(dim=0, keepdim=True)])
+            if per < table.shape[1]:
+                top = torch.topk(table, per, dim=1, sorted=False).indices.numpy().ravel()
+            else:
+                top = np.arange(table.shape[1])
+            top = top.astype(np.int64)
         # the sample walks through a fixed random order of the map, a new block every frame:
         # an unbiased sample each frame, and every template visited every N / sample frames
         s, n = self._sample_size, self.n
