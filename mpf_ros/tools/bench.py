@@ -255,7 +255,8 @@ def child(args) -> int:
         i[0] += 1
 
     r = args.repeat
-    reps = max(10, min(r, int(4e5 // n) + 5))
+    # the exact path's cost grows with N (fewer repeats at large N); the fast path's does not
+    reps = r if loc.fast is not None else max(10, min(r, int(4e5 // n) + 5))
     loc.reset()
     for _ in range(cfg.s_max + 1):
         match()
@@ -267,8 +268,8 @@ def child(args) -> int:
         matching the next frame of the route."""
         ex.extract(frame)
         match()
-    t_e2e = _time(e2e, max(3, reps // 2), warmup=1)
-    t_ext = _time(lambda: ex.extract(frame), max(3, reps // 2), warmup=1)
+    t_e2e = _time(e2e, max(5, reps // 2), warmup=2)
+    t_ext = _time(lambda: ex.extract(frame), max(5, reps // 2), warmup=2)
     loc.reset()
     active.clear()
     for _ in range(cfg.s_max + 1):
