@@ -186,8 +186,10 @@ def test_a_corrupted_npy_header_is_a_format_error(tmp_path):
     j = data.index(b'}', i)
     data[j:j + 1] = b'('   # an unterminated bracket in the header's Python literal
     p.write_bytes(bytes(data))
-    with pytest.raises(MapFormatError, match='unreadable or truncated map file'):
+    with pytest.raises(MapFormatError, match='CRC mismatch'):  # read: the zip CRC first
         TemplateStore.load(p)
+    with pytest.raises(MapFormatError, match='unreadable or truncated map file'):
+        TemplateStore.load(p, mmap=True)  # mapped: the header parser, wrapped
 
 
 # --- issue 10: compact maps, memory-mapped loading, version 1 maps -------------------------
@@ -271,3 +273,31 @@ def test_version_1_maps_still_load(tmp_path):
 def test_unknown_codec_is_refused(tmp_path):
     with pytest.raises(MapFormatError, match='codec'):
         _store().save(tmp_path / 'm.npz', codec='zip')
+
+
+def test_damaged_compact_maps_are_refused_memory_mapped_too(tmp_path):
+    """The memory-mapped loader refuses what the reading one refuses (truncations anywhere,
+    flipped bits, overwritten blocks): never a crash, never a different map."""
+    p = tmp_path / 'map.npz'
+    _store(n=30).save(p, codec='compact')
+    data = p.read_bytes()
+    original = TemplateStore.load(p, mmap=True)
+    rng = np.random.default_rng(0)
+    cases = [data[:int(c)] for c in np.linspace(0, len(data) - 1, 40)]
+    for _ in range(40):
+        bad = bytearray(data)
+        i = int(rng.integers(len(bad)))
+        bad[i:i + 8] = rng.integers(0, 256, len(bad[i:i + 8]), dtype=np.uint8).tobytes()
+        cases.append(bytes(bad))
+    target = tmp_path / 'bad.npz'
+    for blob in cases:
+        target.unlink(missing_ok=True)
+        target.write_bytes(blob)
+        try:
+            t = TemplateStore.load(target, mmap=True)
+        except MapFormatError:
+            continue
+        except MapCompatibilityError:
+            continue
+        for m in original.methods:  # loaded: then it is the same map
+            np.testing.assert_array_equal(t.descriptors[m], original.descriptors[m])

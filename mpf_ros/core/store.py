@@ -37,6 +37,7 @@ import struct
 import tempfile
 import time
 import zipfile
+import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
@@ -103,7 +104,17 @@ def _read_members(path: Path, mmap: bool) -> tuple[dict[str, Any], dict[str, np.
             if len(local) != 30 or local[:4] != b'PK\x03\x04':
                 raise MapFormatError(f'{path}: member {info.filename!r}: bad local header')
             name_len, extra_len = struct.unpack('<HH', local[26:30])
-            fh.seek(info.header_offset + 30 + name_len + extra_len)
+            start = info.header_offset + 30 + name_len + extra_len
+            key = info.filename[:-4]
+            if key == 'header' or not mmap:
+                # the zip CRC of the whole member (the header has no SHA-256 of its own; the
+                # arrays' SHA-256 is checked by the caller)
+                fh.seek(start)
+                raw = fh.read(info.file_size)
+                if len(raw) != info.file_size or zlib.crc32(raw) != info.CRC:
+                    raise MapFormatError(f'{path}: member {info.filename!r} is corrupted or '
+                                         'truncated (CRC mismatch)')
+            fh.seek(start)
             version = np.lib.format.read_magic(fh)
             read = np.lib.format.read_array_header_1_0 if version == (1, 0) else \
                 np.lib.format.read_array_header_2_0
@@ -115,7 +126,6 @@ def _read_members(path: Path, mmap: bool) -> tuple[dict[str, Any], dict[str, np.
             if offset + nbytes > size:
                 raise MapFormatError(f'{path}: member {info.filename!r} runs past the end of '
                                      f'the file ({offset + nbytes} > {size} bytes): truncated')
-            key = info.filename[:-4]
             spans[key] = (offset, nbytes)
             if mmap and nbytes > 0 and offset % dtype.alignment == 0:
                 arrays[key] = np.memmap(path, dtype=dtype, mode='r', offset=offset, shape=shape)

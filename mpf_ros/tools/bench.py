@@ -1,9 +1,14 @@
 """``python -m mpf_ros bench``: extraction, matching and end-to-end times on this machine.
 
 "Matching" is everything after extraction for one frame with a full sequence buffer: the
-distances to all N templates for every method in use, normalisation, emission, fusion, the
-dynamic-length Viterbi and the quality score. Large N use synthetic descriptors with the real
-shapes and dtypes (random values do not change the work done).
+distances (to all N templates on the exact path, to the active set on the fast path) for every
+method in use, normalisation, emission, fusion, the sequence model and the quality score.
+
+Each map size runs in a fresh process (``run_child``), so that its peak RSS is its own, on a
+synthetic map of that size written to disk as ``build-map`` writes one (``--map-codec``, random
+descriptors of the real shapes, generated directly in their stored form) and loaded as the node
+loads it. Queries follow a route through the map (consecutive templates with sensor noise), and
+"lost" queries are random.
 """
 
 from __future__ import annotations
