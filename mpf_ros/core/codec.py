@@ -122,6 +122,8 @@ def can_encode(method: str, a: np.ndarray, encoding: str) -> bool:
     return True
 
 
+#: Bytes of a memory-mapped map read by ``StoredDescriptors.chunks`` between two releases.
+RELEASE_EVERY = 256 * 2 ** 20
 #: The dtype each method's descriptors have once decoded (the extractors' output).
 DECODED_DTYPES = {'sad': np.uint8, 'hog': np.float32, 'cnn': np.float32, 'cnnd': np.int16}
 
@@ -183,6 +185,15 @@ class StoredDescriptors:
                     pass
 
     def chunks(self, chunk: int = 8192):
-        """``(start, decoded rows)`` over the whole array, ``chunk`` rows at a time."""
+        """``(start, decoded rows)`` over the whole array, ``chunk`` rows at a time. The
+        memory-mapped pages read are handed back every ``RELEASE_EVERY`` bytes, so that a
+        pass over a large map does not hold the map in the process's memory."""
+        per_row = max(1, self.nbytes_stored // max(self.shape[0], 1))
+        since = 0
         for s in range(0, self.shape[0], chunk):
             yield s, self.rows(slice(s, s + chunk))
+            since += chunk * per_row
+            if since >= RELEASE_EVERY:
+                self.release()
+                since = 0
+        self.release()
