@@ -286,10 +286,14 @@ class CoarseIndex:
         # SAD is an L1 distance between raw grey levels: ranked by Euclidean distance in the
         # components (no per-row normalisation); HOG and the CNN by cosine
         self.euclid = method == 'sad'
+        held = store.stored(method)
         for s in range(0, n, chunk):
             part = np.arange(s, min(n, s + chunk))
             c = (feat(part).astype(np.float32) - mean32) @ self.axes
             self.codes[s:s + len(part)] = c if self.euclid else _unit_rows(c)
+            if (s // chunk) % 16 == 15:  # hand the map's pages back as the pass goes
+                held.release()
+        held.release()
         self._half_sq = None
         if self.euclid:
             import torch
