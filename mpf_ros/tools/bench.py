@@ -47,6 +47,20 @@ def _rss_mb() -> float:
         return int(f.read().split()[1]) * os.sysconf('SC_PAGE_SIZE') / 2 ** 20
 
 
+def _peak_rss_mb() -> float:
+    """This process's own peak RSS: ``VmHWM`` (reset at exec). ``ru_maxrss`` is not: Linux
+    carries it over fork and exec, so a child started by a parent that held a large synthetic
+    map would report the parent's size."""
+    try:
+        with open('/proc/self/status') as f:
+            for line in f:
+                if line.startswith('VmHWM:'):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def synthetic_descriptors(n: int, channels: int, grid: tuple[int, int], rng) -> dict:
     return {
         'sad': rng.integers(0, 256, (n, 2048), dtype=np.uint8),
@@ -306,7 +320,7 @@ def child(args) -> int:
                 best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
         res['engine_ms'] = best[args.preset]
         res['engine_ms_by_preset'] = best
-    res['peak_rss_mb'] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    res['peak_rss_mb'] = _peak_rss_mb()
     Path(args.child_json).write_text(json.dumps(res))
     return 0
 
