@@ -120,7 +120,7 @@ class CNNDMatcher:
     name = 'cnnd'
 
     def __init__(self, templates: np.ndarray, grid: tuple[int, int]) -> None:
-        pos = np.asarray(templates, dtype=np.int64)
+        pos = np.asarray(templates)  # int16 (or uint8): no int64 copy of the whole map
         n, c, _ = pos.shape
         h, w = grid
         self.grid = (h, w)
@@ -129,7 +129,8 @@ class CNNDMatcher:
         # float32 halves the memory traffic; the sum of C float32 terms is exact to ~1e-6.
         self._lut = (np.hypot(rr[:, None] - rr[None, :], cc[:, None] - cc[None, :]) / c
                      ).astype(np.float32)
-        flat = (pos[:, :, 0] * w + pos[:, :, 1]) + np.arange(c)[None, :] * (h * w)
+        flat = (pos[:, :, 0].astype(np.int32) * w + pos[:, :, 1].astype(np.int32)) + \
+            (np.arange(c, dtype=np.int32) * (h * w))[None, :]
         self._onehot = sparse.csr_matrix(
             (np.ones(n * c, np.float32), flat.ravel().astype(np.int32),
              np.arange(0, n * c + 1, c, dtype=np.int32)), shape=(n, c * h * w))
