@@ -623,23 +623,37 @@ class _SparseWindow:
             values = em if cfg.quality_source == 'emission' else scores
             quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
-        evidence = 1.0
-        if cfg.stationary_discount > 0:
-            evidence = evidence_share(path, cfg.stationary_discount)
-            if 0.0 < quality < 1.0:
-                quality = float(quality ** evidence)
+        quality, evidence = _discounted(cfg, path, quality)
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, evidence)
-        kept = self._keep[order[start:]].mean(axis=0)
-        if cfg.fusion == 'weighted':
-            kept = kept / len(cfg.methods)
-        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
-            else quality <= cfg.accept_threshold
-        return MatchResult(
-            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
-            accepted=bool(accepted), sequence_length=len(path),
-            vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
-            path=tuple(int(p) for p in path), confidence=confidence, speed=speed)
+        return _result(cfg, self._frame, match, quality, confidence, path,
+                       self._keep[order[start:]], speed)
+
+
+def _discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
+    """``(quality, evidence share)`` after the stationary discount (as ``MPFEngine.push``)."""
+    evidence = 1.0
+    if cfg.stationary_discount > 0:
+        evidence = evidence_share(path, cfg.stationary_discount)
+        if 0.0 < quality < 1.0:
+            quality = float(quality ** evidence)
+    return quality, evidence
+
+
+def _result(cfg: EngineConfig, frame: int, match: int, quality: float, confidence: float,
+            path, keep: np.ndarray, speed: float) -> MatchResult:
+    """A localized ``MatchResult`` as ``MPFEngine.push`` builds one: acceptance by the
+    configured rule, vote weights from the sequence's keep masks ``keep`` ``(tau, M)``."""
+    kept = keep.mean(axis=0)
+    if cfg.fusion == 'weighted':
+        kept = kept / len(cfg.methods)
+    accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
+        else quality <= cfg.accept_threshold
+    return MatchResult(
+        frame=frame, status=LOCALIZED, template=match, quality=quality,
+        accepted=bool(accepted), sequence_length=len(path),
+        vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
+        path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
@@ -673,6 +687,9 @@ class FastEngine:
         if config.contrast_window:
             raise ConfigError('the fast path does not support contrast_window (it needs every '
                               "template's neighbours); use search='exact'")
+        if config.motion_model == 'speed' and config.quality_measure != 'sequence':
+            raise ConfigError("the fast path with motion_model 'speed' scores the quality as "
+                              "'sequence' (quality_measure); use search='exact'")
         self.config = config
         self.methods = config.methods
         n = self.n = store.n_templates
@@ -732,8 +749,9 @@ class FastEngine:
         return self._frame + 1
 
     # -- which templates -------------------------------------------------------------------
-    def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray]:
-        """``(active templates sorted, mask of those that are only in the sample)``."""
+    def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """``(active templates sorted, mask of the sampled ones, mask of those that are only
+        in the sample)``."""
         # each method's own nearest templates, and the nearest by all of them together (the
         # sum of the methods' standardised similarities: what the fused emission rewards)
         per = max(1, self.candidates // (len(self.coarse) + 1))
@@ -764,8 +782,9 @@ class FastEngine:
         self.sample = np.sort(block)
         others = np.concatenate([top, self._tracked, self._far, self._hubs])
         idx = np.unique(np.concatenate([self.sample, others]))
-        pure = np.isin(idx, self.sample) & ~np.isin(idx, others)
-        return idx, pure
+        in_sample = np.isin(idx, self.sample)
+        pure = in_sample & ~np.isin(idx, others)
+        return idx, in_sample, pure
 
     # -- observation -----------------------------------------------------------------------
     def _standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray,
@@ -866,8 +885,7 @@ class FastEngine:
     def step(self, desc) -> MatchResult:
         cfg = self.config
         q = self.rows.prepare(desc)
-        idx, pure = self.active_set(q, desc)
-        in_sample = np.isin(idx, self.sample)
+        idx, in_sample, pure = self.active_set(q, desc)
         self.last_active = int(idx.shape[0])
         self._frame += 1
         dist = self.rows.distances(q, idx)
@@ -920,26 +938,11 @@ class FastEngine:
         match = int(idx[pos])
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
-        if cfg.quality_measure != 'sequence':
-            raise ConfigError("the fast path with motion_model 'speed' scores the quality "
-                              "as 'sequence'")
-        evidence = 1.0
-        if cfg.stationary_discount > 0:
-            evidence = evidence_share(path, cfg.stationary_discount)
-            if 0.0 < quality < 1.0:
-                quality = float(quality ** evidence)
+        quality, evidence = _discounted(cfg, path, quality)
         confidence = self._confidence(final, idx, pure, pos, evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
-        kept = self._keep[order].mean(axis=0)
-        if cfg.fusion == 'weighted':
-            kept = kept / len(self.methods)
-        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
-            else quality <= cfg.accept_threshold
-        return MatchResult(
-            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
-            accepted=bool(accepted), sequence_length=len(path),
-            vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
-            path=tuple(int(p) for p in path), confidence=confidence, speed=float(speeds[-1]))
+        return _result(cfg, self._frame, match, quality, confidence, path, self._keep[order],
+                       speeds[-1])
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the
