@@ -71,10 +71,9 @@ def synthetic_descriptors(n: int, channels: int, grid: tuple[int, int], rng) -> 
     }
 
 
-def main(args) -> int:
-    if args.child_map:
-        return child(args)
-    rng = np.random.default_rng(0)
+def _setup(args, rng):
+    """``(extractor config, engine config, extractor, 640x480 rgb8 frame)`` of a run (the
+    parent's and each child's)."""
     ecfg = ExtractorConfig(methods=args.methods)
     if args.threads:
         ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn, threads=args.threads))
@@ -84,6 +83,14 @@ def main(args) -> int:
     if args.image:
         from mpf_ros.core.imageops import load_rgb
         frame = resize(load_rgb(Path(args.image)), 640, 480, 'area')
+    return ecfg, cfg, ex, frame
+
+
+def main(args) -> int:
+    if args.child_map:
+        return child(args)
+    rng = np.random.default_rng(0)
+    ecfg, cfg, ex, frame = _setup(args, rng)
     grey = to_grey(frame)
     r = args.repeat
     ext = {}
@@ -237,15 +244,7 @@ def child(args) -> int:
     from mpf_ros.core.localizer import Localizer
     from mpf_ros.core.store import TemplateStore
     rng = np.random.default_rng(1)
-    ecfg = ExtractorConfig(methods=args.methods)
-    if args.threads:
-        ecfg = dataclasses.replace(ecfg, cnn=dataclasses.replace(ecfg.cnn, threads=args.threads))
-    cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
-    ex = FeatureExtractor(ecfg)
-    frame = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
-    if args.image:
-        from mpf_ros.core.imageops import load_rgb
-        frame = resize(load_rgb(Path(args.image)), 640, 480, 'area')
+    ecfg, cfg, ex, frame = _setup(args, rng)
     ex.extract(frame)
     base = _rss_mb()
     t0 = time.perf_counter()
