@@ -266,3 +266,28 @@ def test_speed_filter_equals_the_dense_recursion():
             emissions[i][path[i]]
     assert score == pytest.approx(final.max(), rel=1e-12)
     assert np.array_equal(speeds, [f.state_speed[s] for s in states])
+
+
+def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise(capsys):
+    """``sweep --calibrate``: one wrong match per run with a score margin of 2 over five
+    rivals is accepted below T ~ 0.32 (confidence 1 / (1 + 5 exp(-2 / T)) >= 0.99), which
+    drops that run's precision of accepted to 50 / 51; the rule takes the next grid value."""
+    from mpf_ros.tools.sweep import calibrate, precision_rule
+    n = 10
+    sure = np.full(n, -10.0)
+    sure[0] = 0.0
+    doubt = np.full(n, -50.0)
+    doubt[0], doubt[5:] = 0.0, -2.0
+    finals = [(i, 0, 1.0, sure) for i in range(50)] + [(50, 0, 1.0, doubt)]
+    correct = np.array([True] * 50 + [False])
+    collected = {(name, 'forward', 'stride 1'): (finals, correct, 51) for name in ('a', 'b')}
+    args = argparse.Namespace(temperatures='0.2,0.25,0.3,0.35,0.4')
+    out = calibrate(collected, args)
+    for fold in ('a', 'b', '(all)'):
+        assert out['folds'][fold]['temperature'] == 0.35
+        assert out['folds'][fold]['train_min_precision'][0.3] < 0.99
+    held = out['folds']['a']['held_out']['forward / stride 1']
+    assert held['wrong'] == 0 and held['n_accepted'] == 50
+    assert '0.35' in capsys.readouterr().out
+    # no temperature of the grid is enough: the most cautious one
+    assert precision_rule({'r': {0.2: (0.0, 0.5), 0.3: (0.0, 0.9)}}, [0.2, 0.3], 0.99) == 0.3

@@ -331,6 +331,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
+        # the smallest temperature at which every run of the training datasets keeps the
+        # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README)
+        'confidence_temperature': 0.40,
     },
     # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
     # penalty around reference_speed, accepted on the quality (kept for comparison)

@@ -385,7 +385,8 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '
                    "off the class's speed")
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
-                   'confidence (default 0.30, fitted leave-one-dataset-out)')
+                   'confidence (default: robust 0.40, fitted leave-one-dataset-out; '
+                   'other presets 0.30)')
     p.add_argument('--confidence-radius', type=int, help='templates either side of the match '
                    'whose posterior mass is the confidence (default 1)')
     p.add_argument('--accept-on', choices=['quality', 'confidence'], help='what accepted '

@@ -150,12 +150,26 @@ def log_loss(conf: np.ndarray, correct: np.ndarray) -> float:
     return float(-np.mean(np.where(correct, np.log(c), np.log(1 - c))))
 
 
+def precision_rule(rows: dict, temps: list[float], thr: float):
+    """The decision-focused rule: the smallest temperature of ``temps`` at which every run in
+    ``rows`` (run key -> {T: (log loss, precision, ...)}) keeps the precision of accepted
+    >= ``thr``; the largest temperature when none does. A higher temperature trusts a score
+    margin less, so fewer, surer matches are accepted."""
+    for t in temps:
+        if all(r[t][1] >= thr for r in rows.values()):
+            return t
+    return max(temps)
+
+
 def calibrate(collected, args) -> dict:
     """Leave-one-dataset-out fit of the confidence temperature: for each dataset, the T of
-    ``--temperatures`` with the lowest mean log-loss (of 'the match is correct' given the
-    confidence) over every run of the other datasets; reported on the held-out one at the
-    acceptance threshold."""
-    temps = [float(t) for t in args.temperatures.split(',')]
+    ``--temperatures`` chosen on every run of the other datasets, reported on the held-out
+    one at the acceptance threshold. Two rules are printed: ``precision`` (shipped), the
+    smallest T at which every training run keeps the precision of accepted >= the threshold
+    (what the threshold promises, run by run); ``log-loss``, the T with the lowest mean
+    log-loss of 'the match is correct' given the confidence (temperature scaling, fitted
+    over all frames)."""
+    temps = sorted(float(t) for t in args.temperatures.split(','))
     cfg = engine_config_from_preset('robust')
     radius, thr = cfg.confidence_radius, cfg.accept_confidence
     table = {}  # (run key) -> {T: (log loss, precision, recall, n accepted, wrong)}
@@ -168,29 +182,39 @@ def calibrate(collected, args) -> dict:
             row[t] = (log_loss(conf, correct), ok / acc.sum() if acc.sum() else 1.0,
                       ok / max(n_pos, 1), int(acc.sum()), int(acc.sum() - ok))
         table[key] = row
-    out = {'temperatures': temps, 'folds': {}}
+    out = {'temperatures': temps, 'rule': 'precision', 'folds': {}}
     names = sorted({k[0] for k in table})
     print(f'\nconfidence temperature, leave-one-dataset-out (radius {radius}, threshold '
-          f'{thr}); mean log-loss over the training runs:')
+          f'{thr}); rule "precision": smallest T with every training run at precision >= '
+          f'{thr}; rule "log-loss": lowest mean log-loss over the training runs')
     if len(names) < 2:
         print('  leave-one-dataset-out needs at least two datasets; only the fit on all runs')
     for held in (names if len(names) >= 2 else []) + ['(all)']:
-        train = [k for k in table if k[0] != held]
-        losses = {t: float(np.mean([table[k][t][0] for k in train])) for t in temps}
-        best = min(temps, key=lambda t: losses[t])
-        fold = {'temperature': best, 'train_log_loss': losses}
+        train = {k: v for k, v in table.items() if k[0] != held}
+        losses = {t: float(np.mean([r[t][0] for r in train.values()])) for t in temps}
+        best_ll = min(temps, key=lambda t: losses[t])
+        best = precision_rule(train, temps, thr)
+        fold = {'temperature': best, 'log_loss_temperature': best_ll,
+                'train_log_loss': losses,
+                'train_min_precision': {t: min(r[t][1] for r in train.values()) for t in temps}}
         if held != '(all)':
             test = [k for k in table if k[0] == held]
-            fold['held_out'] = {f'{k[1]} / {k[2]}': dict(zip(
-                ('log_loss', 'precision', 'recall', 'n_accepted', 'wrong'), table[k][best]))
-                for k in test}
-            ps = [table[k][best][1] for k in test]
-            rs = [table[k][best][2] for k in test]
-            print(f'  held out {held:15s} T = {best:.2f} (train losses ' +
-                  ' '.join(f'{t:g}:{losses[t]:.3f}' for t in temps) +
-                  f')  held-out precision min {min(ps):.3f}, recall mean {np.mean(rs):.2f}')
+            for rule, t_rule in (('held_out', best), ('held_out_log_loss', best_ll)):
+                fold[rule] = {f'{k[1]} / {k[2]}': dict(zip(
+                    ('log_loss', 'precision', 'recall', 'n_accepted', 'wrong'), table[k][t_rule]))
+                    for k in test}
+            msg = []
+            for rule, t_rule in (('precision', best), ('log-loss', best_ll)):
+                ps = [table[k][t_rule][1] for k in test]
+                rs = [table[k][t_rule][2] for k in test]
+                below = sum(p < thr for p in ps)
+                msg.append(f'{rule} T = {t_rule:.2f}: held-out precision min {min(ps):.3f} '
+                           f'({below} of {len(ps)} runs below {thr}), recall mean '
+                           f'{np.mean(rs):.2f}')
+            print(f'  held out {held:15s} ' + '; '.join(msg))
         else:
-            print(f'  all runs               T = {best:.2f}')
+            print(f'  all runs               precision T = {best:.2f}; log-loss T = '
+                  f'{best_ll:.2f}')
         out['folds'][held] = fold
     return out
 
@@ -252,7 +276,9 @@ def add_arguments(p) -> None:
                    help=f'comma separated subset of: {", ".join(SPEEDS)}')
     p.add_argument('--presets', default='robust', help='comma separated presets')
     p.add_argument('--calibrate', action='store_true', help='leave-one-dataset-out fit of '
-                   'the confidence temperature of the robust preset')
+                   'the confidence temperature of the robust preset (the smallest T at which '
+                   'every training run keeps precision of accepted >= the threshold; the '
+                   'log-loss fit printed beside it)')
     p.add_argument('--temperatures', default='0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.6',
                    help='candidate temperatures for --calibrate')
     p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
