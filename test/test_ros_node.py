@@ -229,8 +229,10 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
     pub = node.create_publisher(Image, '/bad/image', 10)
+    # a queue for all five frames: on a loaded machine the first ones would otherwise be
+    # dropped (counted, by design) before they are checked, and this test is about the checks
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/bad/image',
-                             'methods': 'sad,hog', 'autostart': True})
+                             'methods': 'sad,hog', 'autostart': True, 'queue_size': 10})
     try:
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
