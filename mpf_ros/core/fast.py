@@ -476,6 +476,13 @@ class SparseColumn:
             return float(self.values[p])
         return self.fill
 
+    def at_many(self, ks: np.ndarray) -> np.ndarray:
+        """``at`` of every template in ``ks`` (one search for all of them)."""
+        if not self.idx.shape[0]:
+            return np.full(ks.shape, self.fill)
+        p = np.minimum(np.searchsorted(self.idx, ks), self.idx.shape[0] - 1)
+        return np.where(self.idx[p] == ks, self.values[p], self.fill)
+
     def argmax(self) -> int:
         p = int(np.argmax(self.values))
         if self.values[p] >= self.fill:
@@ -543,14 +550,16 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
         pos_c = np.minimum(pos, max(col.idx.shape[0] - 1, 0))
         listed = col.idx[pos_c] == u if col.idx.shape[0] else np.zeros(u.shape, bool)
         e = np.where(listed, col.values[pos_c], col.fill)
-        local = np.full(u.shape[0], -np.inf)
-        found = np.zeros(u.shape[0], np.int64)
-        for d in range(v_max + 1):
-            p = np.searchsorted(a_idx, u - d)
-            p_c = np.minimum(p, max(a_idx.shape[0] - 1, 0))
-            ok = (a_idx[p_c] == u - d) if a_idx.shape[0] else np.zeros(u.shape, bool)
-            found += ok
-            np.maximum(local, np.where(ok, a_val[p_c], -np.inf) + sc[d], out=local)
+        # every in-window predecessor u - d of every template u, looked up in one search
+        pred = (u[:, None] - steps[None, :]).ravel()
+        if a_idx.shape[0]:
+            p_c = np.minimum(np.searchsorted(a_idx, pred), a_idx.shape[0] - 1)
+            ok = (a_idx[p_c] == pred).reshape(u.shape[0], v_max + 1)
+            cand = np.where(ok, a_val[p_c].reshape(ok.shape), -np.inf) + sc[None, :]
+            local, found = cand.max(axis=1), ok.sum(axis=1)
+        else:
+            local = np.full(u.shape[0], -np.inf)
+            found = np.zeros(u.shape[0], np.int64)
         window = np.minimum(u, v_max) + 1  # predecessors that exist
         background = prev.fill if prev.n_fill > 0 else -np.inf
         # a predecessor in the window that is not live is worth at most the jump: the
@@ -564,15 +573,15 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
     tau = len(cols)
     path = np.empty(tau, np.int64)
     path[-1] = scores[-1].argmax()
+    back_d = steps[::-1]
     for i in range(tau - 1, 0, -1):
         k = int(path[i])
         prev = scores[i - 1]
         g, jump = jumps[i - 1]
-        best_v, best_j = -np.inf, -1
-        for d in range(min(v_max, k), -1, -1):  # the smallest j first, as hmm.viterbi
-            v = prev.at(k - d) + sc[d]
-            if v > best_v:
-                best_v, best_j = v, k - d
+        ds = back_d[v_max - min(v_max, k):]  # the smallest j = k - d first, as hmm.viterbi
+        vals = prev.at_many(k - ds) + sc[ds]
+        b = int(np.argmax(vals))  # the first maximum: the smallest j among ties
+        best_v, best_j = float(vals[b]), k - int(ds[b])
         path[i - 1] = g if jump > best_v or (jump == best_v and g < best_j) else best_j
     return path, scores
 

@@ -138,7 +138,9 @@ def main(args) -> int:
                       f'(lost: {res["matching_lost_ms"]:.2f}), end to end '
                       f'{res["end_to_end_ms"]:7.2f} ms '
                       f'({res["end_to_end_over_extraction"]:.2f}x the {res["extraction_ms"]:.1f} ms '
-                      f'extraction in the same process), matcher '
+                      f'extraction in the same process, median of '
+                      f'{len(res.get("end_to_end_over_extraction_rounds", [1]))} alternating '
+                      f'rounds), matcher '
                       f'memory {res["matcher_memory_mb"]:7.1f} MB, peak RSS '
                       f'{res["peak_rss_mb"]:7.0f} MB, load {res["load_s"]:.1f} s'
                       + (f', {res["active_templates"]:.0f} templates scored a frame (lost: '
@@ -286,8 +288,19 @@ def child(args) -> int:
         matching the next frame of the route."""
         ex.extract(frame)
         match()
-    t_e2e = _time(e2e, max(5, reps // 2), warmup=2)
-    t_ext = _time(lambda: ex.extract(frame), max(5, reps // 2), warmup=2)
+    # end to end and extraction alone in alternating short blocks, the ratio taken per
+    # round: a burst of host noise then lands on both sides of one ratio instead of
+    # inflating one block of a sequential pair (the median round is reported)
+    per = max(3, reps // 10)
+    rounds = []
+    ex.extract(frame)
+    match()
+    for _ in range(max(5, (reps // 2) // per)):
+        a = _time(e2e, per, warmup=0)
+        b = _time(lambda: ex.extract(frame), per, warmup=0)
+        rounds.append((a, b, a / b))
+    rounds.sort(key=lambda r: r[2])
+    t_e2e, t_ext, ratio = rounds[len(rounds) // 2]
     loc.reset()
     active.clear()
     for _ in range(cfg.s_max + 1):
@@ -296,7 +309,8 @@ def child(args) -> int:
     if loc.fast is not None:
         active.append(loc.fast.last_active)
     res = {'search': loc.search, 'n': n, 'matching_ms': t_match, 'end_to_end_ms': t_e2e,
-           'extraction_ms': t_ext, 'end_to_end_over_extraction': t_e2e / t_ext,
+           'extraction_ms': t_ext, 'end_to_end_over_extraction': ratio,
+           'end_to_end_over_extraction_rounds': [r[2] for r in rounds],
            'matching_lost_ms': t_lost, 'matcher_memory_mb': mem, 'load_s': load_s,
            'active_templates': active_route,
            'active_templates_lost': float(np.mean(active)) if active else None}
