@@ -121,3 +121,27 @@ def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
     assert out['fast_options'] == {'candidates': 16, 'sample': 24, 'beam': 4}
     bad = subprocess.run(cmd[:-2] + ['--candidates', '0'], capture_output=True, text=True)
     assert bad.returncode != 0 and 'expected an integer >= 1' in bad.stderr
+
+
+@pytest.mark.parametrize('step_cost', [None, -0.5 * np.abs(np.arange(6) - 1.0)])
+def test_sparse_viterbi_over_full_columns_is_hmm_viterbi(step_cost):
+    """Columns that list every template are the dense problem: same path, same scores
+    (ties included: rounded emissions make many)."""
+    from mpf_ros.core.fast import SparseColumn, sparse_viterbi
+    from mpf_ros.core.hmm import viterbi
+    rng = np.random.default_rng(11)
+    n, tau = 120, 20
+    em = np.round(np.log(rng.uniform(0.001, 1.0, (tau, n))) * 2) / 2
+    cols = [SparseColumn(np.arange(n), em[t].copy(), -1.0, n) for t in range(tau)]
+    path, scores = sparse_viterbi(cols, 5, 0.001, step_cost)
+    ref_path, ref_scores = viterbi(em, 5, 0.001, step_cost=step_cost)
+    assert np.array_equal(path, ref_path)
+    assert np.allclose(scores[-1].values, ref_scores[-1])
+
+
+def test_sparse_column_lookups():
+    from mpf_ros.core.fast import SparseColumn
+    col = SparseColumn(np.array([2, 5, 9]), np.array([-1.0, -2.0, -3.0]), -7.0, 12)
+    ks = np.arange(12)
+    assert np.array_equal(col.at_many(ks), [col.at(int(k)) for k in ks])
+    assert col.at_many(np.array([5, 9, 0])).tolist() == [-2.0, -3.0, -7.0]
