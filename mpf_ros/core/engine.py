@@ -238,23 +238,11 @@ class MPFEngine:
                 raise ConfigError("quality_source 'viterbi' needs motion_model 'window'")
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
-        evidence = 1.0
-        if cfg.stationary_discount > 0:
-            evidence = evidence_share(path, cfg.stationary_discount)
-            if 0.0 < quality < 1.0:  # discount_stationary, with the share computed once
-                quality = float(quality ** evidence)
+        quality, evidence = discounted(cfg, path, quality)
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, evidence)
-        kept = self._keep[order[start:]].mean(axis=0)
-        if cfg.fusion == 'weighted':
-            kept = kept / len(self.methods)
-        accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
-            else quality <= cfg.accept_threshold
-        return MatchResult(
-            frame=self._frame, status=LOCALIZED, template=match, quality=quality,
-            accepted=bool(accepted), sequence_length=len(path),
-            vote_weights={m: float(kept[i]) for i, m in enumerate(self.methods)},
-            path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
+        return localized_result(cfg, self._frame, match, quality, confidence, path,
+                                self._keep[order[start:]], speed)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of
@@ -290,6 +278,33 @@ def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
     if not np.isfinite(outside):
         return 1.0
     return float(np.exp(-(final[match] - outside)))
+
+
+def discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
+    """``(quality, evidence share)`` after the stationary discount (``discount_stationary``,
+    with the share computed once: the confidence scales by it too)."""
+    evidence = 1.0
+    if cfg.stationary_discount > 0:
+        evidence = evidence_share(path, cfg.stationary_discount)
+        if 0.0 < quality < 1.0:
+            quality = float(quality ** evidence)
+    return quality, evidence
+
+
+def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
+                     confidence: float, path, keep: np.ndarray, speed: float) -> MatchResult:
+    """A localized ``MatchResult``: acceptance by the configured rule, vote weights from the
+    sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike)."""
+    kept = keep.mean(axis=0)
+    if cfg.fusion == 'weighted':
+        kept = kept / len(cfg.methods)
+    accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
+        else quality <= cfg.accept_threshold
+    return MatchResult(
+        frame=frame, status=LOCALIZED, template=match, quality=quality,
+        accepted=bool(accepted), sequence_length=len(path),
+        vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
+        path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
 
 
 def evidence_share(path, c: float) -> float:

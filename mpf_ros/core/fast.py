@@ -49,8 +49,8 @@ import cv2
 import numpy as np
 
 from mpf_ros.core.config import EngineConfig
-from mpf_ros.core.engine import (LOCALIZED, NOT_LOCALIZED, MatchResult, MPFEngine,
-                                 evidence_share)
+from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discounted,
+                                 localized_result)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.hmm import SpeedFilter, local_contrast
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
@@ -632,37 +632,11 @@ class _SparseWindow:
             values = em if cfg.quality_source == 'emission' else scores
             quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
-        quality, evidence = _discounted(cfg, path, quality)
+        quality, evidence = discounted(cfg, path, quality)
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, evidence)
-        return _result(cfg, self._frame, match, quality, confidence, path,
-                       self._keep[order[start:]], speed)
-
-
-def _discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
-    """``(quality, evidence share)`` after the stationary discount (as ``MPFEngine.push``)."""
-    evidence = 1.0
-    if cfg.stationary_discount > 0:
-        evidence = evidence_share(path, cfg.stationary_discount)
-        if 0.0 < quality < 1.0:
-            quality = float(quality ** evidence)
-    return quality, evidence
-
-
-def _result(cfg: EngineConfig, frame: int, match: int, quality: float, confidence: float,
-            path, keep: np.ndarray, speed: float) -> MatchResult:
-    """A localized ``MatchResult`` as ``MPFEngine.push`` builds one: acceptance by the
-    configured rule, vote weights from the sequence's keep masks ``keep`` ``(tau, M)``."""
-    kept = keep.mean(axis=0)
-    if cfg.fusion == 'weighted':
-        kept = kept / len(cfg.methods)
-    accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
-        else quality <= cfg.accept_threshold
-    return MatchResult(
-        frame=frame, status=LOCALIZED, template=match, quality=quality,
-        accepted=bool(accepted), sequence_length=len(path),
-        vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
-        path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
+        return localized_result(cfg, self._frame, match, quality, confidence, path,
+                                self._keep[order[start:]], speed)
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
@@ -947,11 +921,11 @@ class FastEngine:
         match = int(idx[pos])
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
-        quality, evidence = _discounted(cfg, path, quality)
+        quality, evidence = discounted(cfg, path, quality)
         confidence = self._confidence(final, idx, pure, pos, evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
-        return _result(cfg, self._frame, match, quality, confidence, path, self._keep[order],
-                       speeds[-1])
+        return localized_result(cfg, self._frame, match, quality, confidence, path,
+                                self._keep[order], speeds[-1])
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the
