@@ -219,6 +219,7 @@ class EngineConfig:
     speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     speed_change_cost: float = 2.0
     speed_jitter_cost: float = 1.0
+    stop_view_cost: float = 0.0
     confidence_radius: int = 1
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
@@ -244,7 +245,11 @@ class EngineConfig:
     (templates per frame, in units of ``reference_speed``); a change of class costs
     ``speed_change_cost`` (log), a step one template off the class's own step costs
     ``speed_jitter_cost``, and the class's own steps cost nothing, so no speed is preferred
-    over another (``step_penalty`` must then be 0); the sequence is the filter's fading memory
+    over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
+    stationary states (class 0) up to that log cost per frame when the query's view changed
+    by half a map step or more since the last frame (``core/motion.py``: a changing view
+    cannot come from a camera that stood still; needs the sad method; the 'window' model has
+    no stationary states and ignores it); the sequence is the filter's fading memory
     of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
     ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
@@ -293,6 +298,7 @@ class EngineConfig:
              'speed_classes: at least one class must be <= v_max / reference_speed'),
             (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
+            (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
             (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
             (self.motion_model == 'window' or self.step_penalty == 0.0,
@@ -330,6 +336,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
+        # a stationary state pays a speed change's cost per frame while the view changes by a
+        # map step (core/motion.py): a changing view cannot come from a camera that stood still
+        'stop_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README)

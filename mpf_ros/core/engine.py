@@ -20,6 +20,7 @@ from mpf_ros.core.hmm import (SpeedFilter, column_quality, local_contrast, max_o
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
+from mpf_ros.core.motion import stop_cost
 
 NOT_LOCALIZED = 'not_localized'
 LOCALIZED = 'localized'
@@ -194,12 +195,16 @@ class MPFEngine:
         std = np.sqrt(var_eff)
         return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
 
-    def step(self, distances: Mapping[str, np.ndarray]) -> MatchResult:
-        """Add one query frame (its ``(N,)`` distance vector per method) and match it."""
+    def step(self, distances: Mapping[str, np.ndarray],
+             view_change: float | None = None) -> MatchResult:
+        """Add one query frame (its ``(N,)`` distance vector per method) and match it.
+        ``view_change``: how much the view changed since the previous frame, in map steps
+        (``motion.ViewChange``; None or NaN when unknown), used by ``stop_view_cost``."""
         emission, keep = self.observe(distances)
-        return self.push(emission, keep)
+        return self.push(emission, keep, view_change)
 
-    def push(self, emission: np.ndarray, keep: np.ndarray) -> MatchResult:
+    def push(self, emission: np.ndarray, keep: np.ndarray,
+             view_change: float | None = None) -> MatchResult:
         cfg = self.config
         self._frame += 1
         slot = self._frame % cfg.s_max
@@ -208,7 +213,7 @@ class MPFEngine:
         if self._filter is None:  # the column qualities feed the dynamic sequence start
             self._col_quality[slot] = column_quality(emission, cfg.r_window)
         else:
-            self._filter.step(emission)
+            self._filter.step(emission, stop_cost(cfg.stop_view_cost, view_change))
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
@@ -330,9 +335,22 @@ def discount_stationary(quality: float, path, c: float) -> float:
     return float(quality ** evidence_share(path, c))
 
 
+#: The key of ``query_distances``-style dicts that holds the ``(n_frames,)`` view changes.
+VIEW_CHANGE = 'view_change'
+
+
+def frame_inputs(distances: Mapping[str, np.ndarray], methods, i: int):
+    """Frame ``i`` of precomputed ``(n_frames, N)`` distances: ``(distances of frame i,
+    its view change or None)``; ``distances[VIEW_CHANGE]``, when there, holds the view
+    changes."""
+    vc = distances.get(VIEW_CHANGE)
+    return {m: distances[m][i] for m in methods}, (None if vc is None else float(vc[i]))
+
+
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:
-    """Batch API: ``distances[m]`` is ``(n_frames, N)``; returns one result per frame."""
+    """Batch API: ``distances[m]`` is ``(n_frames, N)`` (and ``distances[VIEW_CHANGE]``
+    optionally ``(n_frames,)``); returns one result per frame."""
     methods = config.methods
     n_frames, n = distances[methods[0]].shape
     engine = MPFEngine(n, config)
-    return [engine.step({m: distances[m][i] for m in methods}) for i in range(n_frames)]
+    return [engine.step(*frame_inputs(distances, methods, i)) for i in range(n_frames)]

@@ -52,7 +52,9 @@ from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discounted,
                                  localized_result)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
+from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, local_contrast
+from mpf_ros.core.motion import stop_cost
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.config import CODE_RULE_PRIORITY
 
@@ -363,6 +365,7 @@ class _SparseFilter:
                             1.0 - 1.0 / config.s_max, config.eps, config.s_max)
         self.states, self.entries = proto.states, proto.entries
         self.state_speed = proto.state_speed
+        self.stationary = proto.stationary
         self.prev_state = np.array([p for _, _, p in self.states])
         self.mu = proto.change_cost
         self.memory = proto.memory
@@ -376,7 +379,7 @@ class _SparseFilter:
         self._scores: list = [None] * self.history
         self._jump = np.zeros((self.history, 2), np.int64)  # (state, template) of the best
 
-    def step(self, idx: np.ndarray, emission: np.ndarray) -> np.ndarray:
+    def step(self, idx: np.ndarray, emission: np.ndarray, stop_cost: float = 0.0) -> np.ndarray:
         self.t += 1
         h = self.history
         s = len(self.states)
@@ -401,6 +404,8 @@ class _SparseFilter:
             np.maximum(cur, prev[js, jpos] + self.log_eps, out=cur)
             cur *= self.memory
             cur += emission[None, :]
+            if stop_cost > 0:
+                cur[self.stationary] -= stop_cost
         self._idx[self.t % h], self._scores[self.t % h] = idx, cur
         st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
         self._jump[self.t % h] = (st, int(idx[pos]))
@@ -691,6 +696,7 @@ class FastEngine:
         self._sample_size = min(n, int(sample))
         self.sample = np.sort(self._perm[:self._sample_size])
         m = len(self.methods)
+        self._view = motion.for_store(store, config)
         self._window = None
         if config.motion_model == 'speed':
             self._filter = _SparseFilter(n, config)
@@ -721,6 +727,8 @@ class FastEngine:
             self._filter.reset()
         if self._window is not None:
             self._window.reset()
+        if getattr(self, '_view', None) is not None:
+            self._view.reset()
         if self._ts:
             self._sums[:] = 0.0
             self._t1 = np.zeros(len(self.methods))
@@ -867,6 +875,7 @@ class FastEngine:
     # -- one frame -------------------------------------------------------------------------
     def step(self, desc) -> MatchResult:
         cfg = self.config
+        view_change = self._view.update(desc['sad']) if self._view is not None else None
         q = self.rows.prepare(desc)
         idx, in_sample, pure = self.active_set(q, desc)
         self.last_active = int(idx.shape[0])
@@ -910,7 +919,7 @@ class FastEngine:
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
-        cur = self._filter.step(idx, emission)
+        cur = self._filter.step(idx, emission, stop_cost(cfg.stop_view_cost, view_change))
         self._count = min(self._count + 1, cfg.s_max)
         final = cur.max(axis=0)
         self._track(idx, final)

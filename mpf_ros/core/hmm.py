@@ -258,6 +258,7 @@ class SpeedFilter:
                 states.append((c, step, prev))
                 self.state_speed.append(float(fr))
         self.states = states
+        self.stationary = np.array([v == 0.0 for v in self.state_speed], bool)
         # steps a state may be entered with: (d, log cost)
         self.entries = [[(d, -self.jitter_cost * abs(d - step))
                          for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
@@ -275,8 +276,10 @@ class SpeedFilter:
         self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
         self._kept = np.empty((s, self.n))
 
-    def step(self, emission: np.ndarray) -> np.ndarray:
-        """Add one emission column ``(N,)``; returns the newest scores ``(states, N)``."""
+    def step(self, emission: np.ndarray, stop_cost: float = 0.0) -> np.ndarray:
+        """Add one emission column ``(N,)``; returns the newest scores ``(states, N)``.
+        ``stop_cost`` >= 0 is a log cost for the stationary states (speed 0) at this frame
+        (``motion.stop_cost``: the view changed, so the camera did not stand still)."""
         self.t += 1
         h = self.history
         cur = self._scores[self.t % h]
@@ -301,6 +304,8 @@ class SpeedFilter:
         np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
         cur *= self.memory
         cur += emission[None, :]
+        if stop_cost > 0:
+            cur[self.stationary] -= stop_cost
         self._note_best(cur)
         return cur
 

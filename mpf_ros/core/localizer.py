@@ -11,6 +11,7 @@ from typing import Mapping
 
 import numpy as np
 
+from mpf_ros.core import motion
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import MatchResult, MPFEngine, build_matchers
 from mpf_ros.core.errors import MapCompatibilityError
@@ -75,6 +76,9 @@ class Localizer:
             raise MapCompatibilityError(f"baseline: expected 'seqslam', got {baseline!r}")
         else:
             self.engine = MPFEngine(store.n_templates, config)
+        # the exact path's motion cue (the fast path keeps its own)
+        self.view = motion.for_store(store, config) \
+            if self.fast is None and isinstance(self.engine, MPFEngine) else None
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}
 
     def load_extractor(self, extractor: FeatureExtractor | None = None) -> FeatureExtractor:
@@ -98,6 +102,8 @@ class Localizer:
         self.engine.reset()
         for m in self.matchers.values():
             m.reset()
+        if self.view is not None:
+            self.view.reset()
 
     def distances(self, desc: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         return {m: self.matchers[m].distances(desc[m]) for m in self.methods}
@@ -106,6 +112,8 @@ class Localizer:
         t0 = time.perf_counter()
         if self.fast is not None:
             result = self.fast.step(desc)
+        elif self.view is not None:
+            result = self.engine.step(self.distances(desc), self.view.update(desc['sad']))
         else:
             result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0

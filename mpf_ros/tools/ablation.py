@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine
+from mpf_ros.core.engine import VIEW_CHANGE, MPFEngine, frame_inputs
+from mpf_ros.core.motion import view_changes
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.tools.evaluate import plot_pr, pr_score, report, run_on_descriptors
 
@@ -57,13 +58,18 @@ ROWS: list[tuple[str, str, dict, str]] = [
 
 
 def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
-    """``(n_query, N)`` distances per method, from the matchers every engine run uses."""
+    """``(n_query, N)`` distances per method, from the matchers every engine run uses, and
+    (with the sad method) the query's view changes under ``VIEW_CHANGE`` (``core/motion.py``;
+    an engine whose ``stop_view_cost`` is 0 ignores them)."""
     loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
                     load_extractor=False)
     ref.check_compatible(query.extractor, query.network or None, loc.methods,
                          query.frame_size)
-    return {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
-                         for i in range(query.n_templates)]) for m in loc.methods}
+    out = {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
+                        for i in range(query.n_templates)]) for m in loc.methods}
+    if 'sad' in loc.methods:
+        out[VIEW_CHANGE] = view_changes(ref.descriptors['sad'], query.descriptors['sad'])
+    return out
 
 
 def run_engine(distances, cfg):
@@ -71,7 +77,7 @@ def run_engine(distances, cfg):
     n_frames, n = distances[cfg.methods[0]].shape
     engine = MPFEngine(n, cfg)
     t0 = time.perf_counter()
-    results = [engine.step({m: distances[m][i] for m in cfg.methods}) for i in range(n_frames)]
+    results = [engine.step(*frame_inputs(distances, cfg.methods, i)) for i in range(n_frames)]
     return results, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
 

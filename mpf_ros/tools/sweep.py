@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine, evidence_share
+from mpf_ros.core.engine import MPFEngine, evidence_share, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
@@ -130,7 +130,7 @@ def run_engine(distances, cfg, keep_finals: bool = False):
     results, finals = [], []
     t0 = time.perf_counter()
     for i in range(n_frames):
-        r = engine.step({m: distances[m][i] for m in cfg.methods})
+        r = engine.step(*frame_inputs(distances, cfg.methods, i))
         results.append(r)
         if keep_finals and r.localized:
             ev = evidence_share(r.path, cfg.stationary_discount) \
