@@ -141,6 +141,7 @@ def test_paper_preset_keeps_quality_acceptance_and_adds_a_confidence():
     {'speed_classes': (1.0, 0.5)}, {'speed_change_cost': -1.0},
     {'motion_model': 'warp'}, {'accept_on': 'vibes'},
     {'motion_model': 'speed', 'step_penalty': 0.5},
+    {'stop_view_cost': -1.0}, {'stop_view_cost': float('nan')},
 ])
 def test_bad_engine_values_are_refused_with_the_reason(bad):
     name = next(iter(bad))
@@ -155,6 +156,11 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     with pytest.raises(ConfigError, match='accept_confidence'):
         validate(values)
     values['accept_confidence'] = 0.95
+    validate(values)
+    values['stop_view_cost'] = -2.0  # -1 is "the preset's"
+    with pytest.raises(ConfigError, match='stop_view_cost'):
+        validate(values)
+    values['stop_view_cost'] = 0.0   # the cue off
     validate(values)
 
 
@@ -196,6 +202,7 @@ def test_ground_truth_follows_the_protocol():
     (['--reference-stride', '0'], '--reference-stride: expected an integer >= 1'),
     (['--speed-profile', 'mixed', '--query-stride', '2'], 'without --query-stride'),
     (['--preset', 'robust', '--accept-confidence', '2'], 'accept_confidence'),
+    (['--preset', 'robust', '--stop-view-cost', '-3'], 'stop_view_cost'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(

@@ -45,6 +45,10 @@ PARAMS: tuple[Param, ...] = (
           "of the robust preset's speed classes (which already cover a stopped robot to 3x "
           'the mapping speed, so it rarely needs setting), or the centre of the step penalty '
           "of the window model. -1 = the preset's (1)."),
+    Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
+          "model's stationary states while the camera's view changes by a map step or more "
+          '(a changing view cannot come from a camera that stood still; needs the sad '
+          "method). 0 = off. -1 = the preset's (robust 2, paper 0)."),
     Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
           "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),
     Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
@@ -99,6 +103,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         s_min=given('s_min', int), s_max=given('s_max', int), q_t=given('q_t', float),
         r_window=given('r_window', int), v_max=given('v_max', int),
         reference_speed=given('reference_speed', float),
+        stop_view_cost=given('stop_view_cost', float),
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float))
 

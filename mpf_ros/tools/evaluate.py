@@ -204,7 +204,7 @@ def main(args) -> int:
         reference_speed=args.reference_speed,
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
         speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
-        speed_jitter_cost=args.speed_jitter_cost,
+        speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence)
@@ -384,6 +384,9 @@ def add_engine_arguments(p) -> None:
                    'class')
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '
                    "off the class's speed")
+    p.add_argument('--stop-view-cost', type=float, help='log cost per frame of the '
+                   "velocity-state model's stationary states while the view changes by a map "
+                   'step or more (robust 2, 0 = off; core/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
                    'confidence (default: robust 0.40, fitted leave-one-dataset-out; '
                    'other presets 0.30)')
