@@ -24,7 +24,7 @@ mpf_localizer:
     v_max: -1
     # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 3x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by a map step or more (a changing view cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
+    # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0
     # Paper preset: a match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
     accept_threshold: -1.0

@@ -35,7 +35,9 @@ def test_view_change_is_measured_in_map_steps():
 def test_stop_cost_ramp():
     assert motion.stop_cost(2.0, 0.0) == 0.0
     assert motion.stop_cost(2.0, motion.FREE) == 0.0
-    assert motion.stop_cost(2.0, 0.75) == pytest.approx(1.0)
+    assert motion.stop_cost(2.0, (motion.FREE + motion.FULL) / 2) == pytest.approx(1.0)
+    assert motion.FREE >= 1.0  # a stopped camera whose view changed by up to a map step pays 0
+    assert motion.stop_cost(2.0, 1.0) == 0.0
     assert motion.stop_cost(2.0, motion.FULL) == 2.0
     assert motion.stop_cost(2.0, 3.0) == 2.0
     assert motion.stop_cost(2.0, None) == 0.0
@@ -77,7 +79,7 @@ def test_a_changing_view_keeps_the_filter_moving_through_a_blank_stretch():
     with it, the view changes, so standing still is charged and the filter coasts."""
     blank = range(21, 35)
     cols, truth = _route(40, blank=blank)
-    moving = [1.0] * 40
+    moving = [motion.FULL] * 40  # the view changed by more than a map step every frame
     without = _follow(cols, moving, 0.0)
     with_cue = _follow(cols, moving, 2.0)
     assert without[34] == 21 and truth[34] == 34     # stuck at the tunnel's entrance

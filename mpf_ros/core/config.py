@@ -247,7 +247,7 @@ class EngineConfig:
     ``speed_jitter_cost``, and the class's own steps cost nothing, so no speed is preferred
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
-    by half a map step or more since the last frame (``core/motion.py``: a changing view
+    by more than a map step since the last frame (``core/motion.py``: a changing view
     cannot come from a camera that stood still; needs the sad method; the 'window' model has
     no stationary states and ignores it); the sequence is the filter's fading memory
     of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
@@ -336,8 +336,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
-        # a stationary state pays a speed change's cost per frame while the view changes by a
-        # map step (core/motion.py): a changing view cannot come from a camera that stood still
+        # a stationary state pays a speed change's cost per frame while the view changes by
+        # more than a map step (core/motion.py): a changing view cannot come from a camera that stood still
         'stop_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the

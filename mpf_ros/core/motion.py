@@ -11,9 +11,12 @@ a robot moving one template per frame, and more for a faster one.
 The cue only ever speaks *against standing still*: a view that changed by a template's worth
 cannot come from a camera that did not move, but a view that did not change proves nothing (a
 tunnel, a blank wall, a featureless field look the same from frame to frame while the robot
-drives on). So the stationary states of the velocity-state model pay ``stop_view_cost`` (log)
-in full once the view changed by a whole template step or more, nothing up to half a step
-(sensor noise, a person passing), and linearly in between (``stop_cost``). Without it a
+drives on). And a stopped camera's view does change somewhat: vibration, sensor noise at
+night, a person passing (on the demo route's night camera, standing still, by a median 0.68 and
+a 90th percentile of 1.06 map steps; 0.01-0.31 in the datasets' simulated stops). So the
+stationary states of the velocity-state model pay nothing while the view changed by up to one
+map step, ``stop_view_cost`` (log) in full from 1.5 steps on, and linearly in between
+(``stop_cost``): a change of more than a whole template's worth is charged. Without it a
 stationary path can pick the one template that best matches a run of similar frames (a
 tunnel, a blank stretch) and sit on it while the robot drives on: measured on Nordland, ~10 %
 of all frames were matched as "stopped", nearly all of them wrongly (README, issue 7).
@@ -23,9 +26,11 @@ from __future__ import annotations
 
 import numpy as np
 
-#: Below this view change (in map steps) a stationary state pays nothing, above ``FULL`` it
-#: pays the whole ``stop_view_cost``; linear in between.
-FREE, FULL = 0.5, 1.0
+#: Up to this view change (in map steps) a stationary state pays nothing, from ``FULL`` on it
+#: pays the whole ``stop_view_cost``; linear in between. ``FREE`` is the smallest whole step
+#: above the 90th percentile of a stopped camera's view change on the development data
+#: (1.06 on the demo route, README).
+FREE, FULL = 1.0, 1.5
 
 
 def sad_distance(a: np.ndarray, b: np.ndarray) -> float:

@@ -46,8 +46,8 @@ PARAMS: tuple[Param, ...] = (
           'the mapping speed, so it rarely needs setting), or the centre of the step penalty '
           "of the window model. -1 = the preset's (1)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
-          "model's stationary states while the camera's view changes by a map step or more "
-          '(a changing view cannot come from a camera that stood still; needs the sad '
+          "model's stationary states while the camera's view changes by more than a map step "
+          '(a change that large cannot come from a camera that stood still; needs the sad '
           "method). 0 = off. -1 = the preset's (robust 2, paper 0)."),
     Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
           "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),

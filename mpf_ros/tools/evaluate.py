@@ -385,8 +385,8 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '
                    "off the class's speed")
     p.add_argument('--stop-view-cost', type=float, help='log cost per frame of the '
-                   "velocity-state model's stationary states while the view changes by a map "
-                   'step or more (robust 2, 0 = off; core/motion.py)')
+                   "velocity-state model's stationary states while the view changes by more "
+                   'than a map step (robust 2, 0 = off; core/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
                    'confidence (default: robust 0.40, fitted leave-one-dataset-out; '
                    'other presets 0.30)')
