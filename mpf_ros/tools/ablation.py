@@ -47,6 +47,8 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --no-template-standardise'),
     ('robust without stationary discount', 'robust', {'stationary_discount': 0.0},
      '--preset robust --stationary-discount 0'),
+    ('robust without the view-change cue', 'robust', {'stop_view_cost': 0.0},
+     '--preset robust --stop-view-cost 0'),
     ("robust with the paper's window (+ step penalty)", 'robust',
      {'motion_model': 'window', 'step_penalty': 0.5},
      '--preset robust --motion-model window --step-penalty 0.5'),
