@@ -117,3 +117,18 @@ def test_bad_stop_view_cost_is_refused():
     with pytest.raises(ConfigError, match='stop_view_cost: expected >= 0'):
         engine_config_from_preset('robust', stop_view_cost=-1.0)
     assert engine_config_from_preset('paper').stop_view_cost == 0.0
+
+
+def test_the_localizer_says_what_the_cue_does(demo_stores):
+    from mpf_ros.core.localizer import Localizer
+    ref, _ = demo_stores
+    on = Localizer(ref, engine_config_from_preset('robust'), load_extractor=False).view_cue()
+    assert on.startswith('on (') and 'map step' in on
+    fast = Localizer(ref, engine_config_from_preset('robust'), load_extractor=False,
+                     search='fast').view_cue()
+    assert fast.startswith('on (')
+    no_sad = Localizer(ref, engine_config_from_preset('robust', methods='hog,cnn'),
+                       load_extractor=False).view_cue()
+    assert no_sad.startswith('unavailable') and 'sad' in no_sad
+    assert Localizer(ref, engine_config_from_preset('paper'), load_extractor=False
+                     ).view_cue() == 'off'

@@ -81,6 +81,22 @@ class Localizer:
             if self.fast is None and isinstance(self.engine, MPFEngine) else None
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}
 
+    def view_cue(self) -> str:
+        """What the view-change motion cue (``core/motion.py``) does on this map, for logs:
+        ``'off'``, ``'on (...)'`` or ``'unavailable (reason)'``."""
+        cfg = self.config
+        if cfg.motion_model != 'speed' or cfg.stop_view_cost <= 0 or \
+                not isinstance(self.engine, (MPFEngine, FastEngine)):
+            return 'off'
+        view = self.fast._view if self.fast is not None else self.view
+        if view is None:
+            return ('unavailable (it needs the sad method; methods are '
+                    f'{",".join(cfg.methods)})')
+        if not np.isfinite(view.step):
+            return 'unavailable (the map gives no step: fewer than 2 distinct templates)'
+        return (f'on (stationary states pay up to {cfg.stop_view_cost:g} per frame; one map '
+                f'step = {view.step:.1f} SAD grey levels)')
+
     def load_extractor(self, extractor: FeatureExtractor | None = None) -> FeatureExtractor:
         """Build (or adopt) the feature extractor and check it against the map."""
         if extractor is None:

@@ -181,6 +181,11 @@ class LocalizerNode(LifecycleNode):
             + (f' (about {loc.fast.candidates} candidates, {loc.fast.sample.shape[0]} sampled '
                f'templates a frame)' if loc.fast is not None else '')
             + f', loaded in {time.perf_counter() - t0:.1f} s')
+        cue = loc.view_cue()
+        if cue.startswith('unavailable'):
+            self.get_logger().warning(f'view-change motion cue {cue}')
+        elif cue != 'off':
+            self.get_logger().info(f'view-change motion cue {cue}')
         return TransitionCallbackReturn.SUCCESS
 
     def _prepare_poses(self, store: TemplateStore, values: dict) -> dict | None:
