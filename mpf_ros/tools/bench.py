@@ -328,7 +328,9 @@ def child(args) -> int:
         for _ in range(5):
             for name, eng in engines.items():
                 def engine_only(i=[0], eng=eng):
-                    eng.step(dists[i[0] % 4])
+                    # a view change of 1.2 map steps: the robust preset's view-change cue
+                    # charges its stationary states (a no-op where stop_view_cost is 0)
+                    eng.step(dists[i[0] % 4], 1.2)
                     i[0] += 1
                 best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
         res['engine_ms'] = best[args.preset]
