@@ -337,7 +337,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
         # a stationary state pays a speed change's cost per frame while the view changes by
-        # more than a map step (core/motion.py): a changing view cannot come from a camera that stood still
+        # more than a map step (core/motion.py): a camera that stood still cannot see that
         'stop_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the

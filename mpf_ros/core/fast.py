@@ -54,7 +54,6 @@ from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discount
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, local_contrast
-from mpf_ros.core.motion import stop_cost
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.config import CODE_RULE_PRIORITY
 
@@ -727,7 +726,7 @@ class FastEngine:
             self._filter.reset()
         if self._window is not None:
             self._window.reset()
-        if getattr(self, '_view', None) is not None:
+        if self._view is not None:
             self._view.reset()
         if self._ts:
             self._sums[:] = 0.0
@@ -919,7 +918,7 @@ class FastEngine:
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
-        cur = self._filter.step(idx, emission, stop_cost(cfg.stop_view_cost, view_change))
+        cur = self._filter.step(idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change))
         self._count = min(self._count + 1, cfg.s_max)
         final = cur.max(axis=0)
         self._track(idx, final)
