@@ -7,7 +7,7 @@ import pytest
 
 from mpf_ros.core import motion
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import VIEW_CHANGE, run_batch
+from mpf_ros.core.engine import MAP_STEPS, VIEW_CHANGE, run_batch
 from mpf_ros.core.errors import ConfigError
 from mpf_ros.core.hmm import SpeedFilter
 from mpf_ros.tools.ablation import query_distances
@@ -109,14 +109,97 @@ def test_the_cue_reaches_the_engine_the_same_way_on_every_path(demo_stores):
     assert [r.template for r in live] == [r.template for r in batch]
     assert np.allclose([r.confidence for r in live], [r.confidence for r in batch],
                        equal_nan=True)
-    off = run_batch(dist, cfg.replace(stop_view_cost=0.0))
+    assert dist[MAP_STEPS].shape == (ref.n_templates,)
+    off = run_batch(dist, cfg.replace(stop_view_cost=0.0, view_evidence=False,
+                                      move_view_cost=0.0))
     assert [r.confidence for r in off] != [r.confidence for r in batch]
+    # each part of the cue is used: turning one off changes the answers too
+    for part in ({'stop_view_cost': 0.0}, {'view_evidence': False}, {'move_view_cost': 0.0}):
+        other = run_batch(dist, cfg.replace(**part))
+        assert [r.confidence for r in other] != [r.confidence for r in batch], part
 
 
 def test_bad_stop_view_cost_is_refused():
     with pytest.raises(ConfigError, match='stop_view_cost: expected >= 0'):
         engine_config_from_preset('robust', stop_view_cost=-1.0)
-    assert engine_config_from_preset('paper').stop_view_cost == 0.0
+    with pytest.raises(ConfigError, match='move_view_cost: expected >= 0'):
+        engine_config_from_preset('robust', move_view_cost=-1.0)
+    with pytest.raises(ConfigError, match='view_evidence: expected true or false'):
+        engine_config_from_preset('robust', view_evidence='yes')
+    paper = engine_config_from_preset('paper')
+    assert paper.stop_view_cost == 0.0 and paper.move_view_cost == 0.0
+    assert not paper.view_evidence and not motion.uses_view(paper)
+
+
+def test_evidence_weight_and_local_steps():
+    assert motion.evidence_weight(None) == 1.0
+    assert motion.evidence_weight(float('nan')) == 1.0   # the first frame counts in full
+    assert motion.evidence_weight(0.0) == 0.0            # the same view again adds nothing
+    assert motion.evidence_weight(0.5) == 0.5            # half a template's worth of view
+    assert motion.evidence_weight(3.0) == 1.0            # at most one frame's worth
+    # a map whose neighbours differ by 2, 2, 0 (two identical templates), 4 grey levels
+    t = np.array([[0], [2], [4], [4], [8]], np.uint8)
+    adjacent = motion.adjacent_distances(t)
+    assert adjacent.tolist() == [2.0, 2.0, 0.0, 4.0]
+    vc = motion.ViewChange(t)
+    assert vc.step == 2.0
+    assert vc.local.tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]  # larger neighbour distance / step
+    # the moving states pay in full for a still view, nothing from a quarter local step on
+    cost = motion.move_cost(2.0, 0.0, vc.local)
+    assert cost.tolist() == [2.0] * 5
+    cost = motion.move_cost(2.0, 0.25, vc.local)
+    assert cost.tolist() == [0.0, 0.0, 0.0, 1.0, 1.0]
+    assert motion.move_cost(2.0, 0.5, vc.local).tolist() == [0.0] * 5
+    assert motion.move_cost(2.0, 0.0, np.array([0.0, np.nan])).tolist() == [0.0, 0.0]
+    assert motion.move_cost(2.0, 0.1, vc.local, np.array([3])).shape == (1,)
+    assert motion.move_cost(0.0, 0.0, vc.local) is None
+    assert motion.move_cost(2.0, float('nan'), vc.local) is None
+    assert motion.move_cost(2.0, 0.0, None) is None
+
+
+def _stop_route(stop=range(20, 60), n=60, lure=45):
+    """A robot that drives to template 19, stands there for 40 frames (twice the 20-frame
+    memory) and drives on. The view at the stop matches template 19 (-1) a little worse than
+    it matches ``lure`` (-0.5): a place that looks like another one further on."""
+    cols, truth, changes, pos = [], [], [], 0
+    for t in range(stop.stop + 10):
+        if t > 0 and t not in stop:
+            pos += 1
+        col = np.full(n, -3.0)
+        if t in stop:
+            col[pos], col[lure] = -1.0, -0.5
+        else:
+            col[pos] = 0.0
+        cols.append(col)
+        truth.append(pos)
+        changes.append(0.02 if t in stop else 1.0)  # sensor noise only while stopped
+    return cols, truth, changes
+
+
+def _follow_view(cols, changes, evidence, move):
+    f = SpeedFilter(60, (0.0, 0.5, 1.0, 1.5, 2.0, 3.0), 5, 2.0, 1.0, 0.95, 0.001, 20)
+    local = np.ones(60)  # a textured map: every template a map step from its neighbours
+    out = []
+    for col, vc in zip(cols, changes):
+        f.step(col, motion.stop_cost(2.0, vc), motion.evidence_weight(vc) if evidence else 1.0,
+               motion.move_cost(move, vc, local))
+        out.append(int(np.argmax(f.final())))
+    return out
+
+
+def test_a_long_stop_is_remembered_by_evidence_and_the_still_view():
+    """Without the cue's evidence weighting, 40 frames of one view fill the 20-frame memory
+    and the filter jumps to the template that matches that view best; with the weighting but
+    without the moving states' charge, nothing argues against driving on and the path coasts
+    through the stop; with both the filter stays at the stop and follows the robot after."""
+    cols, truth, changes = _stop_route()
+    plain = _follow_view(cols, changes, False, 0.0)
+    coast = _follow_view(cols, changes, True, 0.0)
+    both = _follow_view(cols, changes, True, 2.0)
+    assert truth[59] == 19
+    assert plain[59] == 45                       # lured away during the long stop
+    assert coast[59] > 25                        # drove on in the filter, not in the world
+    assert all(abs(b - t) <= 1 for b, t in zip(both[5:], truth[5:]))
 
 
 def test_the_localizer_says_what_the_cue_does(demo_stores):
@@ -132,3 +215,29 @@ def test_the_localizer_says_what_the_cue_does(demo_stores):
     assert no_sad.startswith('unavailable') and 'sad' in no_sad
     assert Localizer(ref, engine_config_from_preset('paper'), load_extractor=False
                      ).view_cue() == 'off'
+
+
+def test_a_still_view_in_a_tunnel_is_driven_through():
+    """A blank stretch also shows a still view, but there the map's templates look alike as
+    well (small local steps), so the moving states are not charged, and the blank frames'
+    evidence counts for little: the filter dead-reckons through on the speed from before."""
+    blank = range(21, 35)
+    cols, truth = _route(40, blank=blank)
+    changes = [0.03 if t in blank else 1.0 for t in range(40)]
+    local = np.ones(60)
+    local[20:36] = 0.05   # the tunnel's templates differ by noise only
+    f = SpeedFilter(60, (0.0, 0.5, 1.0, 1.5, 2.0, 3.0), 5, 2.0, 1.0, 0.95, 0.001, 20)
+    out = []
+    for col, vc in zip(cols, changes):
+        f.step(col, motion.stop_cost(2.0, vc), motion.evidence_weight(vc),
+               motion.move_cost(2.0, vc, local))
+        out.append(int(np.argmax(f.final())))
+    assert [abs(a - b) <= 1 for a, b in zip(out, truth)] == [True] * 40
+    # the same still view where the map is textured reads as a stop: the filter halts
+    f.reset()
+    halted = []
+    for col, vc in zip(cols, changes):
+        f.step(col, motion.stop_cost(2.0, vc), motion.evidence_weight(vc),
+               motion.move_cost(2.0, vc, np.ones(60)))
+        halted.append(int(np.argmax(f.final())))
+    assert halted[34] < 25 and truth[34] == 34

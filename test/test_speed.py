@@ -142,6 +142,7 @@ def test_paper_preset_keeps_quality_acceptance_and_adds_a_confidence():
     {'motion_model': 'warp'}, {'accept_on': 'vibes'},
     {'motion_model': 'speed', 'step_penalty': 0.5},
     {'stop_view_cost': -1.0}, {'stop_view_cost': float('nan')},
+    {'move_view_cost': -1.0}, {'move_view_cost': float('nan')}, {'view_evidence': 'on'},
 ])
 def test_bad_engine_values_are_refused_with_the_reason(bad):
     name = next(iter(bad))
@@ -162,6 +163,19 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
         validate(values)
     values['stop_view_cost'] = 0.0   # the cue off
     validate(values)
+    values['move_view_cost'] = -2.0
+    with pytest.raises(ConfigError, match='move_view_cost'):
+        validate(values)
+    values['move_view_cost'] = 0.0
+    values['view_evidence'] = 'yes'
+    with pytest.raises(ConfigError, match="view_evidence: expected 'on', 'off'"):
+        validate(values)
+    values['view_evidence'] = 'off'
+    validate(values)
+    from mpf_ros.ros.params import engine_config
+    assert engine_config(values).view_evidence is False
+    values['view_evidence'] = ''
+    assert engine_config(values).view_evidence is True   # the robust preset's
 
 
 def test_profiles_are_deterministic_and_mix_speeds():
@@ -203,6 +217,7 @@ def test_ground_truth_follows_the_protocol():
     (['--speed-profile', 'mixed', '--query-stride', '2'], 'without --query-stride'),
     (['--preset', 'robust', '--accept-confidence', '2'], 'accept_confidence'),
     (['--preset', 'robust', '--stop-view-cost', '-3'], 'stop_view_cost'),
+    (['--preset', 'robust', '--move-view-cost', '-3'], 'move_view_cost'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(

@@ -220,6 +220,8 @@ class EngineConfig:
     speed_change_cost: float = 2.0
     speed_jitter_cost: float = 1.0
     stop_view_cost: float = 0.0
+    view_evidence: bool = False
+    move_view_cost: float = 0.0
     confidence_radius: int = 1
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
@@ -249,7 +251,13 @@ class EngineConfig:
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
     cannot come from a camera that stood still; needs the sad method; the 'window' model has
-    no stationary states and ignores it); the sequence is the filter's fading memory
+    no stationary states and ignores it); ``view_evidence`` counts each frame as ``min(1,
+    view change)`` frames of evidence and fades the memory by as much (a repeated view adds
+    nothing new; a blank stretch is crossed on the evidence from before it), and
+    ``move_view_cost`` > 0 charges the moving states of a template up to that log cost per
+    frame while the view changed by less than a quarter of what the map changes at that
+    template (a still view at a textured place is a stop; both in ``core/motion.py``, both
+    need the sad method and the 'speed' model); the sequence is the filter's fading memory
     of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
     ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
@@ -299,6 +307,9 @@ class EngineConfig:
             (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
+            (isinstance(self.view_evidence, bool),
+             'view_evidence: expected true or false'),
+            (self.move_view_cost >= 0.0, 'move_view_cost: expected >= 0'),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
             (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
             (self.motion_model == 'window' or self.step_penalty == 0.0,
@@ -339,6 +350,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # a stationary state pays a speed change's cost per frame while the view changes by
         # more than a map step (core/motion.py): a camera that stood still cannot see that
         'stop_view_cost': 2.0,
+        # a frame counts as min(1, view change) frames of evidence: a stop or a blank stretch
+        # adds no new view (core/motion.py) ...
+        'view_evidence': True,
+        # ... and a still view where the map changes is a stop: the moving states pay for it
+        'move_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README)

@@ -20,7 +20,7 @@ from mpf_ros.core.hmm import (SpeedFilter, column_quality, local_contrast, max_o
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
-from mpf_ros.core.motion import stop_cost
+from mpf_ros.core.motion import evidence_weight, move_cost, stop_cost
 
 NOT_LOCALIZED = 'not_localized'
 LOCALIZED = 'localized'
@@ -117,9 +117,19 @@ class MPFEngine:
     config : engine parameters; ``config.methods`` fixes the order of the distance vectors.
     """
 
-    def __init__(self, n_templates: int, config: EngineConfig) -> None:
+    def __init__(self, n_templates: int, config: EngineConfig,
+                 map_steps: np.ndarray | None = None) -> None:
+        """``map_steps``: how much the map changes at each template, in map steps ``(N,)``
+        (``motion.ViewChange.local``), used by ``move_view_cost``; without it the moving
+        states are never charged."""
         if n_templates < 1:
             raise ConfigError(f'the map must hold at least one template, got {n_templates}')
+        if map_steps is not None:
+            map_steps = np.asarray(map_steps, np.float64)
+            if map_steps.shape != (int(n_templates),):
+                raise ValueError(f'map_steps: expected shape ({n_templates},), got '
+                                 f'{map_steps.shape}')
+        self._local = map_steps
         self.config = config
         self.n = int(n_templates)
         self.methods = config.methods
@@ -213,7 +223,10 @@ class MPFEngine:
         if self._filter is None:  # the column qualities feed the dynamic sequence start
             self._col_quality[slot] = column_quality(emission, cfg.r_window)
         else:
-            self._filter.step(emission, stop_cost(cfg.stop_view_cost, view_change))
+            self._filter.step(
+                emission, stop_cost(cfg.stop_view_cost, view_change),
+                evidence_weight(view_change) if cfg.view_evidence else 1.0,
+                move_cost(cfg.move_view_cost, view_change, self._local))
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
@@ -337,6 +350,14 @@ def discount_stationary(quality: float, path, c: float) -> float:
 
 #: The key of ``query_distances``-style dicts that holds the ``(n_frames,)`` view changes.
 VIEW_CHANGE = 'view_change'
+#: ... and the one that holds the map's local steps ``(N,)`` (``motion.ViewChange.local``).
+MAP_STEPS = 'map_steps'
+
+
+def engine_for(distances: Mapping[str, np.ndarray], config: EngineConfig) -> 'MPFEngine':
+    """A fresh engine for precomputed distances (with their ``MAP_STEPS`` when there)."""
+    n = distances[config.methods[0]].shape[1]
+    return MPFEngine(n, config, distances.get(MAP_STEPS))
 
 
 def frame_inputs(distances: Mapping[str, np.ndarray], methods, i: int):
@@ -348,9 +369,10 @@ def frame_inputs(distances: Mapping[str, np.ndarray], methods, i: int):
 
 
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:
-    """Batch API: ``distances[m]`` is ``(n_frames, N)`` (and ``distances[VIEW_CHANGE]``
-    optionally ``(n_frames,)``); returns one result per frame."""
+    """Batch API: ``distances[m]`` is ``(n_frames, N)`` (and optionally
+    ``distances[VIEW_CHANGE]`` ``(n_frames,)`` and ``distances[MAP_STEPS]`` ``(N,)``);
+    returns one result per frame."""
     methods = config.methods
-    n_frames, n = distances[methods[0]].shape
-    engine = MPFEngine(n, config)
+    n_frames = distances[methods[0]].shape[0]
+    engine = engine_for(distances, config)
     return [engine.step(*frame_inputs(distances, methods, i)) for i in range(n_frames)]

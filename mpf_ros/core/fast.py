@@ -365,6 +365,7 @@ class _SparseFilter:
         self.states, self.entries = proto.states, proto.entries
         self.state_speed = proto.state_speed
         self.stationary = proto.stationary
+        self.moving = proto.moving
         self.prev_state = np.array([p for _, _, p in self.states])
         self.mu = proto.change_cost
         self.memory = proto.memory
@@ -378,7 +379,8 @@ class _SparseFilter:
         self._scores: list = [None] * self.history
         self._jump = np.zeros((self.history, 2), np.int64)  # (state, template) of the best
 
-    def step(self, idx: np.ndarray, emission: np.ndarray, stop_cost: float = 0.0) -> np.ndarray:
+    def step(self, idx: np.ndarray, emission: np.ndarray, stop_cost: float = 0.0,
+             weight: float = 1.0, move_cost: np.ndarray | None = None) -> np.ndarray:
         self.t += 1
         h = self.history
         s = len(self.states)
@@ -401,21 +403,20 @@ class _SparseFilter:
             js, jk = self._jump[(self.t - 1) % h]
             jpos = int(np.searchsorted(pidx, jk))
             np.maximum(cur, prev[js, jpos] + self.log_eps, out=cur)
-            cur *= self.memory
-            cur += emission[None, :]
+            if weight == 1.0:
+                cur *= self.memory
+                cur += emission[None, :]
+            else:
+                cur *= self.memory ** weight
+                cur += weight * emission[None, :]
             if stop_cost > 0:
                 cur[self.stationary] -= stop_cost
+            if move_cost is not None:
+                cur[self.moving] -= move_cost[None, :]
         self._idx[self.t % h], self._scores[self.t % h] = idx, cur
         st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
         self._jump[self.t % h] = (st, int(idx[pos]))
         return cur
-
-    def jump_level(self) -> float:
-        """What a template no path leads to scores now, before its own emission."""
-        h = self.history
-        js, jk = self._jump[self.t % h]
-        idx, cur = self._idx[self.t % h], self._scores[self.t % h]
-        return self.memory * (float(cur[js, int(np.searchsorted(idx, jk))]) + self.log_eps)
 
     def backtrack(self, match_pos: int, length: int):
         h = self.history
@@ -918,7 +919,11 @@ class FastEngine:
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
-        cur = self._filter.step(idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change))
+        cur = self._filter.step(
+            idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change),
+            motion.evidence_weight(view_change) if cfg.view_evidence else 1.0,
+            motion.move_cost(cfg.move_view_cost, view_change,
+                             None if self._view is None else self._view.local, idx))
         self._count = min(self._count + 1, cfg.s_max)
         final = cur.max(axis=0)
         self._track(idx, final)

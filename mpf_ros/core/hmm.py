@@ -259,6 +259,8 @@ class SpeedFilter:
                 self.state_speed.append(float(fr))
         self.states = states
         self.stationary = np.array([v == 0.0 for v in self.state_speed], bool)
+        # the states that step forward at this frame (a 1/2 class's 0-step phase does not)
+        self.moving = np.array([step > 0 for _, step, _ in states], bool)
         # steps a state may be entered with: (d, log cost)
         self.entries = [[(d, -self.jitter_cost * abs(d - step))
                          for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
@@ -276,10 +278,16 @@ class SpeedFilter:
         self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
         self._kept = np.empty((s, self.n))
 
-    def step(self, emission: np.ndarray, stop_cost: float = 0.0) -> np.ndarray:
+    def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
+             move_cost: np.ndarray | None = None) -> np.ndarray:
         """Add one emission column ``(N,)``; returns the newest scores ``(states, N)``.
         ``stop_cost`` >= 0 is a log cost for the stationary states (speed 0) at this frame
-        (``motion.stop_cost``: the view changed, so the camera did not stand still)."""
+        (``motion.stop_cost``: the view changed, so the camera did not stand still);
+        ``weight`` in [0, 1] how many frames of evidence this frame counts as (the emission
+        is scaled by it and the memory fades by ``memory ** weight``,
+        ``motion.evidence_weight``); ``move_cost`` ``(N,)`` a log cost for the states that
+        step forward at this frame, per template (``motion.move_cost``: a still view where the
+        map changes)."""
         self.t += 1
         h = self.history
         cur = self._scores[self.t % h]
@@ -302,10 +310,16 @@ class SpeedFilter:
                     np.maximum(row[d:], src[:-d] + cost, out=row[d:])
         js, jk = self._jump[(self.t - 1) % h]
         np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
-        cur *= self.memory
-        cur += emission[None, :]
+        if weight == 1.0:
+            cur *= self.memory
+            cur += emission[None, :]
+        else:
+            cur *= self.memory ** weight
+            cur += weight * emission[None, :]
         if stop_cost > 0:
             cur[self.stationary] -= stop_cost
+        if move_cost is not None:
+            cur[self.moving] -= move_cost[None, :]
         self._note_best(cur)
         return cur
 

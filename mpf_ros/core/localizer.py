@@ -75,18 +75,19 @@ class Localizer:
         elif baseline:
             raise MapCompatibilityError(f"baseline: expected 'seqslam', got {baseline!r}")
         else:
-            self.engine = MPFEngine(store.n_templates, config)
-        # the exact path's motion cue (the fast path keeps its own)
-        self.view = motion.for_store(store, config) \
-            if self.fast is None and isinstance(self.engine, MPFEngine) else None
+            # the exact path's motion cue (the fast path keeps its own)
+            self.view = motion.for_store(store, config)
+            self.engine = MPFEngine(store.n_templates, config,
+                                    None if self.view is None else self.view.local)
+        if not isinstance(self.engine, MPFEngine):
+            self.view = None
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}
 
     def view_cue(self) -> str:
         """What the view-change motion cue (``core/motion.py``) does on this map, for logs:
         ``'off'``, ``'on (...)'`` or ``'unavailable (reason)'``."""
         cfg = self.config
-        if cfg.motion_model != 'speed' or cfg.stop_view_cost <= 0 or \
-                not isinstance(self.engine, (MPFEngine, FastEngine)):
+        if not motion.uses_view(cfg) or not isinstance(self.engine, (MPFEngine, FastEngine)):
             return 'off'
         view = self.fast._view if self.fast is not None else self.view
         if view is None:
@@ -94,8 +95,15 @@ class Localizer:
                     f'{",".join(cfg.methods)})')
         if not np.isfinite(view.step):
             return 'unavailable (the map gives no step: fewer than 2 distinct templates)'
-        return (f'on (stationary states pay up to {cfg.stop_view_cost:g} per frame; one map '
-                f'step = {view.step:.1f} SAD grey levels)')
+        parts = []
+        if cfg.stop_view_cost > 0:
+            parts.append(f'stationary states pay up to {cfg.stop_view_cost:g} per frame')
+        if cfg.move_view_cost > 0:
+            parts.append(f'moving states pay up to {cfg.move_view_cost:g} at a still view')
+        if cfg.view_evidence:
+            parts.append('evidence by view change')
+        return f'on ({"; ".join(parts)}; one map step = {view.step:.1f} SAD grey levels)'
+
 
     def load_extractor(self, extractor: FeatureExtractor | None = None) -> FeatureExtractor:
         """Build (or adopt) the feature extractor and check it against the map."""

@@ -20,6 +20,27 @@ map step, ``stop_view_cost`` (log) in full from 1.5 steps on, and linearly in be
 stationary path can pick the one template that best matches a run of similar frames (a
 tunnel, a blank stretch) and sit on it while the robot drives on: measured on Nordland, ~10 %
 of all frames were matched as "stopped", nearly all of them wrongly (README, issue 7).
+
+Two more uses of the same cue (also beyond the paper, issue 7):
+
+- **Evidence by view change** (``evidence_weight``): a frame counts as ``min(1, change)``
+  frames of evidence, and the filter's memory fades by ``memory ** weight`` instead of
+  ``memory``. A camera that sees the same view again (a stop) or sees half a template's worth
+  of new view (half speed) adds that much new information and no more, so a long stop no
+  longer fills the memory with one view repeated (and forgets where the robot stopped), and
+  a blank stretch (a tunnel, a black frame, where the view does not change although the robot
+  drives on) is crossed by dead reckoning on the evidence from before it. One step of the map
+  is one frame's worth of evidence: no new constant.
+- **A still view at a textured place** (``move_cost``): the moving states of a template pay
+  up to ``move_view_cost`` (log) per frame while the view changed by less than a quarter of
+  what the map changes at that template (the larger SAD distance from the template to its two
+  neighbours, ``local_steps``). This is what tells a stop from a tunnel: a tunnel's templates
+  look alike, so a still view there is what a moving robot sees; where the map changes by a
+  template's worth per template, a robot that moves at the slowest moving class (1/2,
+  half a local step per frame) sees about half of that, and one that stood still sees noise.
+  The charge starts at half of the slowest class's change (``MOVE_FREE`` = 0.25) and is full
+  at 0. Without it, evidence by view change lets a stopped robot's path coast on through the
+  stop (a frame without new evidence says nothing against driving on).
 """
 
 from __future__ import annotations
@@ -32,6 +53,11 @@ import numpy as np
 #: (1.06 on the demo route, README).
 FREE, FULL = 1.0, 1.5
 
+#: The moving states of a template pay ``move_view_cost`` in full for a view change of 0 and
+#: nothing from ``MOVE_FREE`` times the map's local step there on (linear in between): half
+#: the change of the slowest moving speed class (1/2 template per frame).
+MOVE_FREE = 0.25
+
 
 def sad_distance(a: np.ndarray, b: np.ndarray) -> float:
     """Mean absolute difference of two SAD descriptors (``SADMatcher``'s distance)."""
@@ -40,21 +66,65 @@ def sad_distance(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.abs(a.astype(np.int32) - b.astype(np.int32)).mean())
 
 
-def map_step(templates: np.ndarray, chunk: int = 8192) -> float:
-    """The median SAD distance between neighbouring templates ``k`` and ``k + 1`` of the map
-    ``(N, D)`` (uint8); NaN for a map of one template or one whose neighbours are all
-    identical (no scale to measure a change against)."""
+def adjacent_distances(templates: np.ndarray, chunk: int = 8192) -> np.ndarray:
+    """SAD distances between neighbouring templates ``k`` and ``k + 1`` of the map ``(N, D)``
+    (uint8): ``(N - 1,)``, read in chunks (a memory-mapped map is not loaded whole)."""
     t = np.asarray(templates)
     n = t.shape[0]
-    if n < 2:
-        return float('nan')
-    out = np.empty(n - 1)
+    out = np.empty(max(n - 1, 0))
     for a in range(0, n - 1, chunk):
         b = min(n - 1, a + chunk)
         rows = np.asarray(t[a:b + 1]).astype(np.int16)
         out[a:b] = np.abs(rows[1:] - rows[:-1]).mean(axis=1)
-    step = float(np.median(out))
+    return out
+
+
+def _median_step(adjacent: np.ndarray) -> float:
+    if adjacent.size == 0:
+        return float('nan')
+    step = float(np.median(adjacent))
     return step if step > 0 else float('nan')
+
+
+def map_step(templates: np.ndarray, chunk: int = 8192) -> float:
+    """The median SAD distance between neighbouring templates ``k`` and ``k + 1`` of the map
+    ``(N, D)`` (uint8); NaN for a map of one template or one whose neighbours are all
+    identical (no scale to measure a change against)."""
+    return _median_step(adjacent_distances(templates, chunk))
+
+
+def local_steps(adjacent: np.ndarray, step: float) -> np.ndarray:
+    """How much the map changes at each template, in map steps: the larger SAD distance from
+    template k to its neighbours k - 1 and k + 1 over the median ``step``, ``(N,)``
+    (``adjacent`` from ``adjacent_distances``). NaN everywhere without a scale."""
+    a = np.asarray(adjacent, np.float64)
+    n = a.size + 1
+    if a.size == 0 or not np.isfinite(step):
+        return np.full(n, np.nan)
+    return np.maximum(np.r_[a[:1], a], np.r_[a, a[-1:]]) / step
+
+
+def evidence_weight(change: float | None) -> float:
+    """How many frames of evidence a frame whose view changed by ``change`` map steps counts
+    as: ``min(1, change)``; 1 when the change is unknown (the first frame, no scale)."""
+    if change is None or not np.isfinite(change):
+        return 1.0
+    return float(min(1.0, max(0.0, change)))
+
+
+def move_cost(cost: float, change: float | None, local: np.ndarray | None,
+              idx: np.ndarray | None = None) -> np.ndarray | None:
+    """The log cost of the moving states of each template (``(N,)``, or of the templates
+    ``idx``) for a view change ``change`` (map steps) against the map's ``local`` steps
+    (``local_steps``); None when nothing is charged."""
+    if cost <= 0 or local is None or change is None or not np.isfinite(change):
+        return None
+    loc = local if idx is None else local[idx]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        ratio = change / loc
+    # a template whose neighbours look alike (loc ~ 0) or unknown (NaN) is never charged
+    ratio = np.where(np.isfinite(ratio), ratio, np.inf)
+    return cost * np.clip(1.0 - ratio / MOVE_FREE, 0.0, 1.0)
 
 
 def stop_cost(cost: float, change: float | None) -> float:
@@ -72,7 +142,10 @@ class ViewChange:
     traverse, or when the map gives no scale)."""
 
     def __init__(self, templates: np.ndarray) -> None:
-        self.step = map_step(templates)
+        adjacent = adjacent_distances(templates)
+        self.step = _median_step(adjacent)
+        #: how much the map changes at each template, in map steps (``local_steps``)
+        self.local = local_steps(adjacent, self.step)
         self.reset()
 
     def reset(self) -> None:
@@ -92,10 +165,16 @@ def view_changes(templates: np.ndarray, queries: np.ndarray) -> np.ndarray:
     return np.array([vc.update(q) for q in np.asarray(queries)])
 
 
+def uses_view(config) -> bool:
+    """Whether an engine configuration uses the view-change cue at all."""
+    return config.motion_model == 'speed' and (
+        config.stop_view_cost > 0 or config.move_view_cost > 0 or config.view_evidence)
+
+
 def for_store(store, config) -> ViewChange | None:
     """The ``ViewChange`` of a map for an engine configuration, or None when the
-    configuration does not use it (``stop_view_cost`` 0) or cannot (no sad method)."""
-    if config.stop_view_cost <= 0 or 'sad' not in config.methods or \
+    configuration does not use it (``uses_view``) or cannot (no sad method)."""
+    if not uses_view(config) or 'sad' not in config.methods or \
             'sad' not in store.descriptors:
         return None
     stored = store.stored('sad') if hasattr(store, 'stored') else None

@@ -49,6 +49,14 @@ PARAMS: tuple[Param, ...] = (
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
           "method). 0 = off. -1 = the preset's (robust 2, paper 0)."),
+    Param('view_evidence', '', "Robust preset: on | off. 'on' counts each frame as min(1, "
+          'view change) frames of evidence and fades the memory by as much (a stop or a '
+          "tunnel adds no new view; needs the sad method). '' = the preset's (robust on, "
+          'paper off).'),
+    Param('move_view_cost', -1.0, 'Robust preset: log cost per frame for the moving states of '
+          'a template while the view changed by less than a quarter of what the map changes '
+          "there (a still view at a textured place is a stop; needs the sad method). 0 = off. "
+          "-1 = the preset's (robust 2, paper 0)."),
     Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
           "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),
     Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
@@ -92,6 +100,14 @@ PARAMS: tuple[Param, ...] = (
 BY_NAME = {p.name: p for p in PARAMS}
 
 
+def _on_off(name: str):
+    def cast(v) -> bool:
+        if str(v) not in ('on', 'off'):
+            raise ConfigError(f"{name}: expected 'on', 'off' or '' (the preset's), got {v!r}")
+        return str(v) == 'on'
+    return cast
+
+
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
     """Parameter values -> the core's ``EngineConfig`` (raises ``ConfigError`` with the reason).
     """
@@ -104,6 +120,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         r_window=given('r_window', int), v_max=given('v_max', int),
         reference_speed=given('reference_speed', float),
         stop_view_cost=given('stop_view_cost', float),
+        view_evidence=given('view_evidence', _on_off('view_evidence')),
+        move_view_cost=given('move_view_cost', float),
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float))
 

@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
-from mpf_ros.core.engine import VIEW_CHANGE, MPFEngine, frame_inputs
-from mpf_ros.core.motion import view_changes
+from mpf_ros.core.engine import MAP_STEPS, VIEW_CHANGE, engine_for, frame_inputs
+from mpf_ros.core.motion import ViewChange
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.tools.evaluate import plot_pr, pr_score, report, run_on_descriptors
 
@@ -47,8 +47,15 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --no-template-standardise'),
     ('robust without stationary discount', 'robust', {'stationary_discount': 0.0},
      '--preset robust --stationary-discount 0'),
-    ('robust without the view-change cue', 'robust', {'stop_view_cost': 0.0},
+    ('robust without the view-change cue', 'robust',
+     {'stop_view_cost': 0.0, 'view_evidence': False, 'move_view_cost': 0.0},
+     '--preset robust --stop-view-cost 0 --no-view-evidence --move-view-cost 0'),
+    ('robust without the changing-view charge', 'robust', {'stop_view_cost': 0.0},
      '--preset robust --stop-view-cost 0'),
+    ('robust without evidence by view change', 'robust', {'view_evidence': False},
+     '--preset robust --no-view-evidence'),
+    ('robust without the still-view charge', 'robust', {'move_view_cost': 0.0},
+     '--preset robust --move-view-cost 0'),
     ("robust with the paper's window (+ step penalty)", 'robust',
      {'motion_model': 'window', 'step_penalty': 0.5},
      '--preset robust --motion-model window --step-penalty 0.5'),
@@ -61,8 +68,9 @@ ROWS: list[tuple[str, str, dict, str]] = [
 
 def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     """``(n_query, N)`` distances per method, from the matchers every engine run uses, and
-    (with the sad method) the query's view changes under ``VIEW_CHANGE`` (``core/motion.py``;
-    an engine whose ``stop_view_cost`` is 0 ignores them)."""
+    (with the sad method) the query's view changes under ``VIEW_CHANGE`` and the map's local
+    steps under ``MAP_STEPS`` (``core/motion.py``; an engine that does not use the view cue
+    ignores them)."""
     loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
                     load_extractor=False)
     ref.check_compatible(query.extractor, query.network or None, loc.methods,
@@ -70,14 +78,16 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     out = {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
                         for i in range(query.n_templates)]) for m in loc.methods}
     if 'sad' in loc.methods:
-        out[VIEW_CHANGE] = view_changes(ref.descriptors['sad'], query.descriptors['sad'])
+        view = ViewChange(ref.descriptors['sad'])
+        out[VIEW_CHANGE] = np.array([view.update(q) for q in query.descriptors['sad']])
+        out[MAP_STEPS] = view.local
     return out
 
 
 def run_engine(distances, cfg):
     """Stream precomputed distances through a fresh engine; ``(results, ms per frame)``."""
-    n_frames, n = distances[cfg.methods[0]].shape
-    engine = MPFEngine(n, cfg)
+    n_frames = distances[cfg.methods[0]].shape[0]
+    engine = engine_for(distances, cfg)
     t0 = time.perf_counter()
     results = [engine.step(*frame_inputs(distances, cfg.methods, i)) for i in range(n_frames)]
     return results, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)

@@ -321,16 +321,21 @@ def child(args) -> int:
         # for this preset and the paper preset in turn (interleaved rounds, best round each):
         # the one part of a frame where presets differ, timed so that host noise hits both.
         dists = [loc.distances(q) for q in queries]
+        from mpf_ros.core.motion import ViewChange
+        local = ViewChange(store.descriptors['sad']).local if 'sad' in store.descriptors \
+            else None
         engines = {name: MPFEngine(n, engine_config_from_preset(
-            name, methods=args.methods, fusion=args.fusion)) for name in dict.fromkeys(
+            name, methods=args.methods, fusion=args.fusion), local) for name in dict.fromkeys(
                 ['paper', *args.compare.split(','), args.preset]) if name}
         best = {name: float('inf') for name in engines}
         for _ in range(5):
             for name, eng in engines.items():
                 def engine_only(i=[0], eng=eng):
-                    # a view change of 1.2 map steps: the robust preset's view-change cue
-                    # charges its stationary states (a no-op where stop_view_cost is 0)
-                    eng.step(dists[i[0] % 4], 1.2)
+                    # view changes of 1.2 and 0.2 map steps in turn, so that every part of
+                    # the robust preset's view-change cue runs: the stationary states'
+                    # charge, evidence by view change, the moving states' charge at a still
+                    # view (no-ops in the presets that do not use the cue)
+                    eng.step(dists[i[0] % 4], (1.2, 0.2)[i[0] % 2])
                     i[0] += 1
                 best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
         res['engine_ms'] = best[args.preset]

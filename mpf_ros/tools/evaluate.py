@@ -205,6 +205,7 @@ def main(args) -> int:
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
         speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
+        view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence)
@@ -387,6 +388,12 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--stop-view-cost', type=float, help='log cost per frame of the '
                    "velocity-state model's stationary states while the view changes by more "
                    'than a map step (robust 2, 0 = off; core/motion.py)')
+    p.add_argument('--view-evidence', action=argparse.BooleanOptionalAction, default=None,
+                   help='count each frame as min(1, view change) frames of evidence and fade '
+                   "the velocity-state model's memory by as much (robust on; core/motion.py)")
+    p.add_argument('--move-view-cost', type=float, help='log cost per frame of the moving '
+                   'states of a template while the view changed by less than a quarter of '
+                   'what the map changes there (robust 2, 0 = off; core/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
                    'confidence (default: robust 0.40, fitted leave-one-dataset-out; '
                    'other presets 0.30)')

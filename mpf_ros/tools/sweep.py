@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine, evidence_share, frame_inputs
+from mpf_ros.core.engine import engine_for, evidence_share, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
@@ -125,8 +125,8 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -
 
 
 def run_engine(distances, cfg, keep_finals: bool = False):
-    n_frames, n = distances[cfg.methods[0]].shape
-    engine = MPFEngine(n, cfg)
+    n_frames = distances[cfg.methods[0]].shape[0]
+    engine = engine_for(distances, cfg)
     results, finals = [], []
     t0 = time.perf_counter()
     for i in range(n_frames):
