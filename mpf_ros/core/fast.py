@@ -53,7 +53,7 @@ from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discount
                                  localized_result)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
-from mpf_ros.core.hmm import SpeedFilter, local_contrast
+from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.config import CODE_RULE_PRIORITY
 
@@ -403,16 +403,7 @@ class _SparseFilter:
             js, jk = self._jump[(self.t - 1) % h]
             jpos = int(np.searchsorted(pidx, jk))
             np.maximum(cur, prev[js, jpos] + self.log_eps, out=cur)
-            if weight == 1.0:
-                cur *= self.memory
-                cur += emission[None, :]
-            else:
-                cur *= self.memory ** weight
-                cur += weight * emission[None, :]
-            if stop_cost > 0:
-                cur[self.stationary] -= stop_cost
-            if move_cost is not None:
-                cur[self.moving] -= move_cost[None, :]
+            add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._idx[self.t % h], self._scores[self.t % h] = idx, cur
         st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
         self._jump[self.t % h] = (st, int(idx[pos]))

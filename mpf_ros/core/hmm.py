@@ -210,6 +210,24 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
 
 
 
+def add_frame(model, cur: np.ndarray, emission: np.ndarray, weight: float, stop_cost: float,
+              move_cost: np.ndarray | None) -> None:
+    """The part of a velocity-state filter step after the transitions, in place on the
+    ``(states, K)`` scores ``cur``: fade the memory by ``model.memory ** weight``, add
+    ``weight`` times the emission ``(K,)``, charge ``model.stationary`` states ``stop_cost``
+    and ``model.moving`` states ``move_cost`` ``(K,)`` (``SpeedFilter.step``)."""
+    if weight == 1.0:
+        cur *= model.memory
+        cur += emission[None, :]
+    else:
+        cur *= model.memory ** weight
+        cur += weight * emission[None, :]
+    if stop_cost > 0:
+        cur[model.stationary] -= stop_cost
+    if move_cost is not None:
+        cur[model.moving] -= move_cost[None, :]
+
+
 class SpeedFilter:
     """Velocity-state HMM over ``(template, speed state)`` with a fading memory (beyond the
     paper), streaming in O(N * states) per frame.
@@ -310,16 +328,7 @@ class SpeedFilter:
                     np.maximum(row[d:], src[:-d] + cost, out=row[d:])
         js, jk = self._jump[(self.t - 1) % h]
         np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
-        if weight == 1.0:
-            cur *= self.memory
-            cur += emission[None, :]
-        else:
-            cur *= self.memory ** weight
-            cur += weight * emission[None, :]
-        if stop_cost > 0:
-            cur[self.stationary] -= stop_cost
-        if move_cost is not None:
-            cur[self.moving] -= move_cost[None, :]
+        add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._note_best(cur)
         return cur
 
