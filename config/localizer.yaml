@@ -26,7 +26,7 @@ mpf_localizer:
     reference_speed: -1.0
     # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0
-    # Robust preset: on | off. 'on' counts each frame as min(1, view change) frames of evidence and fades the memory by as much (a stop or a tunnel adds no new view; needs the sad method). '' = the preset's (robust on, paper off).
+    # Robust preset: on | off (or true | false). 'on' counts each frame as min(1, view change) frames of evidence and fades the memory by as much (a stop or a tunnel adds no new view; needs the sad method). '' = the preset's (robust on, paper off).
     view_evidence: ''
     # Robust preset: log cost per frame for the moving states of a template while the view changed by less than a quarter of what the map changes there (a still view at a textured place is a stop; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     move_view_cost: -1.0

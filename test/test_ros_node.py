@@ -193,7 +193,9 @@ def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):
 
 def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
     env, node = ros_env
-    proc = _start_node(env, {'map_path': data / 'map.npz', 'v_max': 0, 'methods': 'sad,hog'})
+    # view_evidence takes a YAML/command-line boolean as well as 'on' / 'off' / ''
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'v_max': 0, 'methods': 'sad,hog',
+                             'view_evidence': 'false'})
     try:
         client = LifecycleClient(node)
         assert client.wait(60)

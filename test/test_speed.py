@@ -168,7 +168,7 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
         validate(values)
     values['move_view_cost'] = 0.0
     values['view_evidence'] = 'yes'
-    with pytest.raises(ConfigError, match="view_evidence: expected 'on', 'off'"):
+    with pytest.raises(ConfigError, match="view_evidence: expected 'on', 'off', true, false"):
         validate(values)
     values['view_evidence'] = 'off'
     validate(values)
@@ -176,6 +176,8 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     assert engine_config(values).view_evidence is False
     values['view_evidence'] = ''
     assert engine_config(values).view_evidence is True   # the robust preset's
+    values['view_evidence'] = False                      # a YAML boolean works too
+    assert engine_config(values).view_evidence is False
 
 
 def test_profiles_are_deterministic_and_mix_speeds():

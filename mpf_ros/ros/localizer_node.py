@@ -53,7 +53,8 @@ class LocalizerNode(LifecycleNode):
         super().__init__(NODE_NAME, **kwargs)
         for p in PARAMS:
             self.declare_parameter(p.name, p.default,
-                                   ParameterDescriptor(description=p.description))
+                                   ParameterDescriptor(description=p.description,
+                                                       dynamic_typing=p.dynamic))
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._guard_lifecycle_service()
         self._localizer: Localizer | None = None

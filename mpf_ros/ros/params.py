@@ -16,6 +16,7 @@ class Param:
     default: Any
     description: str
     runtime: bool = False  # may change while configured / active
+    dynamic: bool = False  # accepts more than one type (e.g. a string or a bool)
 
 
 PARAMS: tuple[Param, ...] = (
@@ -49,10 +50,10 @@ PARAMS: tuple[Param, ...] = (
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
           "method). 0 = off. -1 = the preset's (robust 2, paper 0)."),
-    Param('view_evidence', '', "Robust preset: on | off. 'on' counts each frame as min(1, "
-          'view change) frames of evidence and fades the memory by as much (a stop or a '
-          "tunnel adds no new view; needs the sad method). '' = the preset's (robust on, "
-          'paper off).'),
+    Param('view_evidence', '', "Robust preset: on | off (or true | false). 'on' counts each "
+          'frame as min(1, view change) frames of evidence and fades the memory by as much (a '
+          "stop or a tunnel adds no new view; needs the sad method). '' = the preset's (robust "
+          'on, paper off).', dynamic=True),
     Param('move_view_cost', -1.0, 'Robust preset: log cost per frame for the moving states of '
           'a template while the view changed by less than a quarter of what the map changes '
           "there (a still view at a textured place is a stop; needs the sad method). 0 = off. "
@@ -102,8 +103,11 @@ BY_NAME = {p.name: p for p in PARAMS}
 
 def _on_off(name: str):
     def cast(v) -> bool:
+        if isinstance(v, bool):
+            return v
         if str(v) not in ('on', 'off'):
-            raise ConfigError(f"{name}: expected 'on', 'off' or '' (the preset's), got {v!r}")
+            raise ConfigError(f"{name}: expected 'on', 'off', true, false or '' (the preset's), "
+                              f"got {v!r}")
         return str(v) == 'on'
     return cast
 
