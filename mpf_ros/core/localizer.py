@@ -104,7 +104,6 @@ class Localizer:
             parts.append('evidence by view change')
         return f'on ({"; ".join(parts)}; one map step = {view.step:.1f} SAD grey levels)'
 
-
     def load_extractor(self, extractor: FeatureExtractor | None = None) -> FeatureExtractor:
         """Build (or adopt) the feature extractor and check it against the map."""
         if extractor is None:
