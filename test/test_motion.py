@@ -155,6 +155,12 @@ def test_evidence_weight_and_local_steps():
     assert motion.move_cost(0.0, 0.0, vc.local) is None
     assert motion.move_cost(2.0, float('nan'), vc.local) is None
     assert motion.move_cost(2.0, 0.0, None) is None
+    # the shortcut for a frame that charges no template gives what the full pass gives
+    ceiling = motion.local_ceiling(vc.local)
+    assert ceiling == 2.0 and motion.local_ceiling(np.array([np.nan])) == 0.0
+    assert motion.move_cost(2.0, 0.5, vc.local, ceiling=ceiling) is None
+    assert motion.move_cost(2.0, 0.25, vc.local, ceiling=ceiling).tolist() == \
+        [0.0, 0.0, 0.0, 1.0, 1.0]
 
 
 def _stop_route(stop=range(20, 60), n=60, lure=45):

@@ -20,7 +20,7 @@ from mpf_ros.core.hmm import (SpeedFilter, column_quality, local_contrast, max_o
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
-from mpf_ros.core.motion import evidence_weight, move_cost, stop_cost
+from mpf_ros.core.motion import evidence_weight, local_ceiling, move_cost, stop_cost
 
 NOT_LOCALIZED = 'not_localized'
 LOCALIZED = 'localized'
@@ -130,6 +130,7 @@ class MPFEngine:
                 raise ValueError(f'map_steps: expected shape ({n_templates},), got '
                                  f'{map_steps.shape}')
         self._local = map_steps
+        self._ceiling = local_ceiling(map_steps)
         self.config = config
         self.n = int(n_templates)
         self.methods = config.methods
@@ -226,7 +227,8 @@ class MPFEngine:
             self._filter.step(
                 emission, stop_cost(cfg.stop_view_cost, view_change),
                 evidence_weight(view_change) if cfg.view_evidence else 1.0,
-                move_cost(cfg.move_view_cost, view_change, self._local))
+                move_cost(cfg.move_view_cost, view_change, self._local,
+                          ceiling=self._ceiling))
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)

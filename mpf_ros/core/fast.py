@@ -913,8 +913,8 @@ class FastEngine:
         cur = self._filter.step(
             idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change),
             motion.evidence_weight(view_change) if cfg.view_evidence else 1.0,
-            motion.move_cost(cfg.move_view_cost, view_change,
-                             None if self._view is None else self._view.local, idx))
+            None if self._view is None else motion.move_cost(
+                cfg.move_view_cost, view_change, self._view.local, idx, self._view.ceiling))
         self._count = min(self._count + 1, cfg.s_max)
         final = cur.max(axis=0)
         self._track(idx, final)

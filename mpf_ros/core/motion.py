@@ -112,12 +112,26 @@ def evidence_weight(change: float | None) -> float:
     return float(min(1.0, max(0.0, change)))
 
 
+def local_ceiling(local: np.ndarray | None) -> float:
+    """The largest finite local step of a map (``local_steps``); 0 when there is none (then
+    no template is ever charged)."""
+    if local is None:
+        return 0.0
+    finite = np.asarray(local)[np.isfinite(local)]
+    return float(finite.max()) if finite.size else 0.0
+
+
 def move_cost(cost: float, change: float | None, local: np.ndarray | None,
-              idx: np.ndarray | None = None) -> np.ndarray | None:
+              idx: np.ndarray | None = None,
+              ceiling: float | None = None) -> np.ndarray | None:
     """The log cost of the moving states of each template (``(N,)``, or of the templates
     ``idx``) for a view change ``change`` (map steps) against the map's ``local`` steps
-    (``local_steps``); None when nothing is charged."""
+    (``local_steps``); None when nothing is charged. ``ceiling`` (``local_ceiling(local)``)
+    lets a frame whose view changed by ``MOVE_FREE`` times it or more, which charges no
+    template (the usual case while driving), skip the per-template pass."""
     if cost <= 0 or local is None or change is None or not np.isfinite(change):
+        return None
+    if ceiling is not None and change >= MOVE_FREE * ceiling:
         return None
     loc = local if idx is None else local[idx]
     with np.errstate(divide='ignore', invalid='ignore'):
@@ -146,6 +160,7 @@ class ViewChange:
         self.step = _median_step(adjacent)
         #: how much the map changes at each template, in map steps (``local_steps``)
         self.local = local_steps(adjacent, self.step)
+        self.ceiling = local_ceiling(self.local)
         self.reset()
 
     def reset(self) -> None:
@@ -158,11 +173,16 @@ class ViewChange:
             return float('nan')
         return sad_distance(desc, prev) / self.step
 
+    def over(self, queries: np.ndarray) -> np.ndarray:
+        """The view changes of a whole query traverse ``(T, D)`` from a fresh start: ``(T,)``
+        (the first NaN)."""
+        self.reset()
+        return np.array([self.update(q) for q in np.asarray(queries)])
+
 
 def view_changes(templates: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """``ViewChange`` over a whole query traverse ``(T, D)``: ``(T,)`` (the first NaN)."""
-    vc = ViewChange(templates)
-    return np.array([vc.update(q) for q in np.asarray(queries)])
+    return ViewChange(templates).over(queries)
 
 
 def uses_view(config) -> bool:

@@ -79,7 +79,7 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
                         for i in range(query.n_templates)]) for m in loc.methods}
     if 'sad' in loc.methods:
         view = ViewChange(ref.descriptors['sad'])
-        out[VIEW_CHANGE] = np.array([view.update(q) for q in query.descriptors['sad']])
+        out[VIEW_CHANGE] = view.over(query.descriptors['sad'])
         out[MAP_STEPS] = view.local
     return out
 
