@@ -220,6 +220,7 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--accept-confidence', '2'], 'accept_confidence'),
     (['--preset', 'robust', '--stop-view-cost', '-3'], 'stop_view_cost'),
     (['--preset', 'robust', '--move-view-cost', '-3'], 'move_view_cost'),
+    (['--query-viewpoint-shift', '0.7'], '--query-viewpoint-shift: expected a fraction'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(
@@ -317,3 +318,71 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
     assert '0.35' in capsys.readouterr().out
     # no temperature of the grid is enough: the most cautious one
     assert precision_rule({'r': {0.2: (0.0, 0.5), 0.3: (0.0, 0.9)}}, [0.2, 0.3], 0.99) == 0.3
+
+
+def test_viewpoint_shift_crops_one_edge_and_keeps_the_size():
+    from mpf_ros.core.imageops import viewpoint_shift
+    h, w = 60, 200
+    img = np.repeat(np.tile(np.arange(w, dtype=np.uint8), (h, 1))[:, :, None], 3, axis=2)
+    assert viewpoint_shift(img, 0.0) is img
+    right, left = viewpoint_shift(img, 0.25), viewpoint_shift(img, -0.25)
+    assert right.shape == left.shape == img.shape and right.dtype == np.uint8
+    # the right-edge view starts a quarter in and ends at the edge; the left one the mirror
+    assert abs(int(right[h // 2, 0, 0]) - 50) <= 1 and right[h // 2, -1, 0] >= w - 2
+    assert left[h // 2, 0, 0] <= 1 and abs(int(left[h // 2, -1, 0]) - 149) <= 1
+    assert np.all(np.diff(right[h // 2, :, 0].astype(int)) >= 0)  # magnified, not mirrored
+    for bad in (0.5, -0.5, 0.9):
+        with pytest.raises(ValueError, match='viewpoint shift'):
+            viewpoint_shift(img, bad)
+
+
+def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, demo_route):
+    import cv2
+    import json
+
+    from mpf_ros.tools import speed_protocol
+    from mpf_ros.tools.traverse import extractor_config, load_or_build
+    folder = tmp_path / 'query'
+    folder.mkdir()
+    for i, f in enumerate(demo_route.query[:30]):
+        cv2.imwrite(str(folder / f'{i:04d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
+    ecfg = extractor_config(('sad',))
+    cache = tmp_path / 'cache'
+    plain = load_or_build(folder, ecfg, None, cache)
+    ns = argparse.Namespace(query_viewpoint_shift=0.2)
+    transform, variant = speed_protocol.query_transform(ns)
+    shifted = load_or_build(folder, ecfg, None, cache, transform=transform, variant=variant)
+    assert shifted.n_templates == plain.n_templates == 30
+    assert not np.array_equal(shifted.descriptors['sad'], plain.descriptors['sad'])
+    assert len(list(cache.glob('*.npz'))) == 2  # one cache entry each, neither overwritten
+    again = load_or_build(folder, ecfg, None, cache, transform=transform, variant=variant)
+    assert np.array_equal(again.descriptors['sad'], shifted.descriptors['sad'])
+    assert speed_protocol.query_transform(argparse.Namespace(query_viewpoint_shift=None)) == \
+        (None, '')
+    with pytest.raises(ValueError, match='variant'):
+        load_or_build(folder, ecfg, None, cache, transform=transform)
+    stored = tmp_path / 'q.npz'
+    plain.save(stored)
+    with pytest.raises(MPFError, match='needs the images'):
+        load_or_build(stored, ecfg, None, None, transform=transform, variant=variant)
+    # frames a profile repeats are extracted again from the shifted images (with noise)
+    from mpf_ros.core.extractor import FeatureExtractor
+    gt = GroundTruth.from_tolerance(30, 30, 1)
+    ns = argparse.Namespace(query_stride=1, reference_stride=1, speed_profile='ramp',
+                            query_viewpoint_shift=0.2)
+    _, q2, _ = speed_protocol.apply(plain, shifted, gt, ns, folder,
+                                    extractor=FeatureExtractor(ecfg))
+    sched = profile('ramp', 30)
+    t = int(np.flatnonzero(sched.repeat)[0])
+    src = int(sched.source[t])
+    d = q2.descriptors['sad'][t].astype(int)
+    assert np.abs(d - shifted.descriptors['sad'][src]).mean() < \
+        0.5 * np.abs(d - plain.descriptors['sad'][src]).mean()
+    # the CLI records it in the JSON (a map of the unshifted frames, the query shifted)
+    out = tmp_path / 'e.json'
+    subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(folder),
+                    '--query', str(folder), '--tolerance', '1', '--methods', 'sad',
+                    '--query-viewpoint-shift', '-0.2', '--json', str(out)],
+                   check=True, cwd=ROOT, capture_output=True)
+    summary = json.loads(out.read_text())
+    assert summary['query_viewpoint_shift'] == -0.2 and summary['n_queries'] == 30

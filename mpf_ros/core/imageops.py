@@ -73,3 +73,25 @@ def sensor_noise(rgb: np.ndarray, seed: int, sigma: float = 3.0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     noisy = rgb.astype(np.float32) + rng.normal(0.0, sigma, rgb.shape).astype(np.float32)
     return np.clip(np.rint(noisy), 0, 255).astype(np.uint8)
+
+
+def viewpoint_shift(rgb: np.ndarray, frac: float) -> np.ndarray:
+    """A synthetic change of viewpoint for evaluation (``evaluate --query-viewpoint-shift``):
+    the ``(1 - |frac|)`` part of the frame (same aspect, vertically centred) at its right edge
+    for ``frac > 0`` or its left edge for ``frac < 0``, scaled back to the frame's size. A
+    camera moved sideways and a little forward sees roughly that: the scene shifted and
+    magnified, one edge's content gone. A stand-in for a traverse recorded on the other side
+    of the path, not a replacement for one (no parallax, no occlusion). ``frac = 0`` returns
+    the frame unchanged."""
+    frac = float(frac)
+    if not -0.5 < frac < 0.5:
+        raise ValueError(f'viewpoint shift: expected a fraction in (-0.5, 0.5), got {frac}')
+    if frac == 0.0:
+        return rgb
+    h, w = rgb.shape[:2]
+    keep = 1.0 - abs(frac)
+    cw, ch = max(1, int(round(w * keep))), max(1, int(round(h * keep)))
+    x0 = w - cw if frac > 0 else 0
+    y0 = (h - ch) // 2
+    crop = np.ascontiguousarray(rgb[y0:y0 + ch, x0:x0 + cw])
+    return cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)

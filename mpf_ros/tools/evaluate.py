@@ -214,7 +214,9 @@ def main(args) -> int:
                             crop_bottom=args.crop_bottom)
     cache = Path(args.cache) if args.cache else None
     ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
-    query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query')
+    transform, variant = speed_protocol.query_transform(args)
+    query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query',
+                          transform=transform, variant=variant)
     schedule = speed_protocol.schedule_for(args, query.n_templates, query)
     gt = load_ground_truth(args, ref, query)
     query_source = None if is_store(Path(args.query)) else Path(args.query)

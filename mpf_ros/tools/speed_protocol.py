@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core.imageops import sensor_noise
+from mpf_ros.core.imageops import sensor_noise, viewpoint_shift
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.core.speeds import (QuerySchedule, check_stride, profile, query_stride,
                                  reference_stride_ground_truth, schedule_ground_truth)
@@ -35,6 +35,10 @@ def add_arguments(p) -> None:
     p.add_argument('--speed-profile', choices=sorted(PROFILES), help='a named, deterministic '
                    'speed profile mixing strides 1-3, half speed and stops (frames repeated '
                    'with sensor noise); see mpf_ros/core/speeds.py')
+    p.add_argument('--query-viewpoint-shift', type=float, metavar='FRACTION',
+                   help='a synthetic viewpoint change of the query (images only): each frame '
+                   'cropped to 1 - |FRACTION| of its size at its right (> 0) or left (< 0) '
+                   'edge and scaled back (core/imageops.viewpoint_shift); in (-0.5, 0.5)')
 
 
 def describe(args) -> dict:
@@ -42,7 +46,18 @@ def describe(args) -> dict:
             'reference_stride': int(args.reference_stride),
             'reference_min_change': getattr(args, 'reference_min_change', None),
             'query_min_change': getattr(args, 'query_min_change', None),
-            'speed_profile': getattr(args, 'speed_profile', None)}
+            'speed_profile': getattr(args, 'speed_profile', None),
+            'query_viewpoint_shift': getattr(args, 'query_viewpoint_shift', None)}
+
+
+def query_transform(args):
+    """``(transform, cache variant)`` of the query frames for the protocol's viewpoint shift,
+    ``(None, '')`` without one."""
+    frac = getattr(args, 'query_viewpoint_shift', None)
+    if not frac:
+        return None, ''
+    from functools import partial
+    return partial(viewpoint_shift, frac=float(frac)), f'viewpoint-shift {float(frac):g}'
 
 
 def validate(args) -> None:
@@ -64,6 +79,10 @@ def validate(args) -> None:
         if args.reference_stride != 1:
             raise MPFError('--reference-min-change and --reference-stride both thin the map: '
                            'choose one')
+    shift = getattr(args, 'query_viewpoint_shift', None)
+    if shift is not None and not (np.isfinite(shift) and -0.5 < shift < 0.5):
+        raise MPFError(f'--query-viewpoint-shift: expected a fraction in (-0.5, 0.5), got '
+                       f'{shift}')
     name = getattr(args, 'speed_profile', None)
     if name:
         if name not in PROFILES:
@@ -89,11 +108,15 @@ def schedule_for(args, n_query: int, query: TemplateStore | None = None) -> Quer
     return query_stride(n_query, int(args.query_stride))
 
 
-def load_frames(source: Path, indices, topic: str | None = None) -> dict[int, np.ndarray]:
-    """The RGB frames ``indices`` of an image folder or bag (one pass, only those kept)."""
+def load_frames(source: Path, indices, topic: str | None = None,
+                transform=None) -> dict[int, np.ndarray]:
+    """The RGB frames ``indices`` of an image folder or bag (one pass, only those kept),
+    through ``transform`` when given."""
     from mpf_ros.tools.traverse import iter_frames
     want = set(int(i) for i in indices)
     _, frames, _ = iter_frames(Path(source), topic)
+    if transform is not None:
+        frames = (transform(f) if i in want else f for i, f in enumerate(frames))
     out = {}
     for i, frame in enumerate(frames):
         if i in want:
@@ -149,7 +172,8 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
         from mpf_ros.core.extractor import FeatureExtractor
         extractor = FeatureExtractor(dataclasses.replace(query.extractor,
                                                          methods=tuple(query.methods)))
-    frames = load_frames(Path(query_source), schedule.source[repeats], topic)
+    frames = load_frames(Path(query_source), schedule.source[repeats], topic,
+                         query_transform(args)[0])
     desc = {m: a.copy() for m, a in out.descriptors.items()}
     for t in repeats:
         noisy = sensor_noise(frames[int(schedule.source[t])], seed=int(t))

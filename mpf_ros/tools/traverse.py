@@ -53,16 +53,21 @@ def is_bag(path: Path) -> bool:
     return p.is_dir() and (p / 'metadata.yaml').is_file() or p.suffix in ('.mcap', '.db3')
 
 
-def iter_frames(source: Path, topic: str | None = None, stamp_source: str = 'header'
-                ) -> tuple[list[str], Iterator[np.ndarray], np.ndarray | None]:
-    """``(names, frames, timestamps)`` of a folder of images or a rosbag2 bag."""
+def iter_frames(source: Path, topic: str | None = None, stamp_source: str = 'header',
+                transform=None) -> tuple[list[str], Iterator[np.ndarray], np.ndarray | None]:
+    """``(names, frames, timestamps)`` of a folder of images or a rosbag2 bag; ``transform``
+    (an RGB frame -> RGB frame function, e.g. a synthetic viewpoint shift) is applied to each
+    frame as it is read."""
     source = Path(source)
     if is_bag(source):
         from mpf_ros.bags import read_bag_images
         names, frames, stamps = read_bag_images(source, topic, stamp_source)
-        return names, frames, stamps
-    files = list_images(source)
-    return [f.name for f in files], (load_rgb(f) for f in files), None
+    else:
+        files = list_images(source)
+        names, frames, stamps = [f.name for f in files], (load_rgb(f) for f in files), None
+    if transform is not None:
+        frames = (transform(f) for f in frames)
+    return names, frames, stamps
 
 
 def _sad_thumbnail(rgb: np.ndarray, config: ExtractorConfig) -> np.ndarray:
@@ -77,7 +82,8 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
                       label: str = 'extract', pose_topic: str | None = None,
                       max_pose_gap: float = 1.0, min_spacing: float | None = None,
                       min_change: float | None = None, stamp_source: str = 'header',
-                      thumbnails: bool = False, cluster: str | None = None) -> TemplateStore:
+                      thumbnails: bool = False, cluster: str | None = None,
+                      transform=None) -> TemplateStore:
     """A map of every frame of ``source``, or of its keyframes.
 
     ``pose_topic`` (bags): each image's pose interpolated from that topic at the image's
@@ -87,7 +93,8 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     frame only when it differs that much from the last kept one (``KeyframeByChange``).
     What was kept and why is logged and stored in ``stats['keyframes']``.
     ``cluster`` (``'local:N'`` or a Dask scheduler address): the descriptors are extracted on
-    that cluster's workers (``tools/cluster.py``); the map is the same.
+    that cluster's workers (``tools/cluster.py``); the map is the same. ``transform``: applied
+    to every frame before anything else (``iter_frames``).
     """
     from collections import Counter
     from mpf_ros.core.poses import KeyframeByChange, PoseError, interpolate, \
@@ -101,7 +108,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
         from mpf_ros.tools.cluster import parse_cluster
         parse_cluster(cluster)  # refuse a bad value before reading anything
     source = Path(source)
-    names, frames, stamps = iter_frames(source, topic, stamp_source)
+    names, frames, stamps = iter_frames(source, topic, stamp_source, transform)
     n = len(names)
     if n == 0:
         raise MPFError(f'{source}: no frames to build a map from')
@@ -192,26 +199,37 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     return store
 
 
-def cache_key(source: Path, config: ExtractorConfig, topic: str | None) -> str:
+def cache_key(source: Path, config: ExtractorConfig, topic: str | None,
+              variant: str = '') -> str:
     source = Path(source).resolve()
     listing = sorted((p.name, p.stat().st_size) for p in source.iterdir()) if source.is_dir() \
         else [(source.name, source.stat().st_size)]
-    payload = json.dumps([str(source), topic, config.descriptor_dict(), list(config.methods),
-                          listing], sort_keys=True)
+    parts = [str(source), topic, config.descriptor_dict(), list(config.methods), listing]
+    if variant:  # a transformed traverse (the key of an untransformed one is unchanged)
+        parts.append(variant)
+    payload = json.dumps(parts, sort_keys=True)
     return hashlib.sha256(payload.encode()).hexdigest()[:20]
 
 
 def load_or_build(source: Path, config: ExtractorConfig, extractor: FeatureExtractor | None,
-                  cache_dir: Path | None, topic: str | None = None, label: str = 'extract'
-                  ) -> TemplateStore:
-    """A stored map as is; a folder or bag extracted (through ``cache_dir`` when given)."""
+                  cache_dir: Path | None, topic: str | None = None, label: str = 'extract',
+                  transform=None, variant: str = '') -> TemplateStore:
+    """A stored map as is; a folder or bag extracted (through ``cache_dir`` when given).
+    ``transform`` is applied to every frame before extraction (``iter_frames``); ``variant``
+    names it in the cache key (required with a transform)."""
     source = Path(source)
+    if transform is not None and not variant:
+        raise ValueError('load_or_build: a transform needs a variant name for the cache')
     if is_store(source):
+        if transform is not None:
+            raise MPFError(f'{source} is a stored map or descriptor file: a frame transform '
+                           f'({variant}) needs the images (an image folder or a bag)')
         return TemplateStore.load(source)
     if not source.exists():
         raise MPFError(f'{source} does not exist (expected an image folder, a bag or a map)')
     if cache_dir is not None:
-        cached = Path(cache_dir) / f'{source.name}-{cache_key(source, config, topic)}.npz'
+        cached = Path(cache_dir) / \
+            f'{source.name}-{cache_key(source, config, topic, variant)}.npz'
         if cached.is_file():
             try:
                 store = TemplateStore.load(cached)
@@ -219,10 +237,12 @@ def load_or_build(source: Path, config: ExtractorConfig, extractor: FeatureExtra
                 return store
             except MapFormatError as err:
                 log.warning('ignoring bad cache file %s: %s', cached, err)
-        store = build_from_source(source, config, extractor, topic=topic, label=label)
+        store = build_from_source(source, config, extractor, topic=topic, label=label,
+                                  transform=transform)
         store.save(cached)
         return store
-    return build_from_source(source, config, extractor, topic=topic, label=label)
+    return build_from_source(source, config, extractor, topic=topic, label=label,
+                             transform=transform)
 
 
 def extractor_config(methods=None, layer: int | None = None, backbone: str | None = None,
