@@ -320,17 +320,19 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
     assert precision_rule({'r': {0.2: (0.0, 0.5), 0.3: (0.0, 0.9)}}, [0.2, 0.3], 0.99) == 0.3
 
 
-def test_viewpoint_shift_crops_one_edge_and_keeps_the_size():
+def test_viewpoint_shift_moves_the_view_sideways_and_keeps_the_size():
     from mpf_ros.core.imageops import viewpoint_shift
     h, w = 60, 200
     img = np.repeat(np.tile(np.arange(w, dtype=np.uint8), (h, 1))[:, :, None], 3, axis=2)
     assert viewpoint_shift(img, 0.0) is img
     right, left = viewpoint_shift(img, 0.25), viewpoint_shift(img, -0.25)
     assert right.shape == left.shape == img.shape and right.dtype == np.uint8
-    # the right-edge view starts a quarter in and ends at the edge; the left one the mirror
-    assert abs(int(right[h // 2, 0, 0]) - 50) <= 1 and right[h // 2, -1, 0] >= w - 2
-    assert left[h // 2, 0, 0] <= 1 and abs(int(left[h // 2, -1, 0]) - 149) <= 1
-    assert np.all(np.diff(right[h // 2, :, 0].astype(int)) >= 0)  # magnified, not mirrored
+    row_r, row_l = right[h // 2, :, 0].astype(int), left[h // 2, :, 0].astype(int)
+    # turned right: the content moves left by a quarter, no zoom (one grey level a column)
+    assert row_r[0] == 50 and row_r[149] == 199 and np.all(np.diff(row_r[:150]) == 1)
+    assert row_r[150] == 198  # the strip that comes into view mirrors the edge
+    assert row_l[50] == 0 and row_l[199] == 149 and row_l[0] == 50
+    assert np.array_equal(right[0], right[-1])  # rows untouched
     for bad in (0.5, -0.5, 0.9):
         with pytest.raises(ValueError, match='viewpoint shift'):
             viewpoint_shift(img, bad)

@@ -77,21 +77,20 @@ def sensor_noise(rgb: np.ndarray, seed: int, sigma: float = 3.0) -> np.ndarray:
 
 def viewpoint_shift(rgb: np.ndarray, frac: float) -> np.ndarray:
     """A synthetic change of viewpoint for evaluation (``evaluate --query-viewpoint-shift``):
-    the ``(1 - |frac|)`` part of the frame (same aspect, vertically centred) at its right edge
-    for ``frac > 0`` or its left edge for ``frac < 0``, scaled back to the frame's size. A
-    camera moved sideways and a little forward sees roughly that: the scene shifted and
-    magnified, one edge's content gone. A stand-in for a traverse recorded on the other side
-    of the path, not a replacement for one (no parallax, no occlusion). ``frac = 0`` returns
-    the frame unchanged."""
+    the frame's content moved sideways by ``frac`` of its width (``frac > 0``: to the left, as
+    a camera turned to the right sees it; ``< 0``: to the right), the strip that comes into view
+    filled with the mirror image of the edge next to it. For a pinhole camera that is a yaw of
+    about ``frac`` times the horizontal field of view: the scene itself stays where it is, so
+    the frame keeps its ground truth (no zoom, which would look like driving forward). A
+    stand-in for a traverse recorded from another mounting or the other side of the path, not
+    a replacement for one (no parallax, no occlusion). ``frac = 0`` returns the frame
+    unchanged."""
     frac = float(frac)
     if not -0.5 < frac < 0.5:
         raise ValueError(f'viewpoint shift: expected a fraction in (-0.5, 0.5), got {frac}')
     if frac == 0.0:
         return rgb
     h, w = rgb.shape[:2]
-    keep = 1.0 - abs(frac)
-    cw, ch = max(1, int(round(w * keep))), max(1, int(round(h * keep)))
-    x0 = w - cw if frac > 0 else 0
-    y0 = (h - ch) // 2
-    crop = np.ascontiguousarray(rgb[y0:y0 + ch, x0:x0 + cw])
-    return cv2.resize(crop, (w, h), interpolation=cv2.INTER_LINEAR)
+    move = np.float32([[1.0, 0.0, -frac * w], [0.0, 1.0, 0.0]])
+    return cv2.warpAffine(np.ascontiguousarray(rgb), move, (w, h), flags=cv2.INTER_LINEAR,
+                          borderMode=cv2.BORDER_REFLECT_101)

@@ -36,9 +36,10 @@ def add_arguments(p) -> None:
                    'speed profile mixing strides 1-3, half speed and stops (frames repeated '
                    'with sensor noise); see mpf_ros/core/speeds.py')
     p.add_argument('--query-viewpoint-shift', type=float, metavar='FRACTION',
-                   help='a synthetic viewpoint change of the query (images only): each frame '
-                   'cropped to 1 - |FRACTION| of its size at its right (> 0) or left (< 0) '
-                   'edge and scaled back (core/imageops.viewpoint_shift); in (-0.5, 0.5)')
+                   help='a synthetic viewpoint change of the query (images only): each '
+                   "frame's content moved sideways by FRACTION of its width (> 0: to the left, "
+                   'a camera turned right), the new strip mirrored from the edge '
+                   '(core/imageops.viewpoint_shift); in (-0.5, 0.5)')
 
 
 def describe(args) -> dict:
@@ -57,7 +58,8 @@ def query_transform(args):
     if not frac:
         return None, ''
     from functools import partial
-    return partial(viewpoint_shift, frac=float(frac)), f'viewpoint-shift {float(frac):g}'
+    return partial(viewpoint_shift, frac=float(frac)), \
+        f'viewpoint shift {float(frac):g} (horizontal, mirrored edge)'
 
 
 def validate(args) -> None:
