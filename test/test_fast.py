@@ -32,6 +32,19 @@ def test_fast_path_covering_the_map_is_the_exact_path(demo_stores, preset):
     conf = [(a.confidence, b.confidence) for a, b, s in zip(fast, exact, same)
             if s and b.localized]
     assert np.allclose(*zip(*conf), atol=0.02)
+    # the acceptance waits for the same evidence on both paths (robust: 10 frames)
+    first = [next(i for i, r in enumerate(res) if r.accepted) for res in (exact, fast)]
+    assert first[0] == first[1] and (preset == 'paper' or first[0] >= 9)
+
+
+def test_fast_path_takes_a_new_acceptance_rule_at_run_time(demo_stores):
+    """The node replaces the engine's configuration when an acceptance parameter changes;
+    the fast path's window model (paper preset) must use the new one too."""
+    from mpf_ros.core.fast import FastEngine
+    ref, _ = demo_stores
+    eng = FastEngine(ref, engine_config_from_preset('paper'))
+    eng.config = eng.config.replace(accept_threshold=0.5, accept_min_evidence=3.0)
+    assert eng._window.config is eng.config and eng._window.config.accept_threshold == 0.5
 
 
 @pytest.mark.parametrize('preset', ['paper', 'robust'])

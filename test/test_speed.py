@@ -178,6 +178,13 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     assert engine_config(values).view_evidence is True   # the robust preset's
     values['view_evidence'] = False                      # a YAML boolean works too
     assert engine_config(values).view_evidence is False
+    values['accept_min_evidence'] = -2.0
+    with pytest.raises(ConfigError, match='accept_min_evidence'):
+        validate(values)
+    values['accept_min_evidence'] = -1.0                 # the preset's
+    assert engine_config(values).accept_min_evidence == 10.0
+    values['accept_min_evidence'] = 0.0
+    assert engine_config(values).accept_min_evidence == 0.0
 
 
 def test_profiles_are_deterministic_and_mix_speeds():
@@ -221,6 +228,7 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--stop-view-cost', '-3'], 'stop_view_cost'),
     (['--preset', 'robust', '--move-view-cost', '-3'], 'move_view_cost'),
     (['--query-viewpoint-shift', '0.7'], '--query-viewpoint-shift: expected a fraction'),
+    (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(
@@ -388,3 +396,33 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
                    check=True, cwd=ROOT, capture_output=True)
     summary = json.loads(out.read_text())
     assert summary['query_viewpoint_shift'] == -0.2 and summary['n_queries'] == 30
+
+
+def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
+    """Over its first few frames the posterior can single out a place that matched them all
+    by chance (seen under a synthetic viewpoint shift on the Corridor): the robust preset
+    accepts from 10 frames of evidence on; 0 gives the earlier matches back."""
+    from mpf_ros.core.localizer import Localizer
+    ref, query = demo_stores
+
+    def run(**over):
+        loc = Localizer(ref, engine_config_from_preset('robust', **over), load_extractor=False)
+        out = []
+        for i in range(40):
+            r = loc.process_descriptors({m: query.descriptors[m][i] for m in loc.config.methods})
+            out.append((r, loc.engine.evidence_seen))
+        return out
+
+    gated, free = run(), run(accept_min_evidence=0.0)
+    assert engine_config_from_preset('robust').accept_min_evidence == 10.0
+    assert engine_config_from_preset('paper').accept_min_evidence == 0.0
+    assert all(seen >= 10.0 for r, seen in gated if r.accepted)
+    early = [i for i, (r, seen) in enumerate(free) if r.accepted and seen < 10.0]
+    assert early and min(early) < 9  # the gate is what held them back
+    # the same matches and confidences: only the acceptance differs
+    assert [(r.template, r.confidence) for r, _ in gated] == \
+        [(r.template, r.confidence) for r, _ in free]
+    assert [r.accepted for r, _ in gated][20:] == [r.accepted for r, _ in free][20:]
+    for bad in (-1.0, float('nan')):
+        with pytest.raises(ConfigError, match='accept_min_evidence'):
+            engine_config_from_preset('robust', accept_min_evidence=bad)

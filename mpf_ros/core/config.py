@@ -226,6 +226,7 @@ class EngineConfig:
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
     accept_confidence: float = 0.99
+    accept_min_evidence: float = 0.0
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -262,7 +263,11 @@ class EngineConfig:
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
     ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
     accepts a match when it is ``>= accept_confidence``, ``'quality'`` (paper) when the quality
-    is ``<= accept_threshold``."""
+    is ``<= accept_threshold``; with ``accept_min_evidence`` > 0 either rule accepts only once
+    the traverse (since the start or a reset) holds that many frames of evidence (each frame
+    counts 1, or ``min(1, view change)`` with ``view_evidence``): a posterior over the first
+    few frames can single out a wrong place that happened to match them all (robust: 10,
+    half the memory's ``s_max``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -317,6 +322,8 @@ class EngineConfig:
              'prefers no speed); give 0'),
             (self.accept_on in ACCEPT_RULES, f'accept_on: expected one of {ACCEPT_RULES}'),
             (0.0 <= self.accept_confidence <= 1.0, 'accept_confidence: expected 0 .. 1'),
+            (0.0 <= self.accept_min_evidence <= 1e6,
+             'accept_min_evidence: expected frames 0 .. 1e6'),
         ]
         for ok, msg in checks:
             if not ok:
@@ -359,6 +366,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README)
         'confidence_temperature': 0.40,
+        # ... and only once the traverse holds half a memory (s_max / 2 frames) of evidence:
+        # over its first few frames a wrong place can match them all (README, issue 7)
+        'accept_min_evidence': 10.0,
     },
     # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
     # penalty around reference_speed, accepted on the quality (kept for comparison)

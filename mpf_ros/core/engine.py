@@ -153,6 +153,7 @@ class MPFEngine:
         """Empty the ring buffer (a new traverse, or after a long gap)."""
         self._count = 0
         self._frame = -1
+        self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         m = len(self.methods)
         self._ts_n = 0
         self._ts_mean = np.zeros((m, self.n))
@@ -163,6 +164,12 @@ class MPFEngine:
     @property
     def frames_seen(self) -> int:
         return self._frame + 1
+
+    @property
+    def evidence_seen(self) -> float:
+        """Frames of evidence since the reset (each frame 1, or ``min(1, view change)`` with
+        ``view_evidence``): what ``accept_min_evidence`` is compared with."""
+        return self._evidence_seen
 
     def observe(self, distances: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
         """Distances of one frame -> ``(emission (N,), keep mask (M,))``."""
@@ -221,12 +228,14 @@ class MPFEngine:
         slot = self._frame % cfg.s_max
         self._emissions[slot] = emission
         self._keep[slot] = keep
+        weight = evidence_weight(view_change) \
+            if cfg.view_evidence and self._filter is not None else 1.0
+        self._evidence_seen += weight
         if self._filter is None:  # the column qualities feed the dynamic sequence start
             self._col_quality[slot] = column_quality(emission, cfg.r_window)
         else:
             self._filter.step(
-                emission, stop_cost(cfg.stop_view_cost, view_change),
-                evidence_weight(view_change) if cfg.view_evidence else 1.0,
+                emission, stop_cost(cfg.stop_view_cost, view_change), weight,
                 move_cost(cfg.move_view_cost, view_change, self._local,
                           ceiling=self._ceiling))
         self._count = min(self._count + 1, cfg.s_max)
@@ -262,7 +271,7 @@ class MPFEngine:
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, evidence)
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed)
+                                self._keep[order[start:]], speed, self._evidence_seen)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of
@@ -312,14 +321,17 @@ def discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
 
 
 def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
-                     confidence: float, path, keep: np.ndarray, speed: float) -> MatchResult:
-    """A localized ``MatchResult``: acceptance by the configured rule, vote weights from the
+                     confidence: float, path, keep: np.ndarray, speed: float,
+                     evidence_seen: float = float('inf')) -> MatchResult:
+    """A localized ``MatchResult``: acceptance by the configured rule (and not before
+    ``accept_min_evidence`` frames of evidence, ``evidence_seen``), vote weights from the
     sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike)."""
     kept = keep.mean(axis=0)
     if cfg.fusion == 'weighted':
         kept = kept / len(cfg.methods)
     accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
         else quality <= cfg.accept_threshold
+    accepted = accepted and evidence_seen >= cfg.accept_min_evidence
     return MatchResult(
         frame=frame, status=LOCALIZED, template=match, quality=quality,
         accepted=bool(accepted), sequence_length=len(path),

@@ -598,6 +598,7 @@ class _SparseWindow:
         self._col_quality = np.ones(cfg.s_max)
         self._count = 0
         self._frame = -1
+        self.evidence_seen = 0.0  # frames since the reset (the window model counts 1 each)
         self.final = None
 
     def sequence_start(self, col_quality: np.ndarray) -> int:
@@ -609,6 +610,7 @@ class _SparseWindow:
         slot = self._frame % cfg.s_max
         self._cols[slot] = col
         self._keep[slot] = keep
+        self.evidence_seen += 1.0
         self._col_quality[slot] = col.ratio_at(col.argmax(), cfg.r_window)
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
@@ -632,7 +634,7 @@ class _SparseWindow:
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, evidence)
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed)
+                                self._keep[order[start:]], speed, self.evidence_seen)
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
@@ -708,6 +710,7 @@ class FastEngine:
     def reset(self) -> None:
         self._frame = -1
         self._count = 0
+        self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         self.rows.reset()
         self._tracked = np.empty(0, np.int64)
         self._far = np.empty(0, np.int64)
@@ -729,6 +732,17 @@ class FastEngine:
     @property
     def frames_seen(self) -> int:
         return self._frame + 1
+
+    @property
+    def config(self) -> EngineConfig:
+        return self._config
+
+    @config.setter
+    def config(self, value: EngineConfig) -> None:
+        # the node changes the acceptance at run time: the sparse window model reads it too
+        self._config = value
+        if getattr(self, '_window', None) is not None:
+            self._window.config = value
 
     # -- which templates -------------------------------------------------------------------
     def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -910,9 +924,10 @@ class FastEngine:
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
+        weight = motion.evidence_weight(view_change) if cfg.view_evidence else 1.0
+        self._evidence_seen += weight
         cur = self._filter.step(
-            idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change),
-            motion.evidence_weight(view_change) if cfg.view_evidence else 1.0,
+            idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change), weight,
             None if self._view is None else motion.move_cost(
                 cfg.move_view_cost, view_change, self._view.local, idx, self._view.ceiling))
         self._count = min(self._count + 1, cfg.s_max)
@@ -929,7 +944,7 @@ class FastEngine:
         confidence = self._confidence(final, idx, pure, pos, evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order], speeds[-1])
+                                self._keep[order], speeds[-1], self._evidence_seen)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the

@@ -63,6 +63,11 @@ PARAMS: tuple[Param, ...] = (
     Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
           '(posterior probability of being within +-1 template, higher is better) is >= this '
           "value, 0..1. -1 = the preset's (0.99).", runtime=True),
+    Param('accept_min_evidence', -1.0, 'A match is accepted only once the traverse (since the '
+          'start or a reset) holds this many frames of evidence (a frame counts min(1, view '
+          'change) with view_evidence): over its first few frames a wrong place can match them '
+          "all. 0 = from the first match. -1 = the preset's (robust 10, paper 0).",
+          runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
     Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
@@ -127,7 +132,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),
         accept_threshold=given('accept_threshold', float),
-        accept_confidence=given('accept_confidence', float))
+        accept_confidence=given('accept_confidence', float),
+        accept_min_evidence=given('accept_min_evidence', float))
 
 
 def validate(values: Mapping[str, Any]) -> None:

@@ -208,7 +208,8 @@ def main(args) -> int:
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
-        accept_confidence=args.accept_confidence)
+        accept_confidence=args.accept_confidence,
+        accept_min_evidence=args.accept_min_evidence)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -406,5 +407,7 @@ def add_engine_arguments(p) -> None:
                    '--accept-confidence (robust)')
     p.add_argument('--accept-confidence', type=float, help='confidence a match needs to be '
                    'accepted, 0..1 (with --accept-on confidence)')
+    p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
+                   'once the traverse holds this many frames of evidence (robust 10, paper 0)')
     p.add_argument('--pr-score', choices=['quality', 'confidence'], help='what the '
                    'precision-recall curve sweeps (default: what accepted uses)')

@@ -132,7 +132,8 @@ def run_engine(distances, cfg, keep_finals: bool = False):
     for i in range(n_frames):
         r = engine.step(*frame_inputs(distances, cfg.methods, i))
         results.append(r)
-        if keep_finals and r.localized:
+        # the frames that can be accepted (accept_min_evidence): what the calibration fits
+        if keep_finals and r.localized and engine.evidence_seen >= cfg.accept_min_evidence:
             ev = evidence_share(r.path, cfg.stationary_discount) \
                 if cfg.stationary_discount > 0 else 1.0
             finals.append((i, r.template, ev, engine.final_scores().astype(np.float32)))
