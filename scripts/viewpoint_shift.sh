@@ -1,0 +1,34 @@
+#!/bin/bash
+# The robust preset under a synthetic viewpoint change of the query (README, "Under a
+# synthetic viewpoint change"): every dataset of ../shared/data, both directions, the query's
+# view shifted sideways by +-0.15 of its width, at stride 1, query stride 2 and the mixed
+# profile. Usage: bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
+# one evaluate JSON per run; about 25 minutes on 2 cores, the first time extracting the
+# shifted queries into .mpf_cache).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+OUT=${1:-/tmp/mpf_viewpoint_shift}
+S=../shared/data
+PY=${PYTHON:-.venv/bin/python}
+mkdir -p "$OUT"
+for ds in gardens_point corridor nordland_64x32; do
+  case $ds in
+    gardens_point) A=$S/gardens_point/day_right; B=$S/gardens_point/night_right;;
+    corridor) A=$S/corridor/ref; B=$S/corridor/query;;
+    nordland_64x32) A=$S/nordland_64x32/summer; B=$S/nordland_64x32/winter;;
+  esac
+  GT=$S/$ds/ground_truth.csv  # symmetric on all three: the reverse direction uses it as is
+  for dir in fwd rev; do
+    if [ $dir = fwd ]; then R=$A; Q=$B; else R=$B; Q=$A; fi
+    for sh in 0.15 -0.15; do
+      for sp in s1 q2 mixed; do
+        case $sp in s1) s=();; q2) s=(--query-stride 2);; mixed) s=(--speed-profile mixed);; esac
+        out=$OUT/${ds}_${dir}_${sh}_${sp}.json
+        echo -n "$ds $dir $sh $sp: "
+        "$PY" -m mpf_ros evaluate --reference "$R" --query "$Q" --gt "$GT" --preset robust \
+          --cache .mpf_cache --query-viewpoint-shift $sh "${s[@]}" --json "$out" 2>/dev/null \
+          | tail -1
+      done
+    done
+  done
+done
