@@ -45,6 +45,7 @@ def test_fast_path_takes_a_new_acceptance_rule_at_run_time(demo_stores):
     eng = FastEngine(ref, engine_config_from_preset('paper'))
     eng.config = eng.config.replace(accept_threshold=0.5, accept_min_evidence=3.0)
     assert eng._window.config is eng.config and eng._window.config.accept_threshold == 0.5
+    assert eng.evidence_seen == 0.0
 
 
 @pytest.mark.parametrize('preset', ['paper', 'robust'])

@@ -734,6 +734,11 @@ class FastEngine:
         return self._frame + 1
 
     @property
+    def evidence_seen(self) -> float:
+        """Frames of evidence since the reset (``MPFEngine.evidence_seen``)."""
+        return self._window.evidence_seen if self._window is not None else self._evidence_seen
+
+    @property
     def config(self) -> EngineConfig:
         return self._config
 
