@@ -61,6 +61,8 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --motion-model window --step-penalty 0.5'),
     ('robust accepted on quality', 'robust', {'accept_on': 'quality'},
      '--preset robust --accept-on quality'),
+    ('robust accepting from the first match', 'robust', {'accept_min_evidence': 0.0},
+     '--preset robust --accept-min-evidence 0'),
     ('robust + weighted fusion', 'robust', {'fusion': 'weighted'},
      '--preset robust --fusion weighted'),
 ]
