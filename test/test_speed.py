@@ -416,6 +416,10 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
     gated, free = run(), run(accept_min_evidence=0.0)
     assert engine_config_from_preset('robust').accept_min_evidence == 10.0
     assert engine_config_from_preset('paper').accept_min_evidence == 0.0
+    # what the node's configure log and the demo print
+    assert engine_config_from_preset('robust').acceptance_rule() == \
+        'confidence >= 0.99 from 10 frames of evidence on'
+    assert engine_config_from_preset('paper').acceptance_rule() == 'quality <= 0.1'
     assert all(seen >= 10.0 for r, seen in gated if r.accepted)
     early = [i for i, (r, seen) in enumerate(free) if r.accepted and seen < 10.0]
     assert early and min(early) < 9  # the gate is what held them back

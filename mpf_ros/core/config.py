@@ -331,9 +331,11 @@ class EngineConfig:
 
     def acceptance_rule(self) -> str:
         """What ``accepted`` means under this configuration, for logs and summaries."""
-        if self.accept_on == 'confidence':
-            return f'confidence >= {self.accept_confidence:g}'
-        return f'quality <= {self.accept_threshold:g}'
+        rule = f'confidence >= {self.accept_confidence:g}' if self.accept_on == 'confidence' \
+            else f'quality <= {self.accept_threshold:g}'
+        if self.accept_min_evidence > 0:
+            rule += f' from {self.accept_min_evidence:g} frames of evidence on'
+        return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':
         return dataclasses.replace(self, **changes)

@@ -183,7 +183,8 @@ class LocalizerNode(LifecycleNode):
             f'{loc.config.fusion}, {store.codec} map, {loc.search} search'
             + (f' (about {loc.fast.candidates} candidates, {loc.fast.sample.shape[0]} sampled '
                f'templates a frame)' if loc.fast is not None else '')
-            + f', loaded in {time.perf_counter() - t0:.1f} s')
+            + f', loaded in {time.perf_counter() - t0:.1f} s; accepting matches with '
+            f'{loc.config.acceptance_rule()}')
         cue = loc.view_cue()
         if cue.startswith('unavailable'):
             self.get_logger().warning(f'view-change motion cue {cue}')
