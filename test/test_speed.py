@@ -388,6 +388,16 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
     d = q2.descriptors['sad'][t].astype(int)
     assert np.abs(d - shifted.descriptors['sad'][src]).mean() < \
         0.5 * np.abs(d - plain.descriptors['sad'][src]).mean()
+    # ablation (and table) load the query the same way, shifted
+    from mpf_ros.tools.table import load_dataset
+    gt_csv = tmp_path / 'gt.csv'
+    gt_csv.write_text('query_index,reference_indices\n' +
+                      ''.join(f'{i},{i}\n' for i in range(30)))
+    args = argparse.Namespace(reference=str(folder), query=str(folder), gt=gt_csv,
+                              cache=str(cache), query_viewpoint_shift=0.2)
+    ref_a, query_a, _ = load_dataset(args)
+    assert not np.array_equal(query_a.descriptors['sad'], ref_a.descriptors['sad'])
+    assert np.array_equal(query_a.descriptors['sad'], shifted.descriptors['sad'])
     # the CLI records it in the JSON (a map of the unshifted frames, the query shifted)
     out = tmp_path / 'e.json'
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(folder),

@@ -26,11 +26,15 @@ def rows() -> list[tuple[str, str, str | None]]:
 
 def load_dataset(args):
     """``(reference store, query store, ground truth)`` from --reference/--query/--gt, with the
-    default extractor, through the descriptor cache."""
+    default extractor, through the descriptor cache; the query through the protocol's
+    viewpoint shift when ``args`` has one (``ablation --query-viewpoint-shift``)."""
+    from mpf_ros.tools.speed_protocol import query_transform
     ecfg = extractor_config()
     cache = Path(args.cache)
     ref = load_or_build(Path(args.reference), ecfg, None, cache, label='reference')
-    query = load_or_build(Path(args.query), ecfg, None, cache, label='query')
+    transform, variant = query_transform(args)
+    query = load_or_build(Path(args.query), ecfg, None, cache, label='query',
+                          transform=transform, variant=variant)
     return ref, query, GroundTruth.from_csv(args.gt, query.n_templates)
 
 
