@@ -116,6 +116,28 @@ def test_corridor_real_data(extractor):
     assert s['recall_at_1'] >= 0.65
 
 
+@pytest.mark.skipif(not (DATA / 'gardens_point').is_dir(),
+                    reason=f'real data not found at {DATA} (shared/data is not beside the repo)')
+def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
+    """Gardens Point day -> night with the night camera turned by ~15 % of its field of view
+    (a stand-in for the other side of the path): the robust preset matches worse, and what it
+    accepts stays right (README, "Under a synthetic viewpoint change": 47 accepted, 0 wrong)."""
+    from functools import partial
+
+    from mpf_ros.core.config import engine_config_from_preset
+    from mpf_ros.core.imageops import viewpoint_shift
+    from mpf_ros.tools.traverse import build_from_source
+    gp = DATA / 'gardens_point'
+    ref = build_from_source(gp / 'day_right', extractor.config, extractor)
+    query = build_from_source(gp / 'night_right', extractor.config, extractor,
+                              transform=partial(viewpoint_shift, frac=0.15))
+    gt = GroundTruth.from_csv(gp / 'ground_truth.csv', query.n_templates)
+    s = report(run_on_descriptors(ref, query, engine_config_from_preset('robust')).results,
+               gt, 'standard', 'confidence')
+    assert s['recall_at_1'] >= 0.85
+    assert s['n_accepted'] >= 20 and s['n_accepted_wrong'] == 0
+
+
 @pytest.mark.parametrize('legacy', [False, True])
 def test_evaluate_scores_recorded_match_messages(tmp_path, legacy):
     pytest.importorskip('rosbags')
