@@ -217,12 +217,16 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
         assert not ok
         ok, reason = client.set_parameter('accept_confidence', 1.5)
         assert not ok and 'accept_confidence: expected 0 .. 1' in reason
+        ok, reason = client.set_parameter('accept_min_evidence', -5.0)
+        assert not ok and 'accept_min_evidence' in reason
+        assert client.set_parameter('accept_min_evidence', 4.0) == (True, '')
         assert proc.poll() is None and client.state() == 'inactive'
     finally:
         client.close()
         out = _stop(proc)
     assert 'configure failed' in out and 'v_max: expected 1..1000' in out
     assert 'accepting matches with quality <= 0.5' in out
+    assert 'accepting matches with quality <= 0.5 from 4 frames of evidence on' in out
 
 
 def test_bad_frames_are_skipped_and_counted(ros_env, data):
