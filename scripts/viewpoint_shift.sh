@@ -3,7 +3,8 @@
 # synthetic viewpoint change"): every dataset of ../shared/data, both directions, the query's
 # view shifted sideways by +-0.15 of its width, at stride 1, query stride 2 and the mixed
 # profile. Usage: bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
-# one evaluate JSON per run; about 25 minutes on 2 cores, the first time extracting the
+# one evaluate JSON per run, then the README table and SUMMARY (default OUT_DIR/summary.json;
+# docs/viewpoint_shift.json is one); about 25 minutes on 2 cores, the first time extracting the
 # shifted queries into .mpf_cache).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -32,3 +33,5 @@ for ds in gardens_point corridor nordland_64x32; do
     done
   done
 done
+# the README table and the summary JSON from the runs above
+"$PY" -m mpf_ros.tools.viewpoint_table "$OUT" --json "${SUMMARY:-$OUT/summary.json}"

@@ -440,3 +440,17 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
     for bad in (-1.0, float('nan')):
         with pytest.raises(ConfigError, match='accept_min_evidence'):
             engine_config_from_preset('robust', accept_min_evidence=bad)
+
+
+def test_viewpoint_table_summarises_the_runs(tmp_path):
+    import json
+
+    from mpf_ros.tools.viewpoint_table import summarise
+    run = {'reference': 'r', 'query': 'q', 'n_queries': 111, 'recall_at_1': 0.3, 'auc': 0.2,
+           'recall_at_100p': 0.0, 'precision_at_threshold': 0.0, 'recall_at_threshold': 0.0,
+           'n_accepted': 1, 'n_accepted_wrong': 1, 'query_stride': 1,
+           'speed_profile': 'mixed', 'query_viewpoint_shift': 0.15}
+    (tmp_path / 'corridor_rev_0.15_mixed.json').write_text(json.dumps(run))
+    rows, table = summarise(tmp_path)
+    assert len(rows) == 1 and rows[0]['direction'] == 'reverse' and rows[0]['shift'] == 0.15
+    assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) |' in table

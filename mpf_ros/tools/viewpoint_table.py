@@ -1,0 +1,59 @@
+"""Summary and README table of ``scripts/viewpoint_shift.sh``'s evaluate runs (one JSON each,
+named ``DATASET_DIR_SHIFT_SPEED.json``): ``python -m mpf_ros.tools.viewpoint_table OUT_DIR
+[--json SUMMARY]``."""
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+NAMES = {('gardens_point', 'fwd'): 'Gardens Point day -> night',
+         ('gardens_point', 'rev'): 'Gardens Point night -> day',
+         ('corridor', 'fwd'): 'Corridor ref -> query', ('corridor', 'rev'): 'Corridor query -> ref',
+         ('nordland_64x32', 'fwd'): 'Nordland summer -> winter',
+         ('nordland_64x32', 'rev'): 'Nordland winter -> summer'}
+SPEEDS = {'s1': 'stride 1', 'q2': 'query stride 2', 'mixed': 'profile mixed'}
+KEYS = ('n_queries', 'recall_at_1', 'auc', 'recall_at_100p', 'precision_at_threshold',
+        'recall_at_threshold', 'n_accepted', 'n_accepted_wrong', 'query_stride', 'speed_profile',
+        'query_viewpoint_shift')
+
+
+def summarise(folder: Path) -> tuple[list[dict], str]:
+    rows, lines = [], ['| dataset, direction | shift | ' + ' | '.join(SPEEDS.values()) + ' |',
+                       '|---|---|---|---|---|']
+    for (ds, dr), name in NAMES.items():
+        for sh in ('0.15', '-0.15'):
+            cells = []
+            for sp, speed in SPEEDS.items():
+                f = folder / f'{ds}_{dr}_{sh}_{sp}.json'
+                if not f.is_file():
+                    cells.append('-')
+                    continue
+                d = json.loads(f.read_text())
+                rows.append({'dataset': ds, 'direction': 'forward' if dr == 'fwd' else 'reverse',
+                             'shift': float(sh), 'speed': speed, 'reference': d['reference'],
+                             'query': d['query'], **{k: d[k] for k in KEYS}})
+                cells.append(f"{d['recall_at_1']:.2f} / {d['precision_at_threshold']:.3f} "
+                             f"({d['n_accepted']}, {d['n_accepted_wrong']})")
+            sign = '+' if not sh.startswith('-') else ''
+            lines.append(f'| {name} | {sign}{sh} | ' + ' | '.join(cells) + ' |')
+    return rows, '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument('folder', type=Path)
+    p.add_argument('--json', type=Path, help='write the summary (docs/viewpoint_shift.json)')
+    args = p.parse_args(argv)
+    rows, table = summarise(args.folder)
+    print(table)
+    if args.json:
+        args.json.write_text(json.dumps({
+            'command': 'bash scripts/viewpoint_shift.sh OUT_DIR && python -m '
+                       'mpf_ros.tools.viewpoint_table OUT_DIR --json docs/viewpoint_shift.json',
+            'rows': rows}, indent=1))
+    return 0
+
+
+if __name__ == '__main__':
+    raise SystemExit(main())
