@@ -117,12 +117,10 @@ def load_frames(source: Path, indices, topic: str | None = None,
     from mpf_ros.tools.traverse import iter_frames
     want = set(int(i) for i in indices)
     _, frames, _ = iter_frames(Path(source), topic)
-    if transform is not None:
-        frames = (transform(f) if i in want else f for i, f in enumerate(frames))
     out = {}
     for i, frame in enumerate(frames):
         if i in want:
-            out[i] = frame
+            out[i] = frame if transform is None else transform(frame)
         if len(out) == len(want):
             break
     return out
