@@ -78,6 +78,55 @@ def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_st
     assert np.mean(hits) >= 0.85
 
 
+def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
+        demo_stores):
+    """Template standardisation on the fast path estimates each template's mean over all
+    frames from the few frames it is scored in; the coarse similarity, known for every
+    template every frame, corrects that estimate (a control variate). Sampling 24 of 240
+    templates a frame, the standardised distances of the methods with a coarse index are
+    closer to the exact path's with the correction than without it; CNN-D (no coarse
+    index) is not changed."""
+    from mpf_ros.core.localizer import Localizer
+    ref, query = demo_stores
+    cfg = engine_config_from_preset('robust')
+    frames = [{m: query.descriptors[m][i] for m in cfg.methods}
+              for i in range(query.n_templates)]
+
+    exact, loc = {}, Localizer(ref, cfg, load_extractor=False, search='exact')
+    inner = loc.engine._standardise_templates
+
+    def record_exact(i, d):
+        z = inner(i, d)
+        exact[loc.engine.frames_seen, i] = z.copy()
+        return z
+    loc.engine._standardise_templates = record_exact
+    for f in frames:
+        loc.process_descriptors(f)
+
+    def error(control_variate):
+        eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4,
+                         control_variate=control_variate)
+        inner_fast, err = eng._standardise, {m: [] for m in cfg.methods}
+
+        def record(i, d, idx, in_sample, steady):
+            z = inner_fast(i, d, idx, in_sample, steady)
+            if eng._frame >= 30:
+                err[cfg.methods[i]].append(
+                    np.abs(z - exact[eng._frame, i][idx]).mean())
+            return z
+        eng._standardise = record
+        for f in frames:
+            eng.step(f)
+        return {m: float(np.mean(v)) for m, v in err.items()}
+
+    plain, corrected = error(False), error(True)
+    for m in ('sad', 'hog', 'cnn'):
+        assert corrected[m] < 0.97 * plain[m], (m, plain, corrected)
+    assert corrected['cnnd'] == pytest.approx(plain['cnnd'], rel=0.02)
+    with pytest.raises(ConfigError, match='control_variate'):
+        FastEngine(ref, cfg, control_variate='yes')
+
+
 def test_fast_path_on_a_memory_mapped_compact_map(tmp_path, demo_stores):
     ref, query = demo_stores
     ref.save(tmp_path / 'map.npz', codec='compact')

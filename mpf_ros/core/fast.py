@@ -34,7 +34,10 @@ in for reasons that do not depend on the frame (the sample's visits, and every f
 is a hub: a template close to every query), as offsets from those frames' statistics over the
 map; not from the frames where it was a candidate, which would bias them towards the frames
 where it looked like the query (and make the right template look ordinary exactly where it
-should stand out). ``FastEngine._standardise`` has the formulas.
+should stand out). Its mean is corrected with its coarse similarity, which the ranking gives
+for every template every frame (a control variate: the part of the distance that the coarse
+similarity predicts is averaged over all frames, only the rest over the visits).
+``FastEngine._standardise`` has the formulas.
 
 Everything else (normalisation, fusion rules, confidence, quality, acceptance) is the exact
 path's, computed over the active set. ``README`` (Speed, Fast path) shows when it is used and
@@ -660,11 +663,15 @@ class FastEngine:
 
     def __init__(self, store, config: EngineConfig, candidates: int = CANDIDATES,
                  sample: int = SAMPLE, beam: int = BEAM, coarse_dims: int = COARSE_DIMS,
-                 seed: int = 0) -> None:
+                 seed: int = 0, control_variate: bool = True) -> None:
         for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
                         ('coarse_dims', coarse_dims)):
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ConfigError(f'fast path {name}: expected an integer >= 1, got {v!r}')
+        if not isinstance(control_variate, (bool, np.bool_)):
+            raise ConfigError(f'fast path control_variate: expected true or false, got '
+                              f'{control_variate!r}')
+        self.control_variate = bool(control_variate)
         if config.contrast_window:
             raise ConfigError('the fast path does not support contrast_window (it needs every '
                               "template's neighbours); use search='exact'")
@@ -715,6 +722,7 @@ class FastEngine:
         self._tracked = np.empty(0, np.int64)
         self._far = np.empty(0, np.int64)
         self._hubs = np.empty(0, np.int64)
+        self._coarse_now = {}
         self._hub_sum = np.zeros(self.n)
         self._hub_count = np.zeros(self.n)
         if self._filter is not None:
@@ -728,6 +736,11 @@ class FastEngine:
             self._t1 = np.zeros(len(self.methods))
             self._t2 = np.zeros(len(self.methods))
             self._t3 = np.zeros(len(self.methods))
+            # per method: sums over all frames of each template's coarse similarity, and over
+            # its visits of that minus the frame's mean (rows 0, 1); the sums of the frame
+            # means and of the regression's cross products (``_standardise``)
+            self._cv = np.zeros((len(self.methods), 2, self.n))
+            self._cvt = np.zeros((len(self.methods), 3))
 
     @property
     def frames_seen(self) -> int:
@@ -757,6 +770,9 @@ class FastEngine:
         # sum of the methods' standardised similarities: what the fused emission rewards)
         per = max(1, self.candidates // (len(self.coarse) + 1))
         scores = [c.scores(c.query_feature(q, desc)) for c in self.coarse]
+        # kept for template standardisation: a template's coarse similarity is known every
+        # frame, its exact distance only in the frames it is scored in (``_standardise``)
+        self._coarse_now = {c.method: x for c, x in zip(self.coarse, scores)}
         scores = [x for x in scores if x is not None]
         top = np.empty(0, np.int64)
         if scores:
@@ -799,7 +815,15 @@ class FastEngine:
         moment ``E_all[mu^2] + E_vis[d^2 - mu^2]``, ``E_vis`` over the frames it was sampled
         in. Both equal the exact ones when every template is sampled every frame; a template
         not sampled yet takes the frame's statistics (its residual is 0). The exact path's
-        prior, worth ``template_prior`` frames of the current frame's statistics, follows."""
+        prior, worth ``template_prior`` frames of the current frame's statistics, follows.
+
+        With a coarse index for the method (``control_variate``), the mean uses the coarse
+        similarity ``c`` of every template in every frame: with ``u = c - (the frame's mean
+        c over all N)`` and ``beta`` the slope of ``d - mu_f`` on ``u`` over the sample (pooled
+        over the frames), ``E_all[d - mu] = beta E_all[u] + E_vis[d - mu - beta u]``, the first
+        term exact, the second shrunk by the prior as before. Exact again when every template
+        is sampled every frame. The variance is the visits' (a control variate for it, on
+        ``c^2``, was measured and made the fast path worse)."""
         t = self._frame + 1
         ds = d[in_sample]
         mu, var = float(ds.mean()), float(ds.var())
@@ -821,11 +845,33 @@ class FastEngine:
         c = self.config.template_prior * rho * (1.0 - rho)
         safe = np.where(seen, n_vis, 1.0) + c
         mean = self._t1[i] / t + np.where(seen, s[0, idx] / safe, 0.0)
+        coarse = self._coarse_now.get(self.methods[i]) if self.control_variate else None
+        if coarse is not None:
+            # control variate (the mean only): the coarse similarity c of every template is
+            # known every frame, so E_all[u] (u = c minus the frame's mean c) is exact; the
+            # residual d - mu = beta u + e, with beta the slope of d on c over the sample
+            # (pooled over the frames), leaves only E_all[e] to estimate from the visits
+            cs = coarse.numpy().astype(np.float64)
+            cmu = float(cs.mean())
+            cv, ct = self._cv[i], self._cvt[i]
+            cv[0] += cs
+            ct[0] += cmu
+            cv[1, vis] += cs[vis] - cmu
+            x = cs[idx[in_sample]] - cmu
+            x -= x.mean()
+            ct[1] += float(x @ (ds - mu))
+            ct[2] += float(x @ x)
+            beta = ct[1] / ct[2] if ct[2] > 0 else 0.0
+            u_all = (cv[0, idx] - ct[0]) / t
+            mean_c = self._t1[i] / t + beta * u_all + np.where(
+                seen, (s[0, idx] - beta * cv[1, idx]) / safe, 0.0)
+        else:
+            mean_c = mean
         second = self._t2[i] / t + np.where(seen, (s[1, idx] + c * self._t3[i] / t) / safe,
                                             self._t3[i] / t)
         m2 = np.maximum(second - mean * mean, 0.0) * t
         w0 = self.config.template_prior
-        mean_eff = (t * mean + w0 * mu) / (t + w0)
+        mean_eff = (t * mean_c + w0 * mu) / (t + w0)
         var_eff = (m2 + w0 * var) / (t + w0)
         std = np.sqrt(var_eff)
         return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
