@@ -50,6 +50,8 @@ mpf_localizer:
     fast_sample: 512
     # Fast path: at most this many live templates whose successors stay in the set (1..100000).
     fast_beam: 128
+    # Fast path, robust preset: templates taken from the coarse indices while the previous frame's confidence is below 0.5 (a lost robot is found again through them; 1..100000, at least fast_candidates are taken).
+    fast_wide_candidates: 1024
     # Skip (and count as rejected) frames whose aspect ratio differs from the map's reference frames by more than 5 % (another camera, crop or rotation); any resolution at the same aspect is fine.
     check_frame_aspect: true
     # reliable | best_effort, for the image subscription.

@@ -57,7 +57,8 @@ def test_fast_path_scoring_a_quarter_of_the_map_keeps_the_accuracy(demo_route, d
     gt = GroundTruth(demo_route.ground_truth)
     score = 'confidence' if preset == 'robust' else 'quality'
     exact = report(_run(ref, query, preset, 'exact'), gt, 'standard', score)
-    fast = report(_run(ref, query, preset, 'fast', candidates=16, sample=24, beam=4), gt,
+    fast = report(_run(ref, query, preset, 'fast', candidates=16, sample=24, beam=4,
+                       wide_candidates=32), gt,
                   'standard', score)
     assert fast['recall_at_1'] >= exact['recall_at_1'] - 0.03
     assert fast['auc'] >= exact['auc'] - 0.03
@@ -67,12 +68,13 @@ def test_fast_path_scoring_a_quarter_of_the_map_keeps_the_accuracy(demo_route, d
 def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_stores):
     ref, query = demo_stores
     cfg = engine_config_from_preset('robust')
-    eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4)
+    eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4, wide_candidates=32)
     hits = []
     for i in range(query.n_templates):
         r = eng.step({m: query.descriptors[m][i] for m in cfg.methods})
-        # candidates + sample + the beam's successors + the farthest per method + hubs
-        assert eng.last_active <= 16 + 24 + 4 * 7 + FAR * 4 + HUBS
+        # candidates (more while unsure) + sample + the beam's successors + the farthest per
+        # method + hubs
+        assert eng.last_active <= 32 + 24 + 4 * 7 + FAR * 4 + HUBS
         if r.localized and i > 30:
             hits.append(r.template in demo_route.ground_truth[i])
     assert np.mean(hits) >= 0.85
@@ -104,7 +106,7 @@ def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
         loc.process_descriptors(f)
 
     def error(control_variate):
-        eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4,
+        eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4, wide_candidates=16,
                          control_variate=control_variate)
         inner_fast, err = eng._standardise, {m: [] for m in cfg.methods}
 
@@ -125,6 +127,31 @@ def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
     assert corrected['cnnd'] == pytest.approx(plain['cnnd'], rel=0.02)
     with pytest.raises(ConfigError, match='control_variate'):
         FastEngine(ref, cfg, control_variate='yes')
+
+
+@pytest.mark.parametrize('preset', ['paper', 'robust'])
+def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset):
+    """Robust preset: while the previous frame's confidence is below 0.5 (a lost robot, or
+    no match yet) the coarse indices give ``wide_candidates`` templates instead of
+    ``candidates``, a superset of the usual set; the paper preset's window model has no
+    calibrated confidence and keeps ``candidates``."""
+    ref, query = demo_stores
+    cfg = engine_config_from_preset(preset)
+    eng = FastEngine(ref, cfg, candidates=8, sample=8, beam=4, wide_candidates=96)
+    desc = {m: query.descriptors[m][100] for m in cfg.methods}
+    q = eng.rows.prepare(desc)
+    eng._last_confidence = 0.9
+    sure = set(eng.active_set(q, desc)[0])
+    eng._last_confidence = 0.2
+    unsure = set(eng.active_set(q, desc)[0])
+    if preset == 'paper':
+        assert unsure == sure
+    else:
+        assert sure < unsure and len(unsure) >= len(sure) + 40
+    eng.reset()  # nothing matched yet: unsure
+    assert eng._last_confidence < 0.5
+    with pytest.raises(ConfigError, match='wide_candidates'):
+        FastEngine(ref, cfg, wide_candidates=0)
 
 
 def test_fast_path_on_a_memory_mapped_compact_map(tmp_path, demo_stores):
@@ -155,7 +182,8 @@ def test_bad_fast_path_sizes_are_refused(demo_stores):
 
 
 @pytest.mark.parametrize('bad', [{'search': 'fastest'}, {'fast_candidates': 0},
-                                 {'fast_sample': -3}, {'fast_beam': 10 ** 7}])
+                                 {'fast_sample': -3}, {'fast_beam': 10 ** 7},
+                                 {'fast_wide_candidates': 0}])
 def test_node_parameters_of_the_fast_path_are_checked(bad):
     from mpf_ros.ros.params import PARAMS, validate
     values = {p.name: p.default for p in PARAMS}

@@ -7,7 +7,9 @@ frame. The fast path reads a few hundred templates' descriptors instead:
 1. **Which templates** (``active`` set, sorted template indices), the union of
    * the ``candidates`` templates closest to the frame in coarse indices, one per
      descriptor (CNN, HOG, SAD: each projected on its first ``coarse_dims`` principal
-     components, fitted on the map) and one for their sum, a share each;
+     components, fitted on the map) and one for their sum, a share each
+     (``wide_candidates`` of them while the velocity-state filter is unsure: the previous
+     frame's confidence below ``WIDEN_BELOW``);
    * the places the sequence model already follows: the successors ``k .. k + v_max`` of
      the ``beam`` best templates of the previous frame (where the robot can be now);
    * a random ``sample`` of the map, a new block of a fixed random order every frame (so
@@ -63,6 +65,10 @@ from mpf_ros.core.config import CODE_RULE_PRIORITY
 #: Default sizes of the fast path (per frame): what measured within 0.01 of the exact path on
 #: every development dataset (README, Fast path).
 CANDIDATES, SAMPLE, BEAM, COARSE_DIMS = 256, 512, 128, 64
+#: Candidates while the velocity-state filter is unsure where the robot is (the previous
+#: frame's confidence below WIDEN_BELOW, or no match yet): a lost robot is found again
+#: through the coarse indices only, since its live states are elsewhere (``active_set``).
+WIDE_CANDIDATES, WIDEN_BELOW = 1024, 0.5
 #: Above this many HOG values (N x 6156) the fast path reads HOG from the memory-mapped 4-bit
 #: codes instead of an int8 copy in memory (1 GB: about 170 000 templates).
 HOG_INT8_BUDGET = 2 ** 30
@@ -663,9 +669,10 @@ class FastEngine:
 
     def __init__(self, store, config: EngineConfig, candidates: int = CANDIDATES,
                  sample: int = SAMPLE, beam: int = BEAM, coarse_dims: int = COARSE_DIMS,
-                 seed: int = 0, control_variate: bool = True) -> None:
+                 seed: int = 0, control_variate: bool = True,
+                 wide_candidates: int = WIDE_CANDIDATES) -> None:
         for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
-                        ('coarse_dims', coarse_dims)):
+                        ('coarse_dims', coarse_dims), ('wide_candidates', wide_candidates)):
             if not isinstance(v, (int, np.integer)) or v < 1:
                 raise ConfigError(f'fast path {name}: expected an integer >= 1, got {v!r}')
         if not isinstance(control_variate, (bool, np.bool_)):
@@ -682,6 +689,9 @@ class FastEngine:
         self.methods = config.methods
         n = self.n = store.n_templates
         self.candidates, self.beam = int(candidates), int(beam)
+        # the window model (paper preset) has no calibrated confidence to widen on
+        self.wide_candidates = max(self.candidates, int(wide_candidates)) \
+            if config.motion_model == 'speed' else self.candidates
         self.rows = _Rows(store, self.methods)
         # one coarse index per descriptor the methods use (CNN-D shares the CNN's): each
         # method's own nearest templates are in the set, as its own best template is what
@@ -723,6 +733,7 @@ class FastEngine:
         self._far = np.empty(0, np.int64)
         self._hubs = np.empty(0, np.int64)
         self._coarse_now = {}
+        self._last_confidence = 0.0
         self._hub_sum = np.zeros(self.n)
         self._hub_count = np.zeros(self.n)
         if self._filter is not None:
@@ -768,7 +779,10 @@ class FastEngine:
         in the sample)``."""
         # each method's own nearest templates, and the nearest by all of them together (the
         # sum of the methods' standardised similarities: what the fused emission rewards)
-        per = max(1, self.candidates // (len(self.coarse) + 1))
+        # more of them while the filter is unsure (WIDE_CANDIDATES)
+        wanted = self.candidates if self._last_confidence >= WIDEN_BELOW else \
+            self.wide_candidates
+        per = max(1, wanted // (len(self.coarse) + 1))
         scores = [c.scores(c.query_feature(q, desc)) for c in self.coarse]
         # kept for template standardisation: a template's coarse similarity is known every
         # frame, its exact distance only in the frames it is scored in (``_standardise``)
@@ -992,7 +1006,7 @@ class FastEngine:
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
         quality, evidence = discounted(cfg, path, quality)
-        confidence = self._confidence(final, idx, pure, pos, evidence)
+        confidence = self._last_confidence = self._confidence(final, idx, pure, pos, evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen)

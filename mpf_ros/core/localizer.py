@@ -39,7 +39,8 @@ class Localizer:
         (``TemplateStore.check_frame``, raises ``ImageError``); on by default.
     search : ``'exact'`` (every template every frame), ``'fast'`` (a candidate set per frame,
         ``core/fast.py``) or ``'auto'`` (fast from ``fast.AUTO_FROM`` templates on).
-    fast_options : ``candidates``, ``sample``, ``beam``, ``coarse_dims`` of the fast path.
+    fast_options : ``candidates``, ``sample``, ``beam``, ``coarse_dims``, ``wide_candidates``
+        (and ``control_variate``) of the fast path.
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,

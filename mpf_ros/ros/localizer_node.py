@@ -149,7 +149,9 @@ class LocalizerNode(LifecycleNode):
                             search=values['search'],
                             fast_options={'candidates': int(values['fast_candidates']),
                                           'sample': int(values['fast_sample']),
-                                          'beam': int(values['fast_beam'])})
+                                          'beam': int(values['fast_beam']),
+                                          'wide_candidates':
+                                              int(values['fast_wide_candidates'])})
             pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')

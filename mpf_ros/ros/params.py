@@ -82,6 +82,9 @@ PARAMS: tuple[Param, ...] = (
           'statistics (1..100000).'),
     Param('fast_beam', 128, 'Fast path: at most this many live templates whose successors '
           'stay in the set (1..100000).'),
+    Param('fast_wide_candidates', 1024, 'Fast path, robust preset: templates taken from the '
+          "coarse indices while the previous frame's confidence is below 0.5 (a lost robot is "
+          'found again through them; 1..100000, at least fast_candidates are taken).'),
     Param('check_frame_aspect', True, "Skip (and count as rejected) frames whose aspect ratio "
           "differs from the map's reference frames by more than 5 % (another camera, crop or "
           'rotation); any resolution at the same aspect is fine.'),
@@ -144,7 +147,7 @@ def validate(values: Mapping[str, Any]) -> None:
     if values['search'] not in ('exact', 'fast', 'auto'):
         raise ConfigError(f"search: expected 'exact', 'fast' or 'auto', got "
                           f"{values['search']!r}")
-    for key in ('fast_candidates', 'fast_sample', 'fast_beam'):
+    for key in ('fast_candidates', 'fast_sample', 'fast_beam', 'fast_wide_candidates'):
         if not 1 <= int(values[key]) <= 100000:
             raise ConfigError(f'{key}: expected 1..100000, got {values[key]}')
     if values['hog_storage'] not in ('int8', 'float32'):

@@ -268,7 +268,8 @@ def main(args) -> int:
 def fast_options(args) -> dict:
     """The fast path's sizes given on the command line (the defaults of ``core/fast.py``
     otherwise)."""
-    return {k: getattr(args, k) for k in ('candidates', 'sample', 'beam', 'coarse_dims')
+    return {k: getattr(args, k) for k in ('candidates', 'sample', 'beam', 'coarse_dims',
+                                          'wide_candidates')
             if getattr(args, k, None) is not None}
 
 
@@ -304,7 +305,10 @@ def add_search_arguments(p) -> None:
     p.add_argument('--sample', type=_positive, help='fast path: random templates scored '
                    'every frame for the statistics over the map (default 512)')
     p.add_argument('--beam', type=_positive, help='fast path: best templates whose '
-                   'successors stay in the set (default 32)')
+                   'successors stay in the set (default 128)')
+    p.add_argument('--wide-candidates', type=_positive, help='fast path, robust preset: '
+                   "candidates while the previous frame's confidence is below 0.5 (default "
+                   '1024)')
     p.add_argument('--coarse-dims', type=_positive, help='fast path: principal components '
                    'of the coarse index (default 64)')
 

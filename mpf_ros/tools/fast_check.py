@@ -26,7 +26,7 @@ METRICS = ('recall_at_1', 'auc', 'recall_at_100p', 'precision_at_threshold',
            'recall_at_threshold')
 
 
-HALF = {'candidates': 128, 'sample': 128, 'beam': 64}
+HALF = {'candidates': 128, 'sample': 128, 'beam': 64, 'wide_candidates': 512}
 
 
 def variants(distractors: bool) -> dict:
