@@ -181,6 +181,20 @@ def test_bad_fast_path_sizes_are_refused(demo_stores):
         FastEngine(ref, engine_config_from_preset('paper', contrast_window=10))
 
 
+def test_node_parameters_reach_the_fast_path(demo_stores):
+    """The node's fast_* parameters are what the fast path runs with."""
+    from mpf_ros.core.localizer import Localizer
+    from mpf_ros.ros.params import PARAMS, engine_config, fast_options
+    ref, _ = demo_stores
+    values = {p.name: p.default for p in PARAMS}
+    values.update(preset='robust', fast_candidates=8, fast_sample=16, fast_beam=4,
+                  fast_wide_candidates=48)
+    loc = Localizer(ref, engine_config(values), load_extractor=False, search='fast',
+                    fast_options=fast_options(values))
+    eng = loc.fast
+    assert (eng.candidates, eng._sample_size, eng.beam, eng.wide_candidates) == (8, 16, 4, 48)
+
+
 @pytest.mark.parametrize('bad', [{'search': 'fastest'}, {'fast_candidates': 0},
                                  {'fast_sample': -3}, {'fast_beam': 10 ** 7},
                                  {'fast_wide_candidates': 0}])

@@ -37,7 +37,7 @@ from mpf_ros.core.debug_view import compose, decode_thumbnail
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.store import TemplateStore
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
-from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, validate
+from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, fast_options, validate
 
 try:
     from mpf_ros_msgs.msg import Match
@@ -147,11 +147,7 @@ class LocalizerNode(LifecycleNode):
                             threads=int(values['cnn_threads']),
                             check_frame_aspect=bool(values['check_frame_aspect']),
                             search=values['search'],
-                            fast_options={'candidates': int(values['fast_candidates']),
-                                          'sample': int(values['fast_sample']),
-                                          'beam': int(values['fast_beam']),
-                                          'wide_candidates':
-                                              int(values['fast_wide_candidates'])})
+                            fast_options=fast_options(values))
             pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')

@@ -139,6 +139,13 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         accept_min_evidence=given('accept_min_evidence', float))
 
 
+def fast_options(values: Mapping[str, Any]) -> dict:
+    """The fast path's sizes (``core.fast.FastEngine`` keywords) from the node parameters."""
+    return {'candidates': int(values['fast_candidates']), 'sample': int(values['fast_sample']),
+            'beam': int(values['fast_beam']),
+            'wide_candidates': int(values['fast_wide_candidates'])}
+
+
 def validate(values: Mapping[str, Any]) -> None:
     """Check every parameter; raises ``ConfigError`` naming the bad one."""
     engine_config(values)
