@@ -454,12 +454,13 @@ class SparseColumn:
     """A column over all N templates held sparsely: ``values`` at the sorted template indices
     ``idx``, and ``fill`` at every other template (``-inf`` when ``idx`` covers the map)."""
 
-    __slots__ = ('idx', 'values', 'fill', 'n', '_seeds')
+    __slots__ = ('idx', 'values', 'fill', 'n', '_seeds', '_ratios')
 
     def __init__(self, idx: np.ndarray, values: np.ndarray, fill: float, n: int) -> None:
         self.idx, self.values, self.n = idx, values, int(n)
         self.fill = float(fill) if idx.shape[0] < n else -np.inf
         self._seeds = None
+        self._ratios: dict = {}  # ratio_at per (k, r): the window asks again every frame
 
     def seeds(self, log_eps: float) -> 'SparseColumn':
         """The templates whose emission can start a path above the jump level: within
@@ -514,11 +515,15 @@ class SparseColumn:
         return out
 
     def ratio_at(self, k: int, r: int) -> float:
-        """``hmm.ratio_at``."""
-        outside = self.max_outside(k, r)
-        if not np.isfinite(outside) or outside == 0.0:
-            return 1.0
-        return float(self.at(k) / outside)
+        """``hmm.ratio_at`` (a column's values do not change: computed once per (k, r))."""
+        key = (k, r)
+        got = self._ratios.get(key)
+        if got is None:
+            outside = self.max_outside(k, r)
+            got = 1.0 if not np.isfinite(outside) or outside == 0.0 else \
+                float(self.at(k) / outside)
+            self._ratios[key] = got
+        return got
 
 
 def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | None = None):
@@ -813,8 +818,8 @@ class FastEngine:
         self.sample = np.sort(block)
         others = np.concatenate([top, self._tracked, self._far, self._hubs])
         idx = np.unique(np.concatenate([self.sample, others]))
-        in_sample = np.isin(idx, self.sample)
-        pure = in_sample & ~np.isin(idx, others)
+        in_sample = _members(idx, self.sample)
+        pure = in_sample & ~_members(idx, others)
         return idx, in_sample, pure
 
     # -- observation -----------------------------------------------------------------------
@@ -953,7 +958,7 @@ class FastEngine:
         dist = self.rows.distances(q, idx)
         # templates scored for reasons that do not depend on this frame (the sample, the
         # hubs chosen before it): their distances are fair samples of their statistics
-        steady = in_sample | np.isin(idx, self._hubs)
+        steady = in_sample | _members(idx, self._hubs)
         obs = np.empty((len(self.methods), idx.shape[0]))
         far = []
         closeness = np.zeros(int(in_sample.sum()))
@@ -1068,6 +1073,16 @@ class FastEngine:
         steps = np.arange(-1, self.config.v_max + 1)
         nxt = (best[:, None] + steps[None, :]).ravel()
         self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
+
+
+def _members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``np.isin(idx, values)`` for a sorted, duplicate-free ``idx``: one binary search per
+    value instead of a sort of both (the active set is rebuilt every frame)."""
+    mask = np.zeros(idx.shape[0], bool)
+    if idx.shape[0] and values.shape[0]:
+        pos = np.minimum(np.searchsorted(idx, values), idx.shape[0] - 1)
+        mask[pos[idx[pos] == values]] = True
+    return mask
 
 
 def _top(scores, k: int) -> np.ndarray:
