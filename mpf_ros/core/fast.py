@@ -870,13 +870,13 @@ class FastEngine:
             # known every frame, so E_all[u] (u = c minus the frame's mean c) is exact; the
             # residual d - mu = beta u + e, with beta the slope of d on c over the sample
             # (pooled over the frames), leaves only E_all[e] to estimate from the visits
-            cs = coarse.numpy().astype(np.float64)
-            cmu = float(cs.mean())
+            cs = coarse.numpy()  # float32 (N,): read in place, no float64 copy of all N
+            cmu = float(cs.mean(dtype=np.float64))
             cv, ct = self._cv[i], self._cvt[i]
             cv[0] += cs
             ct[0] += cmu
-            cv[1, vis] += cs[vis] - cmu
-            x = cs[idx[in_sample]] - cmu
+            cv[1, vis] += cs[vis].astype(np.float64) - cmu
+            x = cs[idx[in_sample]].astype(np.float64) - cmu
             x -= x.mean()
             ct[1] += float(x @ (ds - mu))
             ct[2] += float(x @ x)
