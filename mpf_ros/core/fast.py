@@ -552,30 +552,42 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
         best_prev = float(prev.values[g_pos])
         jump = best_prev + log_eps
         jumps.append((int(prev.idx[g_pos]), jump))
-        live = prev.values > jump
-        a_idx, a_val = prev.idx[live], prev.values[live]
+        pv = prev.values
+        live = pv > jump
+        a_idx, a_val = prev.idx[live], pv[live]
+        # every live template's successors u = a + d with their candidate a's score + sc[d]
         succ = (a_idx[:, None] + steps[None, :]).ravel()
-        u = np.unique(np.concatenate([starts, succ[succ < n]]))
+        cand = (a_val[:, None] + sc[None, :]).ravel()
+        if succ.shape[0] and succ[-1] >= n:  # a_idx is sorted: only the map's end overflows
+            inside = succ < n
+            succ, cand = succ[inside], cand[inside]
+        # the sorted union of the starts and the successors (np.unique's work, in fewer
+        # steps: this loop runs S_max times a frame over a few templates each)
+        u = np.concatenate((starts, succ))
+        u.sort()
+        if u.shape[0] > 1:
+            first_of = np.empty(u.shape[0], bool)
+            first_of[0] = True
+            np.not_equal(u[1:], u[:-1], out=first_of[1:])
+            u = u[first_of]
         pos = np.searchsorted(col.idx, u)
         pos_c = np.minimum(pos, max(col.idx.shape[0] - 1, 0))
         listed = col.idx[pos_c] == u if col.idx.shape[0] else np.zeros(u.shape, bool)
         e = np.where(listed, col.values[pos_c], col.fill)
-        # every in-window predecessor u - d of every template u, looked up in one search
-        pred = (u[:, None] - steps[None, :]).ravel()
-        if a_idx.shape[0]:
-            p_c = np.minimum(np.searchsorted(a_idx, pred), a_idx.shape[0] - 1)
-            ok = (a_idx[p_c] == pred).reshape(u.shape[0], v_max + 1)
-            cand = np.where(ok, a_val[p_c].reshape(ok.shape), -np.inf) + sc[None, :]
-            local, found = cand.max(axis=1), ok.sum(axis=1)
+        # each template's best in-window live predecessor and how many there are: the
+        # successors scattered onto their place in u (every successor is in u)
+        local = np.full(u.shape[0], -np.inf)
+        if succ.shape[0]:
+            at = np.searchsorted(u, succ)
+            np.maximum.at(local, at, cand)
+            found = np.bincount(at, minlength=u.shape[0])
         else:
-            local = np.full(u.shape[0], -np.inf)
             found = np.zeros(u.shape[0], np.int64)
-        window = np.minimum(u, v_max) + 1  # predecessors that exist
         background = prev.fill if prev.n_fill > 0 else -np.inf
-        # a predecessor in the window that is not live is worth at most the jump: the
-        # jump below covers it
-        local = np.where(found < window, np.maximum(local, min(background, jump) + sc_best),
-                         local)
+        # a predecessor in the window (min(u, v_max) + 1 of them exist) that is not live is
+        # worth at most the jump: the jump below covers it
+        np.maximum(local, min(background, jump) + sc_best, out=local,
+                   where=found < np.minimum(u, v_max) + 1)
         values = e + np.maximum(local, jump)
         fill = col.fill + max(background + sc_best, jump)
         scores.append(SparseColumn(u, values, fill, n))
@@ -704,6 +716,7 @@ class FastEngine:
         # (CNN-D alone has none: its candidates are the sample and the live states)
         kinds = [m for m in ('cnn', 'hog', 'sad') if m in self.methods]
         self.coarse = [CoarseIndex(store, self.rows, m, coarse_dims) for m in kinds]
+        self._table = None  # the rankings' (k + 1, N) buffer (active_set)
         for m in store.descriptors:  # the passes above read the whole map once
             store.stored(m).release()
         rng = np.random.default_rng(seed)
@@ -796,13 +809,22 @@ class FastEngine:
         top = np.empty(0, np.int64)
         if scores:
             import torch
-            table = torch.stack(scores)  # (k, N)
-            if len(scores) > 1:
+            k = len(scores)
+            rows = k + 1 if k > 1 else k
+            if self._table is None or self._table.shape[0] != rows:
+                self._table = torch.empty((rows, self.n), dtype=scores[0].dtype)
+            table = self._table  # (k [+ 1], N), reused: no (k, N) temporaries a frame
+            for r, x in enumerate(scores):
+                table[r].copy_(x)
+            if k > 1:
                 # sum of the standardised similarities; the offsets do not change the
-                # ranking, and each scale comes from the sample's templates
-                at = table.index_select(1, torch_from(self.sample))
+                # ranking, and each scale comes from the sample's templates (row by row in
+                # place: a reduction over the first axis of (k, N) was 1 ms a frame)
+                at = table[:k].index_select(1, torch_from(self.sample))
                 w = 1.0 / (at.std(dim=1) + 1e-12)
-                table = torch.cat([table, (w[:, None] * table).sum(dim=0, keepdim=True)])
+                torch.mul(table[0], w[0], out=table[k])
+                for r in range(1, k):
+                    table[k].add_(table[r] * w[r])
             if per < table.shape[1]:
                 top = torch.topk(table, per, dim=1, sorted=False).indices.numpy().ravel()
             else:
