@@ -323,6 +323,31 @@ def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path):
     assert rep['per_minute'][0]['latency_ms']['p50'] is not None
 
 
+def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(ros_env,
+                                                                               tmp_path):
+    """``bench-node --map M --search fast``: the real node runs the fast path on a map written
+    as ``bench`` writes one, answers the stream, and the report gives the node process's own
+    RSS once the map is loaded and its peak (issue 10: peak RSS for the node)."""
+    env, _ = ros_env
+    import numpy as np
+    from mpf_ros.core.config import ExtractorConfig
+    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.tools.bench import write_synthetic_map
+    ex = FeatureExtractor(ExtractorConfig())
+    write_synthetic_map(tmp_path / 'map', 300, ex.config, ex, 'compact',
+                        np.random.default_rng(0))
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'bench-node', '--map',
+                          str(tmp_path / 'map'), '--search', 'fast', '--frames', '20', '--hz',
+                          '10', '--json', str(tmp_path / 'bn.json')],
+                         cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
+    rep = json.loads((tmp_path / 'bn.json').read_text())
+    assert rep['n_templates'] == 300 and rep['search'] == 'fast'
+    assert rep['frames_answered'] + rep['frames_dropped'] == 20 and rep['frames_answered'] > 0
+    assert 50 < rep['node_rss_mb_loaded'] <= rep['node_peak_rss_mb'] < 4000
+    assert 'peak' in out.stdout
+
+
 def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp_path,
                                                                      demo_route):
     """Issue 8's acceptance run: a bag with images and odometry written by another tool (rosbags
