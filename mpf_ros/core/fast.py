@@ -116,7 +116,8 @@ class _Rows:
                 self._hog_codes = np.empty((self.n, d), np.int8)
                 self._hog_scale = np.empty(self.n, np.float32)
                 for s, rows in held.chunks(chunk):
-                    unit = _unit_rows(rows.astype(np.float32)).astype(np.float32)
+                    unit = _unit_rows(rows.astype(np.float32, copy=False)).astype(
+                        np.float32, copy=False)
                     peak = np.abs(unit).max(axis=1)
                     scale = np.where(peak > 0, peak / 127.0, 1.0).astype(np.float32)
                     self._hog_codes[s:s + len(rows)] = np.rint(unit / scale[:, None]).astype(
@@ -299,7 +300,7 @@ class CoarseIndex:
         held = store.stored(method)
         for s in range(0, n, chunk):
             part = np.arange(s, min(n, s + chunk))
-            c = (feat(part).astype(np.float32) - mean32) @ self.axes
+            c = (feat(part).astype(np.float32, copy=False) - mean32) @ self.axes
             self.codes[s:s + len(part)] = c if self.euclid else _unit_rows(c)
             if (s // chunk) % 16 == 15:  # hand the map's pages back as the pass goes
                 held.release()
@@ -331,7 +332,8 @@ class CoarseIndex:
     def _features(self, idx: np.ndarray) -> np.ndarray:
         if self.method == 'cnn':
             return self._rows.cnn_rows(idx)
-        rows = self._store.stored(self.method).rows(idx).astype(np.float32)
+        # not modified below: a float32 map's rows need no copy
+        rows = self._store.stored(self.method).rows(idx).astype(np.float32, copy=False)
         if self.method == 'sad':
             return rows / 255.0
         return _unit_rows(rows)

@@ -44,8 +44,15 @@ def _standardise(x: np.ndarray, mean: np.ndarray, std: np.ndarray) -> np.ndarray
 
 
 def _unit_rows(x: np.ndarray) -> np.ndarray:
+    """Each row over its L2 norm; a row of norm 0 (or NaN) is all zeros. One division into a
+    new array, the rare bad rows zeroed in place (the map's passes at configure call it on
+    every template)."""
     norm = np.linalg.norm(x, axis=-1, keepdims=True)
-    return np.where(norm > 0, x / np.where(norm > 0, norm, 1.0), 0.0)
+    ok = norm > 0
+    out = x / np.where(ok, norm, 1.0)
+    if not ok.all():
+        out[~ok[..., 0]] = 0.0
+    return out
 
 
 class CNNMatcher:
