@@ -52,6 +52,8 @@ mpf_localizer:
     fast_beam: 128
     # Fast path, robust preset: templates taken from the coarse indices while the previous frame's confidence is below 0.5 (a lost robot is found again through them; 1..100000, at least fast_candidates are taken).
     fast_wide_candidates: 1024
+    # Fast path: folder where the index it builds from the map on configure (coarse indices, int8 rows) is kept, keyed by the map's checksums, and loaded from on the next configure with the same map (about 1-2 s instead of 17 s at 100 000 templates). 'default' = $XDG_CACHE_HOME/mpf_ros/fast_index (~/.cache/mpf_ros/fast_index); '' = no cache.
+    fast_index_cache: 'default'
     # Skip (and count as rejected) frames whose aspect ratio differs from the map's reference frames by more than 5 % (another camera, crop or rotation); any resolution at the same aspect is fine.
     check_frame_aspect: true
     # reliable | best_effort, for the image subscription.

@@ -250,3 +250,81 @@ def test_sparse_column_lookups():
     ks = np.arange(12)
     assert np.array_equal(col.at_many(ks), [col.at(int(k)) for k in ks])
     assert col.at_many(np.array([5, 9, 0])).tolist() == [-2.0, -3.0, -7.0]
+
+
+def _steps(eng, query, frames=60):
+    out = []
+    for i in range(frames):
+        r = eng.step({m: query.descriptors[m][i] for m in eng.methods})
+        out.append((r.template, r.quality, r.confidence, r.accepted))
+    return out
+
+
+def _same(a, b):
+    return all(x == y or (x != x and y != y) for u, v in zip(a, b) for x, y in zip(u, v))
+
+
+def test_fast_index_cache_gives_the_same_answers_and_survives_damage(tmp_path, demo_stores):
+    """The index a FastEngine derives from a map, cached by the map's checksums: a second
+    engine on the same map loads it instead of passing over the map, and answers frame by
+    frame as an engine without the cache; a damaged entry is refused by its checksum and
+    rebuilt; a changed map gets an entry of its own; a folder that cannot be written only
+    costs the cache."""
+    from mpf_ros.core import fast_cache
+    ref, query = demo_stores
+    ref.save(tmp_path / 'map.npz')
+    store = TemplateStore.load(tmp_path / 'map.npz')
+    assert len(store.content_id) == 64 and ref.content_id == ''
+    cfg = engine_config_from_preset('robust')
+    sizes = dict(candidates=16, sample=24, beam=4)
+    cache = tmp_path / 'cache'
+    plain = _steps(FastEngine(store, cfg, **sizes), query)
+    first = FastEngine(store, cfg, cache_dir=cache, **sizes)
+    assert first.cache_status.startswith('built') and 'cached in' in first.cache_status
+    entries = [p for p in cache.iterdir() if not p.name.startswith('.')]
+    assert len(entries) == 1 and (entries[0] / 'manifest.json').is_file()
+    second = FastEngine(store, cfg, cache_dir=cache, **sizes)
+    assert second.cache_status.startswith('loaded')
+    assert _same(_steps(first, query), plain) and _same(_steps(second, query), plain)
+    # damage one array of the entry: refused by its checksum, rebuilt, rewritten
+    victim = next(entries[0].glob('coarse.*.codes.npy'))
+    data = bytearray(victim.read_bytes())
+    data[-5] ^= 0xFF
+    victim.write_bytes(bytes(data))
+    third = FastEngine(store, cfg, cache_dir=cache, **sizes)
+    assert 'ignored' in third.cache_status and 'checksum' in third.cache_status
+    assert 'cached in' in third.cache_status
+    assert _same(_steps(third, query), plain)
+    assert FastEngine(store, cfg, cache_dir=cache, **sizes).cache_status.startswith('loaded')
+    # a map changed in one template: its own entry, never the old one
+    changed = ref.subset(slice(None))
+    changed.descriptors['sad'][3] = 255 - changed.descriptors['sad'][3]
+    changed.save(tmp_path / 'changed.npz')
+    other = TemplateStore.load(tmp_path / 'changed.npz')
+    assert other.content_id != store.content_id
+    assert FastEngine(other, cfg, cache_dir=cache, **sizes).cache_status.startswith('built')
+    assert len([p for p in cache.iterdir() if not p.name.startswith('.')]) == 2
+    # a cache folder that cannot be made (a file is in the way): built, not cached, same
+    blocker = tmp_path / 'file'
+    blocker.write_text('x')
+    eng = FastEngine(store, cfg, cache_dir=blocker / 'sub', **sizes)
+    assert 'not cached' in eng.cache_status and _same(_steps(eng, query), plain)
+    # a map built in memory has no content id: never cached
+    assert 'not cached' in FastEngine(ref, cfg, cache_dir=cache, **sizes).cache_status
+    assert fast_cache.cache_key(ref, cfg.methods, 64) is None
+
+
+def test_fast_index_cache_node_parameter(tmp_path):
+    from mpf_ros.core.fast_cache import default_dir
+    from mpf_ros.ros.params import PARAMS, fast_options, validate
+    values = {p.name: p.default for p in PARAMS}
+    assert fast_options(values)['cache_dir'] == default_dir()
+    values['fast_index_cache'] = ''
+    assert fast_options(values)['cache_dir'] is None
+    values['fast_index_cache'] = str(tmp_path / 'c')
+    validate(values)
+    assert fast_options(values)['cache_dir'] == tmp_path / 'c'
+    (tmp_path / 'f').write_text('x')
+    values['fast_index_cache'] = str(tmp_path / 'f')
+    with pytest.raises(ConfigError, match='fast_index_cache'):
+        validate(values)

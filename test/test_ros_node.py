@@ -327,7 +327,8 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
                                                                                tmp_path):
     """``bench-node --map M --search fast``: the real node runs the fast path on a map written
     as ``bench`` writes one, answers the stream, and the report gives the node process's own
-    RSS once the map is loaded and its peak (issue 10: peak RSS for the node)."""
+    RSS once the map is loaded and its peak (issue 10: peak RSS for the node), and it
+    caches its fast-path index under its default ``fast_index_cache``."""
     env, _ = ros_env
     import numpy as np
     from mpf_ros.core.config import ExtractorConfig
@@ -336,6 +337,7 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
     ex = FeatureExtractor(ExtractorConfig())
     write_synthetic_map(tmp_path / 'map', 300, ex.config, ex, 'compact',
                         np.random.default_rng(0))
+    env = dict(env, XDG_CACHE_HOME=str(tmp_path / 'xdg'))  # the node's fast_index_cache
     out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'bench-node', '--map',
                           str(tmp_path / 'map'), '--search', 'fast', '--frames', '20', '--hz',
                           '10', '--json', str(tmp_path / 'bn.json')],
@@ -346,6 +348,9 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
     assert rep['frames_answered'] + rep['frames_dropped'] == 20 and rep['frames_answered'] > 0
     assert 50 < rep['node_rss_mb_loaded'] <= rep['node_peak_rss_mb'] < 4000
     assert 'peak' in out.stdout
+    # the node cached its fast-path index where its default fast_index_cache points
+    entries = list((tmp_path / 'xdg' / 'mpf_ros' / 'fast_index').glob('[0-9a-f]*'))
+    assert len(entries) == 1 and (entries[0] / 'manifest.json').is_file()
 
 
 def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp_path,

@@ -48,7 +48,10 @@ what it costs in accuracy.
 
 from __future__ import annotations
 
+import logging
 import math
+import time
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -61,6 +64,8 @@ from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.config import CODE_RULE_PRIORITY
+
+_log = logging.getLogger('mpf_ros')
 
 #: Default sizes of the fast path (per frame): what measured within 0.01 of the exact path on
 #: every development dataset (README, Fast path).
@@ -86,8 +91,11 @@ AUTO_FROM = 30000
 class _Rows:
     """Exact distances of one query to chosen rows of the map, per method."""
 
-    def __init__(self, store, methods, chunk: int = 1024) -> None:
+    def __init__(self, store, methods, chunk: int = 1024, state: dict | None = None) -> None:
+        """``state``: the arrays ``export()`` gave for the same map (``fast_cache``), used
+        instead of the passes over the map."""
         self.methods = methods
+        state = state or {}
         self.n = store.n_templates
         self._sad = self._hog = self._cnn = self._cnnd = None
         import torch
@@ -107,11 +115,17 @@ class _Rows:
                 b = np.arange(256)
                 self._hog_lut = (levels[b & 15].reshape(1, 256), levels[b >> 4].reshape(1, 256))
                 self._hog_held = held
-                norms = np.empty(self.n, np.float32)
-                for s, rows in held.chunks(chunk):
-                    norms[s:s + len(rows)] = np.linalg.norm(rows, axis=1)
-                self._hog_scale = (np.asarray(held.members['scale'], np.float32) /
-                                   np.where(norms > 0, norms, 1.0)).astype(np.float32)
+                if 'hog_scale' in state:
+                    self._hog_scale = state['hog_scale']
+                else:
+                    norms = np.empty(self.n, np.float32)
+                    for s, rows in held.chunks(chunk):
+                        norms[s:s + len(rows)] = np.linalg.norm(rows, axis=1)
+                    self._hog_scale = (np.asarray(held.members['scale'], np.float32) /
+                                       np.where(norms > 0, norms, 1.0)).astype(np.float32)
+            elif 'hog_codes' in state:
+                self._hog_codes, self._hog_scale = state['hog_codes'], state['hog_scale']
+                self._hog_t = torch.from_numpy(self._hog_codes)
             else:
                 self._hog_codes = np.empty((self.n, d), np.int8)
                 self._hog_scale = np.empty(self.n, np.float32)
@@ -127,6 +141,11 @@ class _Rows:
         if 'cnn' in methods:
             held = store.stored('cnn')
             dim = held.shape[1]
+            self._cnn = held
+        if 'cnn' in methods and 'cnn_codes' in state:
+            self._cnn_mean, self._cnn_std = state['cnn_mean'], state['cnn_std']
+            self._cnn_codes, self._cnn_scale = state['cnn_codes'], state['cnn_scale']
+        elif 'cnn' in methods:
             s1, s2 = np.zeros(dim), np.zeros(dim)
             for _, rows in held.chunks(chunk):
                 r = rows.astype(np.float64)
@@ -134,7 +153,6 @@ class _Rows:
                 s2 += (r * r).sum(axis=0)
             self._cnn_mean = s1 / self.n
             self._cnn_std = np.sqrt(np.maximum(s2 / self.n - self._cnn_mean ** 2, 0.0))
-            self._cnn = held
             # the standardised unit rows, as int8 with one scale a row (1 byte a value):
             # cosine within about 1e-3, and no per-frame standardisation of the rows
             self._cnn_codes = np.empty((self.n, dim), np.int8)
@@ -165,6 +183,18 @@ class _Rows:
                 self._cnnd_cells[s:s + len(r)] = r[:, :, 0] * w + r[:, :, 1]
             self._cnnd_offsets = (np.arange(channels, dtype=np.int32) * (h * w))[None, :]
         self.reset()
+
+    def export(self) -> dict[str, np.ndarray]:
+        """The arrays the passes over the map computed (``state`` of a later ``_Rows``)."""
+        out = {}
+        if 'hog' in self.methods:
+            out['hog_scale'] = self._hog_scale
+            if self._hog_lut is None:
+                out['hog_codes'] = self._hog_codes
+        if self._cnn is not None:
+            out.update(cnn_mean=self._cnn_mean, cnn_std=self._cnn_std,
+                       cnn_codes=self._cnn_codes, cnn_scale=self._cnn_scale)
+        return out
 
     def reset(self) -> None:
         if self._cnn is not None:
@@ -273,11 +303,21 @@ class CoarseIndex:
     templates: deterministic, and cheap for HOG's 6156 dimensions."""
 
     def __init__(self, store, rows: _Rows, method: str, dims: int = COARSE_DIMS,
-                 chunk: int = 4096, fit_rows: int = 4096) -> None:
+                 chunk: int = 4096, fit_rows: int = 4096, state: dict | None = None,
+                 keep_state: bool = False) -> None:
+        """``state``: what ``export()`` gave for the same map and sizes (``fast_cache``),
+        used instead of the fit and the pass over the map; ``keep_state``: keep the arrays
+        for ``export()``."""
         n = store.n_templates
         self.method = method
         self._rows = rows
         self._store = store
+        self.euclid = method == 'sad'
+        self._state = None
+        if state is not None:
+            self._from_arrays(n, state['mean'], state['axes'], state['codes'], state['scale'],
+                              state.get('half_sq'))
+            return
         feat = self._features
         take = np.unique(np.linspace(0, n - 1, min(n, fit_rows)).astype(np.int64))
         x = feat(take).astype(np.float64)
@@ -296,7 +336,6 @@ class CoarseIndex:
         mean32 = self.mean.astype(np.float32)
         # SAD is an L1 distance between raw grey levels: ranked by Euclidean distance in the
         # components (no per-row normalisation); HOG and the CNN by cosine
-        self.euclid = method == 'sad'
         held = store.stored(method)
         for s in range(0, n, chunk):
             part = np.arange(s, min(n, s + chunk))
@@ -305,29 +344,61 @@ class CoarseIndex:
             if (s // chunk) % 16 == 15:  # hand the map's pages back as the pass goes
                 held.release()
         held.release()
-        self._half_sq = None
+        half_sq = None
         if self.euclid:
-            import torch
-            self._half_sq = torch.from_numpy(
-                (0.5 * (self.codes.astype(np.float64) ** 2).sum(axis=1)).astype(np.float32))
+            half_sq = (0.5 * (self.codes.astype(np.float64) ** 2).sum(axis=1)).astype(
+                np.float32)
         import warnings
 
         import torch
-        self._torch = torch
         # the ranking reads (N, dims) values a frame: int8 rows (FBGEMM, one scale a row)
         # read 4x fewer bytes than float32, and the order of the top templates is the same
         # to within the candidates' margin
         peak = np.abs(self.codes).max(axis=1)
-        scale = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
+        scale = np.where(peak > 0, peak / 127.0, 1.0)
         with warnings.catch_warnings():
             warnings.simplefilter('ignore')  # quantised tensors are marked deprecated
-            w = torch.quantize_per_channel(torch.from_numpy(self.codes), scale,
+            w = torch.quantize_per_channel(torch.from_numpy(self.codes),
+                                           torch.from_numpy(scale).double(),
                                            torch.zeros(n, dtype=torch.long), 0, torch.qint8)
-            self._packed = torch.ops.quantized.linear_prepack(w, None)
+            codes = w.int_repr().numpy()
         del w
         self.codes = None  # the packed int8 copy is all the ranking needs
+        self._from_arrays(n, self.mean, self.axes, codes, scale, half_sq)
+        if keep_state:
+            self._state = {'mean': self.mean, 'axes': self.axes, 'codes': codes,
+                           'scale': scale}
+            if half_sq is not None:
+                self._state['half_sq'] = half_sq
+
+    def _from_arrays(self, n: int, mean, axes, codes, scale, half_sq) -> None:
+        """The ranking's state from its arrays: the int8 codes packed for FBGEMM (the same
+        quantised tensor the fit made, rebuilt from its values and scales)."""
+        import warnings
+
+        import torch
+        self._torch = torch
+        self.mean = np.asarray(mean, np.float64)
+        self.axes = np.ascontiguousarray(axes, dtype=np.float32)
+        self._half_sq = None if half_sq is None else torch.from_numpy(
+            np.ascontiguousarray(half_sq, dtype=np.float32))
+        with warnings.catch_warnings():
+            warnings.simplefilter('ignore')  # quantised tensors are marked deprecated
+            w = torch._make_per_channel_quantized_tensor(
+                torch.from_numpy(np.ascontiguousarray(codes, dtype=np.int8)),
+                torch.from_numpy(np.asarray(scale, np.float64)),
+                torch.zeros(n, dtype=torch.long), 0)
+            self._packed = torch.ops.quantized.linear_prepack(w, None)
+        del w
         self._n = n
         self._axes_t = torch.from_numpy(np.ascontiguousarray(self.axes.T))
+
+    def export(self) -> dict[str, np.ndarray]:
+        """The fitted arrays (``state`` of a later index on the same map); needs
+        ``keep_state``."""
+        if self._state is None:
+            raise RuntimeError('CoarseIndex.export needs keep_state=True')
+        return dict(self._state)
 
     def _features(self, idx: np.ndarray) -> np.ndarray:
         if self.method == 'cnn':
@@ -689,7 +760,12 @@ class FastEngine:
     def __init__(self, store, config: EngineConfig, candidates: int = CANDIDATES,
                  sample: int = SAMPLE, beam: int = BEAM, coarse_dims: int = COARSE_DIMS,
                  seed: int = 0, control_variate: bool = True,
-                 wide_candidates: int = WIDE_CANDIDATES) -> None:
+                 wide_candidates: int = WIDE_CANDIDATES,
+                 cache_dir: str | Path | None = None) -> None:
+        """``cache_dir``: a folder for the index this engine derives from the map
+        (``core/fast_cache.py``): loaded from there when an entry for this map and these sizes
+        exists, else built and written there; ``None``: built, not cached.
+        ``cache_status`` says what happened."""
         for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
                         ('coarse_dims', coarse_dims), ('wide_candidates', wide_candidates)):
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -711,13 +787,37 @@ class FastEngine:
         # the window model (paper preset) has no calibrated confidence to widen on
         self.wide_candidates = max(self.candidates, int(wide_candidates)) \
             if config.motion_model == 'speed' else self.candidates
-        self.rows = _Rows(store, self.methods)
+        t0 = time.perf_counter()
+        state, key = self._cached_state(store, cache_dir, coarse_dims)
+        self.rows = _Rows(store, self.methods, state=_part(state, 'rows.'))
         # one coarse index per descriptor the methods use (CNN-D shares the CNN's): each
         # method's own nearest templates are in the set, as its own best template is what
         # the fusion rule and the observation's range are taken from
         # (CNN-D alone has none: its candidates are the sample and the live states)
         kinds = [m for m in ('cnn', 'hog', 'sad') if m in self.methods]
-        self.coarse = [CoarseIndex(store, self.rows, m, coarse_dims) for m in kinds]
+        self.coarse = []
+        for m in kinds:
+            part = _part(state, f'coarse.{m}.')
+            if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
+                part = None
+            self.coarse.append(CoarseIndex(store, self.rows, m, coarse_dims, state=part,
+                                           keep_state=key is not None and state is None))
+        took = time.perf_counter() - t0
+        if key is not None and state is None:
+            arrays = {f'rows.{k}': v for k, v in self.rows.export().items()}
+            for c in self.coarse:
+                arrays.update({f'coarse.{c.method}.{k}': v for k, v in c.export().items()})
+                c._state = None
+            from mpf_ros.core import fast_cache
+            ok, why = fast_cache.save(cache_dir, key, arrays)
+            self.cache_status += (f'built in {took:.1f} s and cached in {cache_dir}/{key} '
+                                  f'({fast_cache.entry_bytes(cache_dir, key) / 1e6:.0f} MB)'
+                                  if ok else f'built in {took:.1f} s, not cached ({why})')
+        elif state is not None:
+            self.cache_status = f'loaded from {cache_dir}/{key} in {took:.1f} s'
+        else:
+            self.cache_status += f'built in {took:.1f} s'
+        _log.info('fast path index: %s', self.cache_status)
         self._table = None  # the rankings' (k + 1, N) buffer (active_set)
         for m in store.descriptors:  # the passes above read the whole map once
             store.stored(m).release()
@@ -772,6 +872,22 @@ class FastEngine:
             # means and of the regression's cross products (``_standardise``)
             self._cv = np.zeros((len(self.methods), 2, self.n))
             self._cvt = np.zeros((len(self.methods), 3))
+
+    def _cached_state(self, store, cache_dir, coarse_dims: int):
+        """``(arrays of a cache entry or None, the entry's key or None)``."""
+        self.cache_status = ''
+        if cache_dir is None:
+            return None, None
+        from mpf_ros.core import fast_cache
+        key = fast_cache.cache_key(store, self.methods, coarse_dims,
+                                   {'hog_int8_budget': HOG_INT8_BUDGET})
+        if key is None:
+            self.cache_status = 'not cached (a map built in memory, not loaded from a file); '
+            return None, None
+        state, why = fast_cache.load(cache_dir, key)
+        if state is None and why != 'no entry':
+            self.cache_status = f'cache entry {key} ignored ({why}); '
+        return state, key
 
     @property
     def frames_seen(self) -> int:
@@ -1097,6 +1213,13 @@ class FastEngine:
         steps = np.arange(-1, self.config.v_max + 1)
         nxt = (best[:, None] + steps[None, :]).ravel()
         self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
+
+
+def _part(state: dict | None, prefix: str) -> dict | None:
+    """The arrays of ``state`` under ``prefix`` (prefix removed), ``None`` without state."""
+    if state is None:
+        return None
+    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
 
 
 def _members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:

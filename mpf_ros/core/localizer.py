@@ -40,7 +40,8 @@ class Localizer:
     search : ``'exact'`` (every template every frame), ``'fast'`` (a candidate set per frame,
         ``core/fast.py``) or ``'auto'`` (fast from ``fast.AUTO_FROM`` templates on).
     fast_options : ``candidates``, ``sample``, ``beam``, ``coarse_dims``, ``wide_candidates``
-        (and ``control_variate``) of the fast path.
+        (and ``control_variate``) of the fast path, and ``cache_dir``, where it caches the
+        index it derives from the map (``core/fast_cache.py``; none by default).
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,

@@ -221,6 +221,10 @@ class TemplateStore:
     thumbnails: tuple[np.ndarray, np.ndarray] | None = None  # (jpeg bytes, offsets (N + 1,))
     codec: str = 'lossless'                     # how ``save`` stores the descriptors
     path: Path | None = None                    # the file it was loaded from, if any
+    # SHA-256 over the checksums of the members of the file it was loaded from ('' for a map
+    # built in memory); not an init field, so a store derived by dataclasses.replace (a
+    # subset, a merge) does not inherit it
+    content_id: str = field(default='', init=False)
 
     def stored(self, method: str) -> StoredDescriptors:
         """Method ``method``'s descriptors as stored, read by rows (``StoredDescriptors``)."""
@@ -519,6 +523,8 @@ class TemplateStore:
                 codec=kind, path=path)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
+        store.content_id = hashlib.sha256(json.dumps(
+            sorted((k, info['sha256']) for k, info in meta.items())).encode()).hexdigest()
         store.validate()
         return store
 

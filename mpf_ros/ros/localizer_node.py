@@ -183,6 +183,8 @@ class LocalizerNode(LifecycleNode):
                f'templates a frame)' if loc.fast is not None else '')
             + f', loaded in {time.perf_counter() - t0:.1f} s; accepting matches with '
             f'{loc.config.acceptance_rule()}')
+        if loc.fast is not None:
+            self.get_logger().info(f'fast path index: {loc.fast.cache_status}')
         cue = loc.view_cue()
         if cue.startswith('unavailable'):
             self.get_logger().warning(f'view-change motion cue {cue}')

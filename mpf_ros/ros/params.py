@@ -85,6 +85,11 @@ PARAMS: tuple[Param, ...] = (
     Param('fast_wide_candidates', 1024, 'Fast path, robust preset: templates taken from the '
           "coarse indices while the previous frame's confidence is below 0.5 (a lost robot is "
           'found again through them; 1..100000, at least fast_candidates are taken).'),
+    Param('fast_index_cache', 'default', 'Fast path: folder where the index it builds from '
+          'the map on configure (coarse indices, int8 rows) is kept, keyed by the map\'s '
+          'checksums, and loaded from on the next configure with the same map (about 1-2 s '
+          "instead of 17 s at 100 000 templates). 'default' = $XDG_CACHE_HOME/mpf_ros/"
+          "fast_index (~/.cache/mpf_ros/fast_index); '' = no cache."),
     Param('check_frame_aspect', True, "Skip (and count as rejected) frames whose aspect ratio "
           "differs from the map's reference frames by more than 5 % (another camera, crop or "
           'rotation); any resolution at the same aspect is fine.'),
@@ -143,7 +148,19 @@ def fast_options(values: Mapping[str, Any]) -> dict:
     """The fast path's sizes (``core.fast.FastEngine`` keywords) from the node parameters."""
     return {'candidates': int(values['fast_candidates']), 'sample': int(values['fast_sample']),
             'beam': int(values['fast_beam']),
-            'wide_candidates': int(values['fast_wide_candidates'])}
+            'wide_candidates': int(values['fast_wide_candidates']),
+            'cache_dir': fast_cache_dir(values['fast_index_cache'])}
+
+
+def fast_cache_dir(value: str):
+    """The ``fast_index_cache`` parameter as a folder (``None``: no cache)."""
+    from pathlib import Path
+
+    from mpf_ros.core.fast_cache import default_dir
+    value = str(value)
+    if value == '':
+        return None
+    return default_dir() if value == 'default' else Path(value).expanduser()
 
 
 def validate(values: Mapping[str, Any]) -> None:
@@ -157,6 +174,10 @@ def validate(values: Mapping[str, Any]) -> None:
     for key in ('fast_candidates', 'fast_sample', 'fast_beam', 'fast_wide_candidates'):
         if not 1 <= int(values[key]) <= 100000:
             raise ConfigError(f'{key}: expected 1..100000, got {values[key]}')
+    cache = fast_cache_dir(values['fast_index_cache'])
+    if cache is not None and cache.exists() and not cache.is_dir():
+        raise ConfigError(f'fast_index_cache: expected a folder (or \'default\', or \'\' for '
+                          f'no cache), got {str(values["fast_index_cache"])!r}, which is a file')
     if values['hog_storage'] not in ('int8', 'float32'):
         raise ConfigError(f"hog_storage: expected 'int8' or 'float32', got "
                           f"{values['hog_storage']!r}")
