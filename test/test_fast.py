@@ -328,3 +328,26 @@ def test_fast_index_cache_node_parameter(tmp_path):
     values['fast_index_cache'] = str(tmp_path / 'f')
     with pytest.raises(ConfigError, match='fast_index_cache'):
         validate(values)
+
+
+def test_fast_index_cache_keeps_the_most_recently_used_entries(tmp_path):
+    """A folder holds at most KEEP_ENTRIES entries, the most recently used (a load counts
+    as a use), and loses half-written ones a dead process left."""
+    import os
+    import time
+    from mpf_ros.core import fast_cache
+    folder = tmp_path / 'c'
+    a = {'x': np.arange(5)}
+    for i, key in enumerate(['k0', 'k1', 'k2']):
+        assert fast_cache.save(folder, key, a)[0]
+        os.utime(folder / key / 'manifest.json', (time.time() - 100 + i, time.time() - 100 + i))
+    assert fast_cache.load(folder, 'k0')[0] is not None  # k0 used now: the newest
+    stale = folder / '.k9.abc'
+    stale.mkdir()
+    old = time.time() - fast_cache.STALE_TMP_S - 10
+    os.utime(stale, (old, old))
+    assert fast_cache.save(folder, 'k3', a)[0]
+    left = sorted(p.name for p in folder.iterdir())
+    # k1, the least recently used of four, and the stale half-written folder are gone
+    assert fast_cache.KEEP_ENTRIES == 3 and left == ['k0', 'k2', 'k3']
+    assert np.array_equal(fast_cache.load(folder, 'k3')[0]['x'], a['x'])

@@ -26,6 +26,11 @@ import numpy as np
 
 #: Bump when what ``FastEngine`` derives from a map changes.
 CACHE_VERSION = 1
+#: Entries kept in a folder (the most recently used): an entry is about the size of its map,
+#: and a robot whose map is rebuilt now and then should not fill its disk with old ones.
+KEEP_ENTRIES = 3
+#: A half-written entry (a ``.key.*`` folder) older than this was left by a process that died.
+STALE_TMP_S = 3600.0
 
 
 def default_dir() -> Path:
@@ -67,6 +72,10 @@ def load(folder: Path, key: str) -> tuple[dict[str, np.ndarray] | None, str]:
             if _digest(a) != sha:
                 return None, f'{name} fails its checksum'
             out[name] = a
+        try:
+            os.utime(entry / 'manifest.json')  # used now: kept by ``prune``
+        except OSError:
+            pass
         return out, ''
     except Exception as err:  # noqa: BLE001 - any unreadable entry means: build again
         return None, f'unreadable ({type(err).__name__}: {err})'
@@ -89,11 +98,44 @@ def save(folder: Path, key: str, arrays: dict[str, np.ndarray]) -> tuple[bool, s
         if entry.exists():  # a damaged entry (load refused it): replaced
             shutil.rmtree(entry, ignore_errors=True)
         os.rename(tmp, entry)
+        prune(folder, keep_key=key)
         return True, ''
     except OSError as err:
         if tmp is not None:
             shutil.rmtree(tmp, ignore_errors=True)
         return False, f'{type(err).__name__}: {err}'
+
+
+def prune(folder: Path, keep: int = KEEP_ENTRIES, keep_key: str | None = None) -> list[str]:
+    """Remove all but the ``keep`` most recently used entries (never ``keep_key``) and
+    half-written ones older than ``STALE_TMP_S``; returns the names removed."""
+    import time
+    folder = Path(folder)
+    removed = []
+    try:
+        items = list(folder.iterdir())
+    except OSError:
+        return removed
+    entries = []
+    for p in items:
+        try:
+            if p.name.startswith('.'):
+                if p.is_dir() and time.time() - p.stat().st_mtime > STALE_TMP_S:
+                    shutil.rmtree(p, ignore_errors=True)
+                    removed.append(p.name)
+            elif p.is_dir() and (p / 'manifest.json').is_file():
+                entries.append(((p / 'manifest.json').stat().st_mtime, p))
+        except OSError:
+            continue
+    entries.sort(reverse=True)
+    kept = 0
+    for _, p in entries:
+        if p.name == keep_key or kept < keep:
+            kept += 1
+            continue
+        shutil.rmtree(p, ignore_errors=True)
+        removed.append(p.name)
+    return removed
 
 
 def entry_bytes(folder: Path, key: str) -> int:
