@@ -11,6 +11,7 @@ pair). A map changed in any byte has another key. An entry is written to a tempo
 and renamed into place (a reader never sees half of one); an entry that fails its checksums,
 is truncated or unreadable is ignored, the index is built again and the entry rewritten. A
 folder that cannot be written (read-only, full) only costs the build: the engine works the same.
+A folder keeps the ``KEEP_ENTRIES`` most recently used entries (each about its map's size).
 """
 
 from __future__ import annotations
