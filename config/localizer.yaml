@@ -60,6 +60,8 @@ mpf_localizer:
     qos_reliability: 'reliable'
     # History depth of the image subscription.
     qos_depth: 10
+    # Run extraction and matching as two stages on their own threads: the next frame's descriptors are extracted while the current one is matched (on a second core), which raises the frame rate the node keeps up with, not the latency of a frame (each still waits for its own extraction and matching). Frames stay in order; at most one extracted frame waits for the matcher.
+    pipeline: false
     # Frames waiting for processing; when full the oldest is dropped (and counted in /diagnostics).
     queue_size: 2
     # frame_id of the published template positions and poses.

@@ -113,7 +113,10 @@ def test_ament_layout_is_what_ros2_run_executes():
         assert os.access(prefix / 'lib' / 'mpf_ros' / tool, os.X_OK)
 
 
-def test_bag_replay_matches_offline_evaluate(ros_env, data):
+@pytest.mark.parametrize('pipeline', [False, True])
+def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline):
+    """Frame by frame what ``evaluate`` computes offline, with the node's one worker and with
+    its two-stage pipeline (extraction of the next frame beside matching of this one)."""
     env, node = ros_env
     from mpf_ros.ros.play import play
     offline = data / 'offline.json'
@@ -128,7 +131,7 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data):
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/test/image',
-                             'fusion': 'mpf', 'queue_size': 100})
+                             'fusion': 'mpf', 'queue_size': 100, 'pipeline': pipeline})
     try:
         client = LifecycleClient(node)
         assert client.wait(60), 'localizer services did not appear'

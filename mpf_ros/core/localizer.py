@@ -144,8 +144,10 @@ class Localizer:
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
         return result
 
-    def process(self, rgb: np.ndarray) -> MatchResult:
-        """One RGB frame ``(H, W, 3)`` uint8 -> its ``MatchResult``."""
+    def describe(self, rgb: np.ndarray) -> Descriptors:
+        """One RGB frame ``(H, W, 3)`` uint8 -> its descriptors (the frame checked against the
+        map's camera first). Independent of the matching state: a node may describe the
+        next frame while the current one is matched (``process_descriptors``)."""
         if self.extractor is None:
             self.load_extractor()
         if self.check_frame_aspect:
@@ -153,4 +155,8 @@ class Localizer:
         t0 = time.perf_counter()
         desc = self.extractor.extract(rgb)
         self.timing['extract_ms'] = (time.perf_counter() - t0) * 1000.0
-        return self.process_descriptors(desc)
+        return desc
+
+    def process(self, rgb: np.ndarray) -> MatchResult:
+        """One RGB frame ``(H, W, 3)`` uint8 -> its ``MatchResult``."""
+        return self.process_descriptors(self.describe(rgb))

@@ -68,6 +68,9 @@ class LocalizerNode(LifecycleNode):
         self._queue: collections.deque = collections.deque(maxlen=2)
         self._cv = threading.Condition()
         self._worker: threading.Thread | None = None
+        self._matcher: threading.Thread | None = None
+        self._pipelined = False
+        self._handoff: collections.deque = collections.deque()  # extracted, to be matched
         self._running = False
         self._reset_counters()
 
@@ -279,8 +282,14 @@ class LocalizerNode(LifecycleNode):
         self._localizer.reset()
         self._reset_counters()
         self._running = True
+        self._handoff.clear()
+        self._pipelined = bool(values['pipeline'])
         self._worker = threading.Thread(target=self._work, name='mpf_worker', daemon=True)
         self._worker.start()
+        if self._pipelined:
+            self._matcher = threading.Thread(target=self._match_work, name='mpf_matcher',
+                                             daemon=True)
+            self._matcher.start()
         self._sub = self._subscribe(msg_type, values['image_topic'], qos)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f'active: listening on {values["image_topic"]} '
@@ -310,8 +319,9 @@ class LocalizerNode(LifecycleNode):
     def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
         self._stop()
         with self._cv:  # frames received but not processed: never answered after a restart
-            discarded = len(self._queue)
+            discarded = len(self._queue) + len(self._handoff)
             self._queue.clear()
+            self._handoff.clear()
             self._dropped += discarded
         lost = f'{self._lost} lost' if self._lost_reported else 'lost: not reported by the rmw'
         failed = f', {self._failed} FAILED' if self._failed else ''
@@ -345,9 +355,11 @@ class LocalizerNode(LifecycleNode):
         with self._cv:
             self._running = False
             self._cv.notify_all()
-        if self._worker is not None:
-            self._worker.join(timeout=10.0)
-            self._worker = None
+        for name in ('_worker', '_matcher'):
+            thread = getattr(self, name)
+            if thread is not None:
+                thread.join(timeout=10.0)
+                setattr(self, name, None)
 
     def _release(self) -> None:
         for name in ('_match_pub', '_pos_pub', '_fix_pub', '_pose_pub', '_initial_pub',
@@ -393,12 +405,44 @@ class LocalizerNode(LifecycleNode):
                     return
                 msg, t_in = self._queue.popleft()
             try:
-                self._process(msg, t_in)
+                if not self._pipelined:
+                    self._process(msg, t_in)
+                    continue
+                item = self._extract(msg, t_in)
+                if item is None:
+                    continue
+                with self._cv:  # at most one extracted frame waits for the matcher
+                    while self._running and self._handoff:
+                        self._cv.wait(0.5)
+                    if not self._running:
+                        self._dropped += 1  # described, never matched: counted as dropped
+                        return
+                    self._handoff.append(item)
+                    self._cv.notify_all()
             except Exception as err:  # noqa: BLE001 - one bad frame must not stop the node
-                self._failed += 1
-                self.get_logger().error(f'frame failed (internal error, please report): '
-                                        f'{type(err).__name__}: {err} ({self._failed} so far)',
-                                        throttle_duration_sec=5.0)
+                self._count_failure(err)
+
+    def _match_work(self) -> None:
+        """The second stage (``pipeline``): match the extracted frames in their order."""
+        while True:
+            with self._cv:
+                while self._running and not self._handoff:
+                    self._cv.wait(0.5)
+                if not self._running:
+                    return
+                item = self._handoff.popleft()
+                self._cv.notify_all()
+            try:
+                self._finish(*item)
+            except Exception as err:  # noqa: BLE001 - one bad frame must not stop the node
+                self._count_failure(err)
+
+    def _count_failure(self, err: Exception) -> None:
+        with self._cv:
+            self._failed += 1
+        self.get_logger().error(f'frame failed (internal error, please report): '
+                                f'{type(err).__name__}: {err} ({self._failed} so far)',
+                                throttle_duration_sec=5.0)
 
     #: Seconds between two log lines about refusals of the same kind.
     REFUSAL_LOG_PERIOD = 5.0
@@ -424,17 +468,36 @@ class LocalizerNode(LifecycleNode):
             entry[2] += 1
 
     def _process(self, msg, t_in: float) -> None:
+        item = self._extract(msg, t_in)
+        if item is not None:
+            self._finish(*item)
+
+    def _extract(self, msg, t_in: float):
+        """Decode and describe one frame: ``(msg, t_in, rgb, descriptors)``, or ``None`` for a
+        refused frame (counted and logged)."""
         try:
             rgb = compressed_to_rgb(msg) if isinstance(msg, CompressedImage) else image_to_rgb(msg)
         except MPFError as err:
             self._refuse(err)
-            return
+            return None
+        loc = self._localizer
+        if loc is None:
+            return None
+        try:
+            desc = loc.describe(rgb)
+        except MPFError as err:  # e.g. a frame of another camera geometry than the map's
+            self._refuse(err)
+            return None
+        return msg, t_in, rgb, desc
+
+    def _finish(self, msg, t_in: float, rgb, desc) -> None:
+        """Match one described frame and publish what it gives."""
         loc, store = self._localizer, self._store
         if loc is None:
             return
         try:
-            result = loc.process(rgb)
-        except MPFError as err:  # e.g. a frame of another camera geometry than the map's
+            result = loc.process_descriptors(desc)
+        except MPFError as err:
             self._refuse(err)
             return
         out = Match()

@@ -95,6 +95,11 @@ PARAMS: tuple[Param, ...] = (
           'rotation); any resolution at the same aspect is fine.'),
     Param('qos_reliability', 'reliable', 'reliable | best_effort, for the image subscription.'),
     Param('qos_depth', 10, 'History depth of the image subscription.'),
+    Param('pipeline', False, 'Run extraction and matching as two stages on their own threads: '
+          "the next frame's descriptors are extracted while the current one is matched (on a "
+          'second core), which raises the frame rate the node keeps up with, not the latency '
+          'of a frame (each still waits for its own extraction and matching). Frames stay in '
+          'order; at most one extracted frame waits for the matcher.'),
     Param('queue_size', 2, 'Frames waiting for processing; when full the oldest is dropped '
           '(and counted in /diagnostics).'),
     Param('map_frame', 'map', 'frame_id of the published template positions and poses.'),

@@ -96,6 +96,8 @@ def _measure(args, map_path: Path, n: int) -> int:
               'queue_size': args.queue_size}
     if args.search:
         params['search'] = args.search
+    if args.pipeline:
+        params['pipeline'] = True
     proc = start_localizer(params, stdout=subprocess.DEVNULL)
     rss_loaded = peak = float('nan')
     lat, diags = [], []
@@ -141,7 +143,8 @@ def _measure(args, map_path: Path, n: int) -> int:
            'dds_profile': os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', ''),
            'search': args.search or 'auto (the node default)',
            'map': str(args.map) if args.map is not None else f'synthetic, {args.map_codec}',
-           'node_rss_mb_loaded': rss_loaded, 'node_peak_rss_mb': peak}
+           'node_rss_mb_loaded': rss_loaded, 'node_peak_rss_mb': peak,
+           'pipeline': bool(args.pipeline)}
     print(f'{args.frames} frames 640x480 rgb8 at {args.hz:g} Hz, map N={n}: '
           f'{len(lat)} answered ({out["frames_dropped"]} dropped by design, queue '
           f'{args.queue_size}); stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
@@ -158,6 +161,8 @@ def add_arguments(p) -> None:
     p.add_argument('--map', type=Path, help='an existing map to run on instead (--n is ignored)')
     p.add_argument('--map-codec', choices=['compact', 'lossless'], default='compact',
                    help='how the synthetic map is stored (build-map --codec; default compact)')
+    p.add_argument('--pipeline', action='store_true',
+                   help="the node's pipeline parameter: extraction and matching as two stages")
     p.add_argument('--search', choices=['exact', 'fast', 'auto'],
                    help="the node's search parameter (default: the node's own, auto)")
     p.add_argument('--hz', type=float, default=20.0)
