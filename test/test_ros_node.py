@@ -307,13 +307,15 @@ def test_fuzzed_messages_through_the_node(ros_env, tmp_path):
     assert ros['refusal_kinds'] >= 10 and ros['refusal_kinds_not_logged'] == []
 
 
-def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path):
+@pytest.mark.parametrize('pipeline', [False, True])
+def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path, pipeline):
     """The 30-second soak: a 20 Hz stream while the node is deactivated/activated and swapped
-    between two maps every 3 s; every processed frame answered, none from the old map."""
+    between two maps every 3 s; every processed frame answered, none from the old map (also
+    with the two-stage pipeline, whose second thread must stop and restart with the node)."""
     env, _ = ros_env
     out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'soak', '--minutes', '0.5',
                           '--cycle-seconds', '3', '--methods', 'sad,hog', '--json',
-                          str(tmp_path / 'soak.json')],
+                          str(tmp_path / 'soak.json')] + (['--pipeline'] if pipeline else []),
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=240)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-3000:]
     rep = json.loads((tmp_path / 'soak.json').read_text())

@@ -133,7 +133,7 @@ def _percentiles(values) -> dict:
 def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
          methods: tuple[str, ...] = ('sad', 'hog', 'cnn', 'cnnd'), preset: str = 'robust',
          bag: Path | None = None, topic: str | None = None, map_a: Path | None = None,
-         map_b: Path | None = None, progress=print) -> dict:
+         map_b: Path | None = None, progress=print, pipeline: bool = False) -> dict:
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     from mpf_ros_msgs.msg import Match
 
@@ -159,7 +159,8 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
     with Reader(Path(bag)) as reader:  # the bag's image topic (refused clearly if ambiguous)
         topic = image_connections(reader, topic)[0].topic
     proc = start_localizer({'map_path': maps['A'], 'image_topic': topic,
-                            'methods': ','.join(methods), 'preset': preset, 'queue_size': 2},
+                            'methods': ','.join(methods), 'preset': preset, 'queue_size': 2,
+                            'pipeline': bool(pipeline)},
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     reader = threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, '')),
@@ -362,6 +363,8 @@ def add_arguments(p) -> None:
     p.add_argument('--map', type=Path, help='first map (with --bag)')
     p.add_argument('--map2', type=Path, help='second map, swapped in every other cycle')
     p.add_argument('--json', type=Path, help='write the report here')
+    p.add_argument('--pipeline', action='store_true',
+                   help="the node's pipeline parameter (extraction and matching as two stages)")
 
 
 def main(args) -> int:
@@ -381,7 +384,7 @@ def main(args) -> int:
     if any(x is not None for x in own) and not all(x is not None for x in own):
         raise ConfigError('--bag, --map and --map2 go together (or none: the demo route)')
     report = soak(args.minutes, args.hz, args.cycle_seconds, methods, args.preset, args.bag,
-                  args.topic, args.map, args.map2)
+                  args.topic, args.map, args.map2, pipeline=args.pipeline)
     t = report['total']
     print(f'summary: {report["minutes"]} min at {report["hz"]} Hz, {report["lifecycle_cycles"]} '
           f'lifecycle cycles ({report["map_swaps"]} map swaps), frames in {t["in"]} answered '
