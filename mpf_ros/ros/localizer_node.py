@@ -394,7 +394,7 @@ class LocalizerNode(LifecycleNode):
             if len(self._queue) == self._queue.maxlen:
                 self._dropped += 1  # deque drops the oldest on append
             self._queue.append((msg, time.monotonic()))
-            self._cv.notify()
+            self._cv.notify_all()  # the worker, not the matcher, waits for the queue
 
     def _work(self) -> None:
         while True:
