@@ -396,14 +396,24 @@ class LocalizerNode(LifecycleNode):
             self._queue.append((msg, time.monotonic()))
             self._cv.notify_all()  # the worker, not the matcher, waits for the queue
 
+    def _take(self, items: collections.deque):
+        """The oldest of ``items`` once there is one (waiting on the condition), ``None`` once
+        the node stops; wakes the other waiters (the pipeline's stages wait on each other)."""
+        with self._cv:
+            while self._running and not items:
+                self._cv.wait(0.5)
+            if not self._running:
+                return None
+            item = items.popleft()
+            self._cv.notify_all()
+            return item
+
     def _work(self) -> None:
         while True:
-            with self._cv:
-                while self._running and not self._queue:
-                    self._cv.wait(0.5)
-                if not self._running:
-                    return
-                msg, t_in = self._queue.popleft()
+            taken = self._take(self._queue)
+            if taken is None:
+                return
+            msg, t_in = taken
             try:
                 if not self._pipelined:
                     self._process(msg, t_in)
@@ -425,13 +435,9 @@ class LocalizerNode(LifecycleNode):
     def _match_work(self) -> None:
         """The second stage (``pipeline``): match the extracted frames in their order."""
         while True:
-            with self._cv:
-                while self._running and not self._handoff:
-                    self._cv.wait(0.5)
-                if not self._running:
-                    return
-                item = self._handoff.popleft()
-                self._cv.notify_all()
+            item = self._take(self._handoff)
+            if item is None:
+                return
             try:
                 self._finish(*item)
             except Exception as err:  # noqa: BLE001 - one bad frame must not stop the node
