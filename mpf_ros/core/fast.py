@@ -394,11 +394,12 @@ class CoarseIndex:
         self._axes_t = torch.from_numpy(np.ascontiguousarray(self.axes.T))
 
     def export(self) -> dict[str, np.ndarray]:
-        """The fitted arrays (``state`` of a later index on the same map); needs
-        ``keep_state``."""
+        """The fitted arrays (``state`` of a later index on the same map), once: the index
+        stops holding them (needs ``keep_state``)."""
         if self._state is None:
-            raise RuntimeError('CoarseIndex.export needs keep_state=True')
-        return dict(self._state)
+            raise RuntimeError('CoarseIndex.export needs keep_state=True (and gives it once)')
+        state, self._state = self._state, None
+        return state
 
     def _features(self, idx: np.ndarray) -> np.ndarray:
         if self.method == 'cnn':
@@ -807,7 +808,6 @@ class FastEngine:
             arrays = {f'rows.{k}': v for k, v in self.rows.export().items()}
             for c in self.coarse:
                 arrays.update({f'coarse.{c.method}.{k}': v for k, v in c.export().items()})
-                c._state = None
             from mpf_ros.core import fast_cache
             ok, why = fast_cache.save(cache_dir, key, arrays)
             self.cache_status += (f'built in {took:.1f} s and cached in {cache_dir}/{key} '

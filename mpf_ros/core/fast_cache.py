@@ -25,6 +25,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mpf_ros.core.store import _sha
+
 #: Bump when what ``FastEngine`` derives from a map changes.
 CACHE_VERSION = 1
 #: Entries kept in a folder (the most recently used): an entry is about the size of its map,
@@ -53,10 +55,6 @@ def cache_key(store, methods, coarse_dims: int, extra: dict | None = None) -> st
     return hashlib.sha256(json.dumps(parts, sort_keys=True).encode()).hexdigest()[:40]
 
 
-def _digest(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).data).hexdigest()
-
-
 def load(folder: Path, key: str) -> tuple[dict[str, np.ndarray] | None, str]:
     """``(arrays, why)``: the entry's arrays, or ``None`` and why there is none (missing,
     corrupted, unreadable)."""
@@ -70,7 +68,7 @@ def load(folder: Path, key: str) -> tuple[dict[str, np.ndarray] | None, str]:
         out = {}
         for name, sha in manifest['arrays'].items():
             a = np.load(entry / f'{name}.npy', allow_pickle=False)
-            if _digest(a) != sha:
+            if _sha(a) != sha:
                 return None, f'{name} fails its checksum'
             out[name] = a
         try:
@@ -93,7 +91,7 @@ def save(folder: Path, key: str, arrays: dict[str, np.ndarray]) -> tuple[bool, s
         for name, a in arrays.items():
             a = np.ascontiguousarray(a)
             np.save(tmp / f'{name}.npy', a, allow_pickle=False)
-            manifest['arrays'][name] = _digest(a)
+            manifest['arrays'][name] = _sha(a)
         (tmp / 'manifest.json').write_text(json.dumps(manifest))
         entry = folder / key
         if entry.exists():  # a damaged entry (load refused it): replaced

@@ -169,7 +169,8 @@ def build_time() -> float:
 
 
 def _sha(a: np.ndarray) -> str:
-    return hashlib.sha256(np.ascontiguousarray(a).tobytes()).hexdigest()
+    """SHA-256 of an array's bytes in C order (hashed through its buffer: no copy)."""
+    return hashlib.sha256(np.ascontiguousarray(a).data).hexdigest()
 
 
 class DescriptorMap(Mapping):
