@@ -36,6 +36,8 @@ mpf_localizer:
     accept_confidence: -1.0
     # A match is accepted only once the traverse (since the start or a reset) holds this many frames of evidence (a frame counts min(1, view change) with view_evidence): over its first few frames a wrong place can match them all. 0 = from the first match. -1 = the preset's (robust 10, paper 0). (changeable at run time)
     accept_min_evidence: -1.0
+    # on | off (or true | false). 'on' accepts only a match that continues the previous frame's match at the path's speed, to within one template: a frame at which the estimate jumped is published, not yet accepted. '' = the preset's (robust on, paper off). (changeable at run time)
+    accept_continuity: ''
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
     # Threads of the CNN forward pass. 1 (default) leaves the other cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; 0 = torch default (all cores).

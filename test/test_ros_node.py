@@ -223,6 +223,9 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
         ok, reason = client.set_parameter('accept_min_evidence', -5.0)
         assert not ok and 'accept_min_evidence' in reason
         assert client.set_parameter('accept_min_evidence', 4.0) == (True, '')
+        ok, reason = client.set_parameter('accept_continuity', 'maybe')
+        assert not ok and "accept_continuity: expected 'on', 'off'" in reason
+        assert client.set_parameter('accept_continuity', 'on') == (True, '')
         assert proc.poll() is None and client.state() == 'inactive'
     finally:
         client.close()
@@ -230,6 +233,8 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
     assert 'configure failed' in out and 'v_max: expected 1..1000' in out
     assert 'accepting matches with quality <= 0.5' in out
     assert 'accepting matches with quality <= 0.5 from 4 frames of evidence on' in out
+    assert ('accepting matches with quality <= 0.5 from 4 frames of evidence on, continuing '
+            'the previous match') in out
 
 
 def test_bad_frames_are_skipped_and_counted(ros_env, data):

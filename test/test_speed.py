@@ -81,6 +81,34 @@ def test_a_kidnapped_robot_is_relocalised():
     assert np.mean([r.accepted for r in res[70:]]) >= 0.5
 
 
+def test_a_match_that_jumps_is_published_but_not_accepted():
+    """accept_continuity: the frame at which the estimate jumps (here the kidnapped robot's
+    new place) is not accepted, whatever its confidence; matches and confidences are the same
+    either way, and a match that continues the previous one at the path's speed is accepted."""
+    from mpf_ros.core.engine import continues
+    assert continues(10, 11, 1.0) and continues(10, 12, 1.0) and continues(10, 10, 0.5)
+    assert continues(10, 13, 3.0) and continues(10, 12, 3.0) and continues(10, 10, 0.0)
+    assert not continues(10, 13, 1.0) and not continues(10, 9, 1.0)
+    assert not continues(None, 10, 1.0) and not continues(10, 10, float('nan'))
+    n = 400
+    pos = np.r_[50 + np.arange(40), 300 + np.arange(40)]  # teleported at frame 40
+    frames = route_distances(pos, n, seed=3)
+    # any confidence passes, so what holds a frame back is the continuity alone
+    on = run(engine_config_from_preset('robust', accept_confidence=0.0), frames, n)
+    off = run(engine_config_from_preset('robust', accept_confidence=0.0,
+                                        accept_continuity=False), frames, n)
+    assert [(r.template, r.confidence) for r in on] == [(r.template, r.confidence) for r in off]
+    jumps = [i for i, r in enumerate(on) if r.localized and not r.continues]
+    assert jumps and any(40 <= i <= 45 for i in jumps)  # the estimate reaching the new place
+    assert all(not on[i].accepted and (off[i].accepted or off[i].frame < 10) for i in jumps)
+    assert all(a.accepted == (b.accepted and a.continues) for a, b in zip(on, off))
+    assert on[4].localized and not on[4].continues  # the first match continues nothing
+    assert engine_config_from_preset('robust').accept_continuity
+    assert not engine_config_from_preset('paper').accept_continuity
+    with pytest.raises(ConfigError, match='accept_continuity: expected true or false'):
+        engine_config_from_preset('robust', accept_continuity='yes')
+
+
 def test_confidence_is_a_probability_and_low_for_a_look_alike():
     n = 300
     pos = 40 + np.arange(50)
@@ -185,6 +213,13 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     assert engine_config(values).accept_min_evidence == 10.0
     values['accept_min_evidence'] = 0.0
     assert engine_config(values).accept_min_evidence == 0.0
+    values['accept_continuity'] = 'maybe'
+    with pytest.raises(ConfigError, match="accept_continuity: expected 'on', 'off'"):
+        validate(values)
+    values['accept_continuity'] = ''                     # the robust preset's
+    assert engine_config(values).accept_continuity is True
+    values['accept_continuity'] = 'off'
+    assert engine_config(values).accept_continuity is False
 
 
 def test_profiles_are_deterministic_and_mix_speeds():
@@ -315,7 +350,9 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
     doubt[0], doubt[5:] = 0.0, -2.0
     finals = [(i, 0, 1.0, sure) for i in range(50)] + [(50, 0, 1.0, doubt)]
     correct = np.array([True] * 50 + [False])
-    collected = {(name, 'forward', 'stride 1'): (finals, correct, 51) for name in ('a', 'b')}
+    cont = np.ones(51, bool)
+    collected = {(name, 'forward', 'stride 1'): (finals, correct, 51, cont)
+                 for name in ('a', 'b')}
     args = argparse.Namespace(temperatures='0.2,0.25,0.3,0.35,0.4')
     out = calibrate(collected, args)
     for fold in ('a', 'b', '(all)'):
@@ -324,6 +361,11 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
     held = out['folds']['a']['held_out']['forward / stride 1']
     assert held['wrong'] == 0 and held['n_accepted'] == 50
     assert '0.35' in capsys.readouterr().out
+    # the robust preset accepts only a match that continues the previous one: a wrong match
+    # that jumped is never accepted, so the smallest temperature keeps every run precise
+    jumped = {k: (f, c, p, np.r_[np.ones(50, bool), False])
+              for k, (f, c, p, _) in collected.items()}
+    assert calibrate(jumped, args)['folds']['(all)']['temperature'] == 0.2
     # no temperature of the grid is enough: the most cautious one
     assert precision_rule({'r': {0.2: (0.0, 0.5), 0.3: (0.0, 0.9)}}, [0.2, 0.3], 0.99) == 0.3
 
@@ -428,7 +470,7 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
     assert engine_config_from_preset('paper').accept_min_evidence == 0.0
     # what the node's configure log and the demo print
     assert engine_config_from_preset('robust').acceptance_rule() == \
-        'confidence >= 0.99 from 10 frames of evidence on'
+        'confidence >= 0.99 from 10 frames of evidence on, continuing the previous match'
     assert engine_config_from_preset('paper').acceptance_rule() == 'quality <= 0.1'
     assert all(seen >= 10.0 for r, seen in gated if r.accepted)
     early = [i for i, (r, seen) in enumerate(free) if r.accepted and seen < 10.0]

@@ -227,6 +227,7 @@ class EngineConfig:
     accept_on: str = 'quality'
     accept_confidence: float = 0.99
     accept_min_evidence: float = 0.0
+    accept_continuity: bool = False
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -267,7 +268,10 @@ class EngineConfig:
     the traverse (since the start or a reset) holds that many frames of evidence (each frame
     counts 1, or ``min(1, view change)`` with ``view_evidence``): a posterior over the first
     few frames can single out a wrong place that happened to match them all (robust: 10,
-    half the memory's ``s_max``)."""
+    half the memory's ``s_max``); with ``accept_continuity`` a match is accepted only when it
+    continues the previous frame's match at the newest state's speed, to within one template
+    (``engine.continues``): a frame at which the estimate jumped (a revision of where the
+    robot is, or a speed change the path has just taken) is published but not yet accepted."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -324,6 +328,8 @@ class EngineConfig:
             (0.0 <= self.accept_confidence <= 1.0, 'accept_confidence: expected 0 .. 1'),
             (0.0 <= self.accept_min_evidence <= 1e6,
              'accept_min_evidence: expected frames 0 .. 1e6'),
+            (isinstance(self.accept_continuity, bool),
+             'accept_continuity: expected true or false'),
         ]
         for ok, msg in checks:
             if not ok:
@@ -335,6 +341,8 @@ class EngineConfig:
             else f'quality <= {self.accept_threshold:g}'
         if self.accept_min_evidence > 0:
             rule += f' from {self.accept_min_evidence:g} frames of evidence on'
+        if self.accept_continuity:
+            rule += ', continuing the previous match'
         return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':
@@ -371,6 +379,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # ... and only once the traverse holds half a memory (s_max / 2 frames) of evidence:
         # over its first few frames a wrong place can match them all (README, issue 7)
         'accept_min_evidence': 10.0,
+        # ... and only a match that continues the previous frame's at the path's speed (+-1
+        # template): a frame at which the estimate jumped is a revision not yet confirmed
+        'accept_continuity': True,
     },
     # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
     # penalty around reference_speed, accepted on the quality (kept for comparison)

@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
 
+import math
+
 import numpy as np
 
 from mpf_ros.core.config import EngineConfig
@@ -53,6 +55,9 @@ class MatchResult:
     vote_weights : per method, the fraction of the tau frames of the sequence whose emission
         used that method (1.0 everywhere without fusion; MPF drops one method per frame).
     path : the Viterbi path over the sequence, oldest first.
+    continues : the match continues the previous frame's match at ``speed``, to within one
+        template (``continues``); False for the first match after a start, a reset or a frame
+        that was not localized. With ``accept_continuity`` only such a match is accepted.
     """
 
     frame: int
@@ -65,6 +70,7 @@ class MatchResult:
     path: tuple[int, ...] = ()
     confidence: float = float('nan')
     speed: float = float('nan')
+    continues: bool = False
 
     @property
     def localized(self) -> bool:
@@ -154,6 +160,7 @@ class MPFEngine:
         self._count = 0
         self._frame = -1
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
+        self._previous = None  # the previous frame's match (accept_continuity)
         m = len(self.methods)
         self._ts_n = 0
         self._ts_mean = np.zeros((m, self.n))
@@ -240,6 +247,7 @@ class MPFEngine:
                           ceiling=self._ceiling))
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
+            self._previous = None
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         scores = em = None
@@ -270,8 +278,9 @@ class MPFEngine:
         quality, evidence = discounted(cfg, path, quality)
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, evidence)
+        previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed, self._evidence_seen)
+                                self._keep[order[start:]], speed, self._evidence_seen, previous)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of
@@ -320,23 +329,38 @@ def discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
     return quality, evidence
 
 
+def continues(previous: int | None, match: int, speed: float) -> bool:
+    """Whether ``match`` continues the previous frame's match ``previous`` (None: there was
+    none) at ``speed`` templates per frame, to within one template: the model's own jitter of
+    one step. A frame at which the estimate moved otherwise is a revision of where the robot
+    is (or the first frame of a speed change) that no later frame has confirmed yet."""
+    if previous is None or not math.isfinite(speed):
+        return False
+    return abs((match - previous) - speed) <= 1.0
+
+
 def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
                      confidence: float, path, keep: np.ndarray, speed: float,
-                     evidence_seen: float = float('inf')) -> MatchResult:
+                     evidence_seen: float = float('inf'),
+                     previous: int | None = None) -> MatchResult:
     """A localized ``MatchResult``: acceptance by the configured rule (and not before
-    ``accept_min_evidence`` frames of evidence, ``evidence_seen``), vote weights from the
-    sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike)."""
+    ``accept_min_evidence`` frames of evidence, ``evidence_seen``; with ``accept_continuity``
+    only when the match continues ``previous``, the previous frame's match), vote weights
+    from the sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike)."""
     kept = keep.mean(axis=0)
     if cfg.fusion == 'weighted':
         kept = kept / len(cfg.methods)
     accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
         else quality <= cfg.accept_threshold
     accepted = accepted and evidence_seen >= cfg.accept_min_evidence
+    cont = continues(previous, match, speed)
+    accepted = accepted and (cont or not cfg.accept_continuity)
     return MatchResult(
         frame=frame, status=LOCALIZED, template=match, quality=quality,
         accepted=bool(accepted), sequence_length=len(path),
         vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
-        path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed))
+        path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed),
+        continues=cont)
 
 
 def evidence_share(path, c: float) -> float:

@@ -700,6 +700,7 @@ class _SparseWindow:
         self._frame = -1
         self.evidence_seen = 0.0  # frames since the reset (the window model counts 1 each)
         self.final = None
+        self.previous = None  # the previous frame's match (accept_continuity)
 
     def sequence_start(self, col_quality: np.ndarray) -> int:
         return MPFEngine.sequence_start(self, col_quality)
@@ -714,6 +715,7 @@ class _SparseWindow:
         self._col_quality[slot] = col.ratio_at(col.argmax(), cfg.r_window)
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
+            self.previous = None
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         start = self.sequence_start(self._col_quality[order])
@@ -733,8 +735,9 @@ class _SparseWindow:
         quality, evidence = discounted(cfg, path, quality)
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, evidence)
+        previous, self.previous = self.previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed, self.evidence_seen)
+                                self._keep[order[start:]], speed, self.evidence_seen, previous)
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
@@ -848,6 +851,7 @@ class FastEngine:
         self._frame = -1
         self._count = 0
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
+        self._previous = None  # the previous frame's match (accept_continuity)
         self.rows.reset()
         self._tracked = np.empty(0, np.int64)
         self._far = np.empty(0, np.int64)
@@ -1144,6 +1148,7 @@ class FastEngine:
         final = cur.max(axis=0)
         self._track(idx, final)
         if self._count < cfg.s_min:
+            self._previous = None
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
@@ -1153,8 +1158,9 @@ class FastEngine:
         quality, evidence = discounted(cfg, path, quality)
         confidence = self._last_confidence = self._confidence(final, idx, pure, pos, evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order], speeds[-1], self._evidence_seen)
+                                self._keep[order], speeds[-1], self._evidence_seen, previous)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the

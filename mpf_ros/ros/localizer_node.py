@@ -125,13 +125,14 @@ class LocalizerNode(LifecycleNode):
         except (MPFError, ValueError, TypeError) as err:
             return SetParametersResult(successful=False, reason=str(err))
         changed = {p.name for p in params} & {'accept_threshold', 'accept_confidence',
-                                              'accept_min_evidence'}
+                                              'accept_min_evidence', 'accept_continuity'}
         if self._localizer is not None and changed:
             eng = self._localizer.engine
             new = engine_config(values)
             eng.config = dataclasses.replace(eng.config, accept_threshold=new.accept_threshold,
                                              accept_confidence=new.accept_confidence,
-                                             accept_min_evidence=new.accept_min_evidence)
+                                             accept_min_evidence=new.accept_min_evidence,
+                                             accept_continuity=new.accept_continuity)
             self.get_logger().info(f'accepting matches with {new.acceptance_rule()}')
         return SetParametersResult(successful=True)
 

@@ -68,6 +68,10 @@ PARAMS: tuple[Param, ...] = (
           'change) with view_evidence): over its first few frames a wrong place can match them '
           "all. 0 = from the first match. -1 = the preset's (robust 10, paper 0).",
           runtime=True),
+    Param('accept_continuity', '', "on | off (or true | false). 'on' accepts only a match "
+          "that continues the previous frame's match at the path's speed, to within one "
+          'template: a frame at which the estimate jumped is published, not yet accepted. '
+          "'' = the preset's (robust on, paper off).", runtime=True),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
     Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
@@ -146,7 +150,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         move_view_cost=given('move_view_cost', float),
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float),
-        accept_min_evidence=given('accept_min_evidence', float))
+        accept_min_evidence=given('accept_min_evidence', float),
+        accept_continuity=given('accept_continuity', _on_off('accept_continuity')))
 
 
 def fast_options(values: Mapping[str, Any]) -> dict:

@@ -63,6 +63,8 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --accept-on quality'),
     ('robust accepting from the first match', 'robust', {'accept_min_evidence': 0.0},
      '--preset robust --accept-min-evidence 0'),
+    ('robust accepting a match that jumped', 'robust', {'accept_continuity': False},
+     '--preset robust --no-accept-continuity'),
     ('robust + weighted fusion', 'robust', {'fusion': 'weighted'},
      '--preset robust --fusion weighted'),
 ]

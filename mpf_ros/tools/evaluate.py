@@ -209,7 +209,8 @@ def main(args) -> int:
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence,
-        accept_min_evidence=args.accept_min_evidence)
+        accept_min_evidence=args.accept_min_evidence,
+        accept_continuity=args.accept_continuity)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -413,5 +414,8 @@ def add_engine_arguments(p) -> None:
                    'accepted, 0..1 (with --accept-on confidence)')
     p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
                    'once the traverse holds this many frames of evidence (robust 10, paper 0)')
+    p.add_argument('--accept-continuity', action=argparse.BooleanOptionalAction, default=None,
+                   help='accept only a match that continues the previous frame\'s match at the '
+                   "path's speed, to within one template (robust on, paper off)")
     p.add_argument('--pr-score', choices=['quality', 'confidence'], help='what the '
                    'precision-recall curve sweeps (default: what accepted uses)')

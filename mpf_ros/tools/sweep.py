@@ -102,8 +102,9 @@ def cell_case(spec, data: Path, cache: Path):
 
 
 def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -> list:
-    """One cell for every preset: ``[(row, (finals, correct, n_pos) or None), ...]``. Runs in
-    this process or on a cluster worker."""
+    """One cell for every preset: ``[(row, (finals, correct, n_pos, continues) or None),
+    ...]`` (``continues``: each final's ``MatchResult.continues``). Runs in this process or on
+    a cluster worker."""
     name, direction, speed = spec
     dist, gt = cell_case(spec, Path(data), Path(cache))
     out = []
@@ -119,7 +120,8 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -
         if keep:
             correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
             n_pos = sum(gt.has_match(i) for i in range(len(results)))
-            extra = (finals, correct, n_pos)
+            cont = np.array([results[i].continues for i, _, _, _ in finals], bool)
+            extra = (finals, correct, n_pos, cont)
         out.append((row, extra))
     return out
 
@@ -174,11 +176,13 @@ def calibrate(collected, args) -> dict:
     cfg = engine_config_from_preset('robust')
     radius, thr = cfg.confidence_radius, cfg.accept_confidence
     table = {}  # (run key) -> {T: (log loss, precision, recall, n accepted, wrong)}
-    for key, (finals, correct, n_pos) in collected.items():
+    for key, (finals, correct, n_pos, cont) in collected.items():
         row = {}
         for t in temps:
             conf = confidences(finals, radius, t)
             acc = conf >= thr
+            if cfg.accept_continuity:  # what accepted also needs (engine.continues)
+                acc &= cont
             ok = int((acc & correct).sum())
             row[t] = (log_loss(conf, correct), ok / acc.sum() if acc.sum() else 1.0,
                       ok / max(n_pos, 1), int(acc.sum()), int(acc.sum() - ok))
