@@ -220,6 +220,32 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     assert engine_config(values).accept_continuity is True
     values['accept_continuity'] = 'off'
     assert engine_config(values).accept_continuity is False
+    # the speed classes: '' = the preset's; a list of numbers; anything else refused
+    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+    values['speed_classes'] = '0,0.5,1,1.5,2,3,4,5'
+    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    values['speed_classes'] = '0,1,fast'
+    with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
+        validate(values)
+    values['speed_classes'] = '2,1'
+    with pytest.raises(ConfigError, match='speed_classes: expected distinct, increasing'):
+        validate(values)
+
+
+@pytest.mark.parametrize('speed', [4.0, 5.0])
+def test_a_robot_faster_than_the_classes_needs_them_extended(speed):
+    """The default classes stop at 3x: a 4x or 5x robot is not followed (README: Faster than
+    3x); the speed_classes parameter's classes to v_max follow it."""
+    n = 500
+    pos = 20.0 + speed * np.arange(60)
+    frames = route_distances(pos, n, seed=1)
+    default = run(engine_config_from_preset('robust'), frames, n)
+    wider = run(engine_config_from_preset(
+        'robust', speed_classes=(0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)), frames, n)
+    late = range(30, 60)
+    assert all(abs(wider[i].template - pos[i]) <= 1 for i in late)
+    assert all(wider[i].speed == pytest.approx(speed) for i in late[-10:])
+    assert not all(default[i].speed == pytest.approx(speed) for i in late[-10:])
 
 
 def test_profiles_are_deterministic_and_mix_speeds():

@@ -46,6 +46,11 @@ PARAMS: tuple[Param, ...] = (
           "of the robust preset's speed classes (which already cover a stopped robot to 3x "
           'the mapping speed, so it rarely needs setting), or the centre of the step penalty '
           "of the window model. -1 = the preset's (1)."),
+    Param('speed_classes', '', "Robust preset: the velocity-state model's speed classes, "
+          "comma-separated templates per frame in units of reference_speed, e.g. "
+          "'0,0.5,1,1.5,2,3,4,5' for a robot that may drive 4-5x its mapping speed (the default "
+          "classes stop at 3x; more classes cost recall of accepted, see the README: Faster than "
+          "3x). '' = the preset's (0,0.5,1,1.5,2,3)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
@@ -134,6 +139,15 @@ def _on_off(name: str):
     return cast
 
 
+def _speed_classes(v) -> tuple[float, ...]:
+    try:
+        classes = tuple(float(x) for x in str(v).split(','))
+    except ValueError:
+        raise ConfigError(f"speed_classes: expected comma-separated numbers such as "
+                          f"'0,0.5,1,1.5,2,3', got {v!r}") from None
+    return classes
+
+
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
     """Parameter values -> the core's ``EngineConfig`` (raises ``ConfigError`` with the reason).
     """
@@ -145,6 +159,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         s_min=given('s_min', int), s_max=given('s_max', int), q_t=given('q_t', float),
         r_window=given('r_window', int), v_max=given('v_max', int),
         reference_speed=given('reference_speed', float),
+        speed_classes=given('speed_classes', _speed_classes),
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),

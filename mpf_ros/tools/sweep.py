@@ -42,7 +42,13 @@ SPEEDS = {
     'profile mixed': (1, 1, 'mixed'),
     'profile ramp': (1, 1, 'ramp'),
     'profile stop-and-go': (1, 1, 'stop-and-go'),
+    # faster than the speeds the issue names (not in the default list: --speeds picks them)
+    'query stride 4': (4, 1, None),
+    'query stride 5': (5, 1, None),
 }
+#: the speeds a sweep runs unless --speeds names others (the 42 runs of the README's table)
+DEFAULT_SPEEDS = ('stride 1', 'query stride 2', 'query stride 3', 'reference stride 2',
+                  'profile mixed', 'profile ramp', 'profile stop-and-go')
 
 METRICS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_threshold')
 
@@ -277,7 +283,7 @@ def add_arguments(p) -> None:
     p.add_argument('--data', default='../shared/data', help='folder holding the datasets')
     p.add_argument('--datasets', type=lambda s: s.split(','), default=list(DATASETS),
                    help=f'comma separated subset of {",".join(DATASETS)}')
-    p.add_argument('--speeds', type=lambda s: s.split(','), default=list(SPEEDS),
+    p.add_argument('--speeds', type=lambda s: s.split(','), default=list(DEFAULT_SPEEDS),
                    help=f'comma separated subset of: {", ".join(SPEEDS)}')
     p.add_argument('--presets', default='robust', help='comma separated presets')
     p.add_argument('--calibrate', action='store_true', help='leave-one-dataset-out fit of '
