@@ -22,9 +22,9 @@ mpf_localizer:
     r_window: -1
     # Largest forward step in templates per frame. -1 = the preset's (5).
     v_max: -1
-    # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 3x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
+    # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 5x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3,4,5' for a robot that may drive 4-5x its mapping speed (the default classes stop at 3x; more classes cost recall of accepted, see the README: Faster than 3x). '' = the preset's (0,0.5,1,1.5,2,3).
+    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,0.5,1,1.5,2,3,4,5).
     speed_classes: ''
     # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0

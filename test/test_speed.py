@@ -221,9 +221,9 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     values['accept_continuity'] = 'off'
     assert engine_config(values).accept_continuity is False
     # the speed classes: '' = the preset's; a list of numbers; anything else refused
-    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
-    values['speed_classes'] = '0,0.5,1,1.5,2,3,4,5'
     assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    values['speed_classes'] = '0,0.5,1,1.5,2,3'
+    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     values['speed_classes'] = '0,1,fast'
     with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
         validate(values)
@@ -233,19 +233,45 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
 
 
 @pytest.mark.parametrize('speed', [4.0, 5.0])
-def test_a_robot_faster_than_the_classes_needs_them_extended(speed):
-    """The default classes stop at 3x: a 4x or 5x robot is not followed (README: Faster than
-    3x); the speed_classes parameter's classes to v_max follow it."""
-    n = 500
+def test_a_robot_faster_than_3x_is_followed(speed):
+    """The classes go to v_max (4x and 5x entered from their neighbours): a 4x or 5x robot is
+    followed, also one that accelerates to it from 1x; classes that stop at 3x lose it
+    (README: Faster than 3x)."""
+    n = 600
     pos = 20.0 + speed * np.arange(60)
     frames = route_distances(pos, n, seed=1)
     default = run(engine_config_from_preset('robust'), frames, n)
-    wider = run(engine_config_from_preset(
-        'robust', speed_classes=(0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)), frames, n)
+    to3 = run(engine_config_from_preset(
+        'robust', speed_classes=(0.0, 0.5, 1.0, 1.5, 2.0, 3.0)), frames, n)
     late = range(30, 60)
-    assert all(abs(wider[i].template - pos[i]) <= 1 for i in late)
-    assert all(wider[i].speed == pytest.approx(speed) for i in late[-10:])
-    assert not all(default[i].speed == pytest.approx(speed) for i in late[-10:])
+    assert all(abs(default[i].template - pos[i]) <= 1 for i in late)
+    assert all(default[i].speed == pytest.approx(speed) for i in late[-10:])
+    assert not all(to3[i].speed == pytest.approx(speed) for i in late[-10:])
+    steps = [1.0] * 30 + [speed] * 40
+    pos = 10 + np.concatenate(([0.0], np.cumsum(steps[:-1])))
+    res = run(engine_config_from_preset('robust'), route_distances(pos, n, seed=3), n)
+    assert all(abs(res[i].template - pos[i]) <= 1 for i in range(45, 70))
+
+
+def test_the_fast_classes_are_entered_only_from_their_neighbours():
+    """Up to 3x any class changes to any other at once; 4x only from 3x and 5x, 5x only from
+    4x: a path cannot leap from 1x to 5 templates ahead in one frame."""
+    f = SpeedFilter(50, (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0), 5, 2.0, 1.0, 0.95, 0.001, 20,
+                    3.0)
+    sp = f.state_speed
+    for s2 in range(f.n_states):
+        came = {sp[s1] for s1 in range(f.n_states) if f.source_states[s2, s1]}
+        want = {3.0: {0, .5, 1, 1.5, 2, 3, 4}, 4.0: {3, 4, 5},
+                5.0: {4, 5}}.get(sp[s2], {0, .5, 1, 1.5, 2, 3})
+        assert came == want, (sp[s2], came)
+    # a 1x path one frame on: nothing reaches 5 templates ahead but the jump
+    prev = np.full((f.n_states, 50), -50.0)
+    prev[[i for i in range(f.n_states) if sp[i] == 1.0], 10] = 0.0
+    f.reset()
+    f.step(prev.max(axis=0))
+    f._scores[0][:] = prev
+    cur = f.step(np.zeros(50))
+    assert cur[:, 15].max() < cur[:, 13].max() - 1.0
 
 
 def test_profiles_are_deterministic_and_mix_speeds():
@@ -325,13 +351,25 @@ def test_protocol_on_stored_descriptors(demo_stores, demo_route):
             query_stride=2, reference_stride=1, speed_profile='mixed'), None)
 
 
-def test_speed_filter_equals_the_dense_recursion():
+def _allowed_change(speeds, free_max, c1, c2):
+    """May class c2 be entered from class c1 by a change (the model's rule, written out)?"""
+    free = [c for c, v in enumerate(speeds) if v <= free_max]
+    if c2 in free:
+        return c1 in free or (c2 == max(free) and c1 == c2 + 1)
+    return abs(c1 - c2) <= 1
+
+
+# free_max inf: every class from every class; 1.0: the 2x and 3x classes only from their
+# neighbours (the default's 4x and 5x, scaled down to a small map)
+@pytest.mark.parametrize('speeds, free_max', [((0.0, 0.5, 1.0, 2.0), float('inf')),
+                                              ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0)])
+def test_speed_filter_equals_the_dense_recursion(speeds, free_max):
     """The filter's O(N x states) step against the explicit (state, template) x (state,
     template) transition matrix: the same scores, and the backtracked path scores what the
     best final state scores."""
     rng = np.random.default_rng(8)
     n, mu, jit, mem = 14, 2.0, 1.0, 0.95
-    f = SpeedFilter(n, (0.0, 0.5, 1.0, 2.0), 3, mu, jit, mem, 0.001, 20)
+    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max)
     s_n = f.n_states
     t = np.full((s_n, n, s_n, n), f.log_eps)
     for s2, entries in enumerate(f.entries):
@@ -339,7 +377,12 @@ def test_speed_filter_equals_the_dense_recursion():
         for d, cost in entries:
             for j in range(n - d):
                 for s1 in range(s_n):
-                    v = cost + (0.0 if s1 == prev_phase else -mu)
+                    if s1 == prev_phase:
+                        v = cost
+                    elif _allowed_change(speeds, free_max, f.states[s1][0], f.states[s2][0]):
+                        v = cost - mu
+                    else:
+                        continue
                     t[s1, j, s2, j + d] = max(t[s1, j, s2, j + d], v)
     emissions = np.log(rng.uniform(0.05, 1.0, (12, n)))
     dense = np.repeat(emissions[0][None, :], s_n, axis=0)

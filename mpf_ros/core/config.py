@@ -216,8 +216,13 @@ class EngineConfig:
     reference_speed: float = 1.0
     stationary_discount: float = 0.0
     motion_model: str = 'window'
-    speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+    # every whole step the transition band allows (up to v_max = 5) and the half steps 0.5 and
+    # 1.5; the classes above speed_free_max are entered only from their neighbours
+    speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
     speed_change_cost: float = 2.0
+    #: classes up to this speed may change to any other at once; faster ones only to and
+    #: from their neighbours (``hmm.SpeedFilter``)
+    speed_free_max: float = 3.0
     speed_jitter_cost: float = 1.0
     stop_view_cost: float = 0.0
     view_evidence: bool = False
@@ -249,6 +254,8 @@ class EngineConfig:
     (templates per frame, in units of ``reference_speed``); a change of class costs
     ``speed_change_cost`` (log), a step one template off the class's own step costs
     ``speed_jitter_cost``, and the class's own steps cost nothing, so no speed is preferred
+    (a class faster than ``speed_free_max`` is entered only from its neighbouring classes:
+    a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
@@ -314,6 +321,7 @@ class EngineConfig:
             (any(v * self.reference_speed <= self.v_max for v in self.speed_classes),
              'speed_classes: at least one class must be <= v_max / reference_speed'),
             (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
+            (self.speed_free_max >= 0.0, 'speed_free_max: expected >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
             (isinstance(self.view_evidence, bool),

@@ -444,7 +444,9 @@ class _SparseFilter:
     def __init__(self, n: int, config: EngineConfig) -> None:
         proto = SpeedFilter(1, tuple(v * config.reference_speed for v in config.speed_classes),
                             config.v_max, config.speed_change_cost, config.speed_jitter_cost,
-                            1.0 - 1.0 / config.s_max, config.eps, config.s_max)
+                            1.0 - 1.0 / config.s_max, config.eps, config.s_max,
+                            config.speed_free_max * config.reference_speed)
+        self._proto = proto
         self.states, self.entries = proto.states, proto.entries
         self.state_speed = proto.state_speed
         self.stationary = proto.stationary
@@ -471,7 +473,7 @@ class _SparseFilter:
             cur = np.repeat(emission[None, :], s, axis=0)
         else:
             pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
-            kept = np.maximum(prev[self.prev_state], prev.max(axis=0)[None, :] - self.mu)
+            kept = self._proto.entered(prev)
             cur = np.full((s, idx.shape[0]), -np.inf)
             lookup = {}
             for d in {d for e in self.entries for d, _ in e}:
@@ -511,7 +513,8 @@ class _SparseFilter:
                 jp = int(np.searchsorted(pidx, j))
                 if jp >= pidx.shape[0] or pidx[jp] != j:
                     continue
-                col = prev[:, jp]
+                col = prev[:, jp] if not self._proto._chained else \
+                    np.where(self._proto.source_states[s], prev[:, jp], -np.inf)
                 c2 = int(np.argmax(col))
                 v, src = (prev[p, jp], p) if prev[p, jp] >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:

@@ -233,12 +233,14 @@ class SpeedFilter:
     paper), streaming in O(N * states) per frame.
 
     Speed classes ``v`` (templates per frame) are rationals ``p / q`` with a small ``q``
-    (0, 1/2, 1, 3/2, 2, 3 by default). A class of ``q`` phases moves along a straight line:
+    (0, 1/2, 1, 3/2, 2, 3, 4, 5 by default). A class of ``q`` phases moves along a straight line:
     phase ``f`` steps ``floor((f + 1) v) - floor(f v)`` templates, so 1/2 alternates 0 and 1
     and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
-    ``jitter_cost``; going to any other class (any phase) costs ``change_cost``. So a path
+    ``jitter_cost``; going to any other class (any phase) costs ``change_cost``, except that a
+    class faster than ``free_max`` is entered only from its neighbouring classes (and the
+    fastest class up to ``free_max`` also from the next one above it). So a path
     pays for *changes* of speed and for jitter, never for the speed itself: a robot that
-    drives at 0.5x, 1x, 2x or 3x the mapping speed, or stands still, is followed by a
+    drives at 0.5x, 1x, 2x, 3x, 4x or 5x the mapping speed, or stands still, is followed by a
     straight path of its own class. The paper's jump from the best state to anywhere is kept
     for relocalisation, as a proper probability: ``eps`` in all, ``eps / N`` to each
     template (the paper's ``log eps`` to each of N templates would give a kidnapping more
@@ -254,7 +256,8 @@ class SpeedFilter:
     """
 
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
-                 jitter_cost: float, memory: float, eps: float, history: int) -> None:
+                 jitter_cost: float, memory: float, eps: float, history: int,
+                 free_max: float = math.inf) -> None:
         self.n = int(n)
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
@@ -283,7 +286,42 @@ class SpeedFilter:
         self.entries = [[(d, -self.jitter_cost * abs(d - step))
                          for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
                         for _, step, _ in states]
+        # which classes a class may be entered from at change_cost: any class up to free_max
+        # from any of them (a robot starts, stops and changes speed at once); a faster class
+        # only from its neighbours (a robot reaches 5x through 4x), so a path cannot leap
+        # far ahead of the robot in one frame through the fast classes
+        n_cls = len(self.speeds)
+        free = [c for c, v in enumerate(self.speeds) if v <= free_max + 1e-9]
+        top = max(free) if free else -1
+        sources = []
+        for c in range(n_cls):
+            if c in free:
+                src = set(free) | ({top + 1} if c == top and top + 1 < n_cls else set())
+            else:
+                src = {x for x in (c - 1, c, c + 1) if 0 <= x < n_cls}
+            sources.append(frozenset(src))
+        self._chained = any(src != frozenset(range(n_cls)) for src in sources)
+        cls_of = np.array([c for c, _, _ in states])
+        self._class_rows = [np.flatnonzero(cls_of == c) for c in range(n_cls)]
+        groups = sorted(set(sources), key=sorted)
+        self._groups = [sorted(g) for g in groups]
+        self._state_group = np.array([groups.index(sources[c]) for c in cls_of])
+        # per state, the states it may be entered from by a change (backtracking)
+        self.source_states = np.array([[sources[cls_of[s]].__contains__(cls_of[j])
+                                        for j in range(len(states))]
+                                       for s in range(len(states))], bool)
         self.reset()
+
+    def entered(self, prev: np.ndarray) -> np.ndarray:
+        """``(states, M)``: the best score each state can be entered with from ``prev``
+        ``(states, M)`` before its step: its own previous phase at no cost, or a change of class
+        (from the classes it may be entered from) at ``change_cost``."""
+        mu = self.change_cost
+        if not self._chained:
+            return np.maximum(prev[[p for _, _, p in self.states]], prev.max(axis=0)[None, :] - mu)
+        cls_max = np.stack([prev[r].max(axis=0) for r in self._class_rows])
+        grp = np.stack([cls_max[g].max(axis=0) for g in self._groups]) - mu
+        return np.maximum(prev[[p for _, _, p in self.states]], grp[self._state_group])
 
     @property
     def n_states(self) -> int:
@@ -315,9 +353,12 @@ class SpeedFilter:
             return cur
         prev = self._scores[(self.t - 1) % h]
         mu, kept = self.change_cost, self._kept
-        best_any = prev.max(axis=0) - mu  # change to any class
-        for i, (_, _, p) in enumerate(self.states):
-            np.maximum(prev[p], best_any, out=kept[i])
+        if self._chained:
+            kept[:] = self.entered(prev)
+        else:
+            best_any = prev.max(axis=0) - mu  # change to any class
+            for i, (_, _, p) in enumerate(self.states):
+                np.maximum(prev[p], best_any, out=kept[i])
         cur.fill(-np.inf)
         for i, entries in enumerate(self.entries):
             row, src = cur[i], kept[i]
@@ -360,7 +401,8 @@ class SpeedFilter:
                 j = k - d
                 if j < 0:
                     continue
-                col = prev[:, j]
+                col = prev[:, j] if not self._chained else \
+                    np.where(self.source_states[s], prev[:, j], -np.inf)
                 c2 = int(np.argmax(col))
                 v, src = (prev[p, j], p) if prev[p, j] >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:

@@ -43,14 +43,13 @@ PARAMS: tuple[Param, ...] = (
     Param('v_max', -1, "Largest forward step in templates per frame. -1 = the preset's "
           '(5).'),
     Param('reference_speed', -1.0, 'Templates per camera frame at the usual speed: the unit '
-          "of the robust preset's speed classes (which already cover a stopped robot to 3x "
+          "of the robust preset's speed classes (which already cover a stopped robot to 5x "
           'the mapping speed, so it rarely needs setting), or the centre of the step penalty '
           "of the window model. -1 = the preset's (1)."),
     Param('speed_classes', '', "Robust preset: the velocity-state model's speed classes, "
           "comma-separated templates per frame in units of reference_speed, e.g. "
-          "'0,0.5,1,1.5,2,3,4,5' for a robot that may drive 4-5x its mapping speed (the default "
-          "classes stop at 3x; more classes cost recall of accepted, see the README: Faster than "
-          "3x). '' = the preset's (0,0.5,1,1.5,2,3)."),
+          "'0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their "
+          "neighbours; README: Faster than 3x). '' = the preset's (0,0.5,1,1.5,2,3,4,5)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
