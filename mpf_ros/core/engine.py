@@ -6,10 +6,9 @@ columns) and batch (``run_batch``) share one code path, so they give identical r
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Iterable, Mapping
-
-import math
 
 import numpy as np
 

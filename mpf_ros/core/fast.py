@@ -451,7 +451,6 @@ class _SparseFilter:
         self.state_speed = proto.state_speed
         self.stationary = proto.stationary
         self.moving = proto.moving
-        self.prev_state = np.array([p for _, _, p in self.states])
         self.mu = proto.change_cost
         self.memory = proto.memory
         self.log_eps = float(np.log(config.eps / max(n, 1)))
@@ -513,8 +512,7 @@ class _SparseFilter:
                 jp = int(np.searchsorted(pidx, j))
                 if jp >= pidx.shape[0] or pidx[jp] != j:
                     continue
-                col = prev[:, jp] if not self._proto._chained else \
-                    np.where(self._proto.source_states[s], prev[:, jp], -np.inf)
+                col = np.where(self._proto.source_states[s], prev[:, jp], -np.inf)
                 c2 = int(np.argmax(col))
                 v, src = (prev[p, jp], p) if prev[p, jp] >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:

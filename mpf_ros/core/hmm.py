@@ -300,28 +300,40 @@ class SpeedFilter:
             else:
                 src = {x for x in (c - 1, c, c + 1) if 0 <= x < n_cls}
             sources.append(frozenset(src))
-        self._chained = any(src != frozenset(range(n_cls)) for src in sources)
         cls_of = np.array([c for c, _, _ in states])
-        self._class_rows = [np.flatnonzero(cls_of == c) for c in range(n_cls)]
-        groups = sorted(set(sources), key=sorted)
+        # a class's states are consecutive rows: (first, end) of each (per-class maxima)
+        self._class_rows = [(int(r[0]), int(r[-1]) + 1)
+                            for r in (np.flatnonzero(cls_of == c) for c in range(n_cls))]
+        groups = sorted(set(sources), key=sorted)  # the distinct source sets
         self._groups = [sorted(g) for g in groups]
-        self._state_group = np.array([groups.index(sources[c]) for c in cls_of])
+        self._state_group = [groups.index(sources[c]) for c in cls_of]
         # per state, the states it may be entered from by a change (backtracking)
-        self.source_states = np.array([[sources[cls_of[s]].__contains__(cls_of[j])
+        self.source_states = np.array([[cls_of[j] in sources[cls_of[s]]
                                         for j in range(len(states))]
                                        for s in range(len(states))], bool)
         self.reset()
 
-    def entered(self, prev: np.ndarray) -> np.ndarray:
+    def entered(self, prev: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """``(states, M)``: the best score each state can be entered with from ``prev``
         ``(states, M)`` before its step: its own previous phase at no cost, or a change of class
         (from the classes it may be entered from) at ``change_cost``."""
-        mu = self.change_cost
-        if not self._chained:
-            return np.maximum(prev[[p for _, _, p in self.states]], prev.max(axis=0)[None, :] - mu)
-        cls_max = np.stack([prev[r].max(axis=0) for r in self._class_rows])
-        grp = np.stack([cls_max[g].max(axis=0) for g in self._groups]) - mu
-        return np.maximum(prev[[p for _, _, p in self.states]], grp[self._state_group])
+        if out is None:
+            out = np.empty_like(prev)
+        if len(self._groups) == 1:  # every class from every class: the best of all states
+            grp = [prev.max(axis=0)]
+        else:  # row by row: a reduction over a fancy-indexed stack costs 10x more here
+            cls_max = [prev[a:b].max(axis=0) for a, b in self._class_rows]
+            grp = []
+            for g in self._groups:
+                best = cls_max[g[0]].copy()
+                for c in g[1:]:
+                    np.maximum(best, cls_max[c], out=best)
+                grp.append(best)
+        for best in grp:
+            best -= self.change_cost
+        for i, (_, _, p) in enumerate(self.states):
+            np.maximum(prev[p], grp[self._state_group[i]], out=out[i])
+        return out
 
     @property
     def n_states(self) -> int:
@@ -352,13 +364,7 @@ class SpeedFilter:
             self._note_best(cur)
             return cur
         prev = self._scores[(self.t - 1) % h]
-        mu, kept = self.change_cost, self._kept
-        if self._chained:
-            kept[:] = self.entered(prev)
-        else:
-            best_any = prev.max(axis=0) - mu  # change to any class
-            for i, (_, _, p) in enumerate(self.states):
-                np.maximum(prev[p], best_any, out=kept[i])
+        kept = self.entered(prev, out=self._kept)
         cur.fill(-np.inf)
         for i, entries in enumerate(self.entries):
             row, src = cur[i], kept[i]
@@ -401,8 +407,7 @@ class SpeedFilter:
                 j = k - d
                 if j < 0:
                     continue
-                col = prev[:, j] if not self._chained else \
-                    np.where(self.source_states[s], prev[:, j], -np.inf)
+                col = np.where(self.source_states[s], prev[:, j], -np.inf)
                 c2 = int(np.argmax(col))
                 v, src = (prev[p, j], p) if prev[p, j] >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:

@@ -140,11 +140,10 @@ def _on_off(name: str):
 
 def _speed_classes(v) -> tuple[float, ...]:
     try:
-        classes = tuple(float(x) for x in str(v).split(','))
+        return tuple(float(x) for x in str(v).split(','))
     except ValueError:
         raise ConfigError(f"speed_classes: expected comma-separated numbers such as "
                           f"'0,0.5,1,1.5,2,3', got {v!r}") from None
-    return classes
 
 
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
