@@ -40,6 +40,8 @@ mpf_localizer:
     accept_min_evidence: -1.0
     # on | off (or true | false). 'on' accepts only a match that continues the previous frame's match at the path's speed, to within one template: a frame at which the estimate jumped is published, not yet accepted. '' = the preset's (robust on, paper off). (changeable at run time)
     accept_continuity: ''
+    # Robust preset: every match is checked again this many frames later against the best path then; the share of recent matches it moved by more than the confidence radius discounts the confidence (a matcher that often revises itself is trusted less). 0 = off; -1 = the preset's (robust 10, paper 0); at most s_max - 1.
+    hindsight_frames: -1
     # cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
     # Threads of the CNN forward pass. 1 (default) leaves the other cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; 0 = torch default (all cores).

@@ -539,7 +539,8 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
     assert engine_config_from_preset('paper').accept_min_evidence == 0.0
     # what the node's configure log and the demo print
     assert engine_config_from_preset('robust').acceptance_rule() == \
-        'confidence >= 0.99 from 10 frames of evidence on, continuing the previous match'
+        'confidence >= 0.99 from 10 frames of evidence on, continuing the previous match ' \
+        '(the confidence discounted by the share of matches revised 10 frames later)'
     assert engine_config_from_preset('paper').acceptance_rule() == 'quality <= 0.1'
     assert all(seen >= 10.0 for r, seen in gated if r.accepted)
     early = [i for i, (r, seen) in enumerate(free) if r.accepted and seen < 10.0]
@@ -565,3 +566,88 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
     rows, table = summarise(tmp_path)
     assert len(rows) == 1 and rows[0]['direction'] == 'reverse' and rows[0]['shift'] == 0.15
     assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) |' in table
+
+
+def test_hindsight_counts_the_reports_a_later_path_moved():
+    """engine.Hindsight: the report of frame t is checked against the path ``lag`` frames
+    later; moved by more than the radius it counts as revised; the rate is the revised share
+    of the checked reports (exponentially averaged), 0 before the first check."""
+    from mpf_ros.core.engine import Hindsight
+    h = Hindsight(lag=2, radius=1, horizon=1e6)
+    assert h.update(0, 10, (10,)) == 0.0
+    assert h.update(1, 11, (10, 11)) == 0.0
+    assert h.update(2, 12, (10, 11, 12)) == 0.0          # frame 0: 10 -> 10, kept
+    assert h.update(3, 13, (10, 12, 13, 14)) == 0.0      # frame 1: 11 -> 12, within +-1
+    assert h.update(4, 40, (20, 30, 40)) == pytest.approx(1 / 3, rel=1e-4)  # 12 -> 20: moved
+    # frame 5 is not localized: frame 3's report is not checked, and frame 5 has none
+    assert h.update(5, None, ()) == pytest.approx(1 / 3, rel=1e-4)
+    assert h.update(6, 42, (40, 41, 42)) == pytest.approx(1 / 4, rel=1e-4)  # frame 4: kept
+    assert h.update(7, 43, (41, 42, 43)) == pytest.approx(1 / 4, rel=1e-4)  # frame 5: none
+    assert h.update(8, 44, (50, 43, 44)) == pytest.approx(2 / 5, rel=1e-4)  # 42 -> 50: moved
+    h.reset()
+    assert h.rate == 0.0 and h.update(0, 5, (5,)) == 0.0
+    # a path too short to reach back lag frames checks nothing
+    h2 = Hindsight(lag=3, radius=0, horizon=1e6)
+    for f in range(6):
+        h2.update(f, f, (f,))
+    assert h2.rate == 0.0
+    # the average forgets: after many kept reports one old revision weighs little
+    h3 = Hindsight(lag=1, radius=0, horizon=10)
+    h3.update(0, 0, (0,))
+    h3.update(1, 5, (3, 5))  # frame 0: 0 -> 3
+    assert h3.rate == 1.0
+    for f in range(2, 60):
+        h3.update(f, f, (f - 1, f))
+    assert 0.0 < h3.rate < 0.01
+
+
+def test_a_matcher_that_revises_itself_is_trusted_less():
+    """The robust preset's hindsight discount: on a clean route nothing is revised and the
+    confidence is what it is without the discount; where the engine keeps moving its own
+    past matches (a noisy route that looks alike along its length), the share it revised
+    lowers the confidence, and fewer matches are accepted."""
+    n = 400
+    pos = 30 + np.arange(80)
+    clean = route_distances(pos, n, seed=6)
+    on = run(engine_config_from_preset('robust'), clean, n)
+    off = run(engine_config_from_preset('robust', hindsight_frames=0), clean, n)
+    loc = [i for i, r in enumerate(on) if r.localized]
+    assert all(on[i].revision_rate == 0.0 for i in loc)
+    assert all(np.isnan(r.revision_rate) for r in off)
+    assert [r.confidence for r in on] == pytest.approx([r.confidence for r in off], nan_ok=True)
+    assert sum(r.accepted for r in on) > 40
+    # a dip as wide as the noise is strong: the best path keeps rewriting where it was
+    noisy = route_distances(pos, n, seed=7, noise=3.0, width=4.0)
+    on = run(engine_config_from_preset('robust'), noisy, n)
+    off = run(engine_config_from_preset('robust', hindsight_frames=0), noisy, n)
+    assert [r.template for r in on] == [r.template for r in off]  # the matches are the same
+    rate = np.array([r.revision_rate for r in on if r.localized])
+    assert rate[-1] > 0.05
+    c_on = np.array([r.confidence for r in on if r.localized])
+    c_off = np.array([r.confidence for r in off if r.localized])
+    later = rate > 0
+    assert np.mean(c_on[later]) < np.mean(c_off[later])
+    assert sum(r.accepted for r in on) <= sum(r.accepted for r in off)
+    assert engine_config_from_preset('robust').hindsight_frames == 10
+    assert engine_config_from_preset('paper').hindsight_frames == 0
+
+
+@pytest.mark.parametrize('bad, message', [
+    ({'hindsight_frames': -1}, 'hindsight_frames: expected a whole number'),
+    ({'hindsight_frames': 20}, 'at most|s_max - 1'),
+    ({'hindsight_frames': 2.5}, 'hindsight_frames: expected a whole number'),
+    ({'hindsight_horizon': 0.5}, 'hindsight_horizon: expected 1'),
+])
+def test_bad_hindsight_values_are_refused(bad, message):
+    with pytest.raises(ConfigError, match=message):
+        engine_config_from_preset('robust', **bad)
+
+
+def test_node_parameter_hindsight_frames():
+    from mpf_ros.ros.params import PARAMS, engine_config
+    values = {p.name: p.default for p in PARAMS}
+    values['preset'] = 'robust'
+    assert engine_config(values).hindsight_frames == 10
+    assert engine_config({**values, 'hindsight_frames': 0}).hindsight_frames == 0
+    with pytest.raises(ConfigError, match='hindsight_frames'):
+        engine_config({**values, 'hindsight_frames': 25})

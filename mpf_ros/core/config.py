@@ -233,6 +233,8 @@ class EngineConfig:
     accept_confidence: float = 0.99
     accept_min_evidence: float = 0.0
     accept_continuity: bool = False
+    hindsight_frames: int = 0
+    hindsight_horizon: float = 100.0
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -278,7 +280,13 @@ class EngineConfig:
     half the memory's ``s_max``); with ``accept_continuity`` a match is accepted only when it
     continues the previous frame's match at the newest state's speed, to within one template
     (``engine.continues``): a frame at which the estimate jumped (a revision of where the
-    robot is, or a speed change the path has just taken) is published but not yet accepted."""
+    robot is, or a speed change the path has just taken) is published but not yet accepted.
+    With ``hindsight_frames = k`` > 0 every match is checked again k frames later against
+    the best path then (``engine.Hindsight``): the share of the recent matches (an
+    exponential average over about ``hindsight_horizon`` of them) that hindsight moved by more
+    than ``confidence_radius`` templates scales the score differences of the confidence down,
+    as the stationary discount does: a traverse on which the engine often revises itself
+    is not trusted at face value (robust: k = 10, half the memory's ``s_max``)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -338,6 +346,11 @@ class EngineConfig:
              'accept_min_evidence: expected frames 0 .. 1e6'),
             (isinstance(self.accept_continuity, bool),
              'accept_continuity: expected true or false'),
+            (isinstance(self.hindsight_frames, int) and not isinstance(self.hindsight_frames, bool)
+             and 0 <= self.hindsight_frames < self.s_max,
+             'hindsight_frames: expected a whole number of frames 0 (off) .. s_max - 1 (the '
+             'path it is checked against covers s_max frames)'),
+            (1.0 <= self.hindsight_horizon <= 1e6, 'hindsight_horizon: expected 1 .. 1e6'),
         ]
         for ok, msg in checks:
             if not ok:
@@ -351,6 +364,9 @@ class EngineConfig:
             rule += f' from {self.accept_min_evidence:g} frames of evidence on'
         if self.accept_continuity:
             rule += ', continuing the previous match'
+        if self.hindsight_frames and self.accept_on == 'confidence':
+            rule += f' (the confidence discounted by the share of matches revised ' \
+                    f'{self.hindsight_frames} frames later)'
         return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':
@@ -382,8 +398,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         'move_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the
-        # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README)
-        'confidence_temperature': 0.40,
+        # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README),
+        # with the hindsight discount below
+        'confidence_temperature': 0.30,
+        # every match is checked again half a memory (s_max / 2 frames) later: the share that
+        # hindsight moved by more than the confidence radius discounts the confidence
+        'hindsight_frames': 10,
         # ... and only once the traverse holds half a memory (s_max / 2 frames) of evidence:
         # over its first few frames a wrong place can match them all (README, issue 7)
         'accept_min_evidence': 10.0,

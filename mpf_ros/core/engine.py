@@ -57,6 +57,9 @@ class MatchResult:
     continues : the match continues the previous frame's match at ``speed``, to within one
         template (``continues``); False for the first match after a start, a reset or a frame
         that was not localized. With ``accept_continuity`` only such a match is accepted.
+    revision_rate : with ``hindsight_frames`` > 0, the share of the recent matches that
+        hindsight revised (``Hindsight``), by which the confidence was discounted; NaN when
+        off.
     """
 
     frame: int
@@ -70,6 +73,7 @@ class MatchResult:
     confidence: float = float('nan')
     speed: float = float('nan')
     continues: bool = False
+    revision_rate: float = float('nan')
 
     @property
     def localized(self) -> bool:
@@ -146,6 +150,7 @@ class MPFEngine:
         # beyond the paper: a log cost of -step_penalty * |d - v_ref| per in-window step d
         self._step_cost = None if config.step_penalty == 0 else \
             -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self._hindsight = new_hindsight(config)
         self._filter = None
         if config.motion_model == 'speed':
             self._filter = SpeedFilter(
@@ -161,6 +166,8 @@ class MPFEngine:
         self._frame = -1
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         self._previous = None  # the previous frame's match (accept_continuity)
+        if self._hindsight is not None:
+            self._hindsight.reset()
         m = len(self.methods)
         self._ts_n = 0
         self._ts_mean = np.zeros((m, self.n))
@@ -248,6 +255,8 @@ class MPFEngine:
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             self._previous = None
+            if self._hindsight is not None:
+                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         scores = em = None
@@ -276,11 +285,14 @@ class MPFEngine:
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality)
+        rate = hindsight_rate(self._hindsight, self._frame, match, path)
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
-                                          cfg.confidence_temperature, evidence)
+                                          cfg.confidence_temperature,
+                                          evidence * (1.0 - np.nan_to_num(rate)))
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed, self._evidence_seen, previous)
+                                self._keep[order[start:]], speed, self._evidence_seen, previous,
+                                revision_rate=rate)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of
@@ -339,10 +351,73 @@ def continues(previous: int | None, match: int, speed: float) -> bool:
     return abs((match - previous) - speed) <= 1.0
 
 
+class Hindsight:
+    """How often the engine's own matches are revised by what it sees next (beyond the paper,
+    issue 7).
+
+    The match reported at frame t is checked ``lag`` frames later against the best path then,
+    which places frame t again with the evidence of the frames since: it counts as revised
+    when the two differ by more than ``radius`` templates (the confidence radius: the report
+    said the robot was within it). ``rate`` is the revised share of the checked reports, an
+    exponential average over about ``horizon`` of them (all of them while fewer have been
+    checked; 0 before the first check). A matcher that often moves its own past reports is
+    one whose score margins overstate the evidence (a changed viewpoint, broken methods), so
+    the confidence counts its score differences by ``1 - rate`` of their face value, as the
+    stationary discount counts a path that stood still (``engine.discounted``). Reports that
+    hindsight keeps are not proof of being right (a smoothly tracked near-miss stays on the
+    path), which is why the temperature is still fitted on ground truth (README)."""
+
+    def __init__(self, lag: int, radius: int, horizon: float) -> None:
+        self.lag = int(lag)
+        self.radius = int(radius)
+        self.decay = 1.0 - 1.0 / float(horizon)
+        self.reset()
+
+    def reset(self) -> None:
+        self._reports = np.full(self.lag + 1, -1, np.int64)  # match per frame (ring), -1: none
+        self._frames = np.full(self.lag + 1, -1, np.int64)
+        self._revised = 0.0
+        self._checked = 0.0
+
+    @property
+    def rate(self) -> float:
+        return self._revised / self._checked if self._checked > 0 else 0.0
+
+    def update(self, frame: int, match: int | None, path) -> float:
+        """Frame ``frame``'s report (``match``, None when not localized) and its best path
+        ``path`` (oldest first): checks the report of ``frame - lag`` against it, keeps this
+        one, and returns the updated ``rate``."""
+        old = frame - self.lag
+        slot = old % (self.lag + 1)
+        if match is not None and old >= 0 and self._frames[slot] == old and \
+                self._reports[slot] >= 0 and len(path) > self.lag:
+            revised = abs(int(path[-1 - self.lag]) - int(self._reports[slot])) > self.radius
+            self._revised = self.decay * self._revised + float(revised)
+            self._checked = self.decay * self._checked + 1.0
+        slot = frame % (self.lag + 1)
+        self._frames[slot] = frame
+        self._reports[slot] = -1 if match is None else int(match)
+        return self.rate
+
+
+def new_hindsight(cfg: EngineConfig) -> Hindsight | None:
+    """The ``Hindsight`` of a configuration (None with ``hindsight_frames`` 0)."""
+    if cfg.hindsight_frames <= 0:
+        return None
+    return Hindsight(cfg.hindsight_frames, cfg.confidence_radius, cfg.hindsight_horizon)
+
+
+def hindsight_rate(hindsight: Hindsight | None, frame: int, match: int, path) -> float:
+    """``hindsight.update`` for a localized frame; NaN without hindsight (the confidence is
+    then not discounted)."""
+    return float('nan') if hindsight is None else hindsight.update(frame, match, path)
+
+
 def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
                      confidence: float, path, keep: np.ndarray, speed: float,
                      evidence_seen: float = float('inf'),
-                     previous: int | None = None) -> MatchResult:
+                     previous: int | None = None,
+                     revision_rate: float = float('nan')) -> MatchResult:
     """A localized ``MatchResult``: acceptance by the configured rule (and not before
     ``accept_min_evidence`` frames of evidence, ``evidence_seen``; with ``accept_continuity``
     only when the match continues ``previous``, the previous frame's match), vote weights
@@ -360,7 +435,7 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
         accepted=bool(accepted), sequence_length=len(path),
         vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
         path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed),
-        continues=cont)
+        continues=cont, revision_rate=float(revision_rate))
 
 
 def evidence_share(path, c: float) -> float:

@@ -58,7 +58,7 @@ import numpy as np
 
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discounted,
-                                 localized_result)
+                                 hindsight_rate, localized_result, new_hindsight)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
@@ -690,6 +690,7 @@ class _SparseWindow:
         self.n, self.config = n, config
         self._step_cost = None if config.step_penalty == 0 else \
             -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self._hindsight = new_hindsight(config)
         self.reset()
 
     def reset(self) -> None:
@@ -702,6 +703,8 @@ class _SparseWindow:
         self.evidence_seen = 0.0  # frames since the reset (the window model counts 1 each)
         self.final = None
         self.previous = None  # the previous frame's match (accept_continuity)
+        if self._hindsight is not None:
+            self._hindsight.reset()
 
     def sequence_start(self, col_quality: np.ndarray) -> int:
         return MPFEngine.sequence_start(self, col_quality)
@@ -717,6 +720,8 @@ class _SparseWindow:
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             self.previous = None
+            if self._hindsight is not None:
+                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         start = self.sequence_start(self._col_quality[order])
@@ -734,11 +739,14 @@ class _SparseWindow:
             quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality)
+        rate = hindsight_rate(self._hindsight, self._frame, match, path)
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
-                                       cfg.confidence_temperature, evidence)
+                                       cfg.confidence_temperature,
+                                       evidence * (1.0 - np.nan_to_num(rate)))
         previous, self.previous = self.previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order[start:]], speed, self.evidence_seen, previous)
+                                self._keep[order[start:]], speed, self.evidence_seen, previous,
+                                revision_rate=rate)
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
@@ -840,6 +848,7 @@ class FastEngine:
         from mpf_ros.core.fusion import RULES
         self._rule = RULES[config.fusion]
         self._keep = np.zeros((config.s_max, m))
+        self._hindsight = new_hindsight(config) if self._filter is not None else None
         self._ts = config.template_standardise
         if self._ts:
             # per method and template: over the frames it was sampled in, the sums of
@@ -853,6 +862,8 @@ class FastEngine:
         self._count = 0
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         self._previous = None  # the previous frame's match (accept_continuity)
+        if self._hindsight is not None:
+            self._hindsight.reset()
         self.rows.reset()
         self._tracked = np.empty(0, np.int64)
         self._far = np.empty(0, np.int64)
@@ -1150,6 +1161,8 @@ class FastEngine:
         self._track(idx, final)
         if self._count < cfg.s_min:
             self._previous = None
+            if self._hindsight is not None:
+                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
@@ -1157,11 +1170,14 @@ class FastEngine:
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
         quality, evidence = discounted(cfg, path, quality)
-        confidence = self._last_confidence = self._confidence(final, idx, pure, pos, evidence)
+        rate = hindsight_rate(self._hindsight, self._frame, match, path)
+        confidence = self._last_confidence = self._confidence(
+            final, idx, pure, pos, evidence * (1.0 - np.nan_to_num(rate)))
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
-                                self._keep[order], speeds[-1], self._evidence_seen, previous)
+                                self._keep[order], speeds[-1], self._evidence_seen, previous,
+                                revision_rate=rate)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the

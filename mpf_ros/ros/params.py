@@ -76,6 +76,11 @@ PARAMS: tuple[Param, ...] = (
           "that continues the previous frame's match at the path's speed, to within one "
           'template: a frame at which the estimate jumped is published, not yet accepted. '
           "'' = the preset's (robust on, paper off).", runtime=True),
+    Param('hindsight_frames', -1, 'Robust preset: every match is checked again this many '
+          'frames later against the best path then; the share of recent matches it moved by '
+          'more than the confidence radius discounts the confidence (a matcher that often '
+          "revises itself is trusted less). 0 = off; -1 = the preset's (robust 10, paper 0); "
+          'at most s_max - 1.'),
     Param('device', 'cpu', 'cpu | cuda: where the CNN runs (cuda needs a CUDA build of torch).'),
     Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 (default) leaves the other '
           'cores to the camera driver and DDS, which gave the steadiest latency on 2 cores; '
@@ -164,7 +169,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float),
         accept_min_evidence=given('accept_min_evidence', float),
-        accept_continuity=given('accept_continuity', _on_off('accept_continuity')))
+        accept_continuity=given('accept_continuity', _on_off('accept_continuity')),
+        hindsight_frames=given('hindsight_frames', int))
 
 
 def fast_options(values: Mapping[str, Any]) -> dict:

@@ -210,7 +210,8 @@ def main(args) -> int:
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence,
         accept_min_evidence=args.accept_min_evidence,
-        accept_continuity=args.accept_continuity)
+        accept_continuity=args.accept_continuity, hindsight_frames=args.hindsight_frames,
+        hindsight_horizon=args.hindsight_horizon)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -403,8 +404,8 @@ def add_engine_arguments(p) -> None:
                    'states of a template while the view changed by less than a quarter of '
                    'what the map changes there (robust 2, 0 = off; core/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
-                   'confidence (default: robust 0.40, fitted leave-one-dataset-out; '
-                   'other presets 0.30)')
+                   'confidence (default 0.30 in every preset; robust: fitted '
+                   'leave-one-dataset-out with the hindsight discount)')
     p.add_argument('--confidence-radius', type=int, help='templates either side of the match '
                    'whose posterior mass is the confidence (default 1)')
     p.add_argument('--accept-on', choices=['quality', 'confidence'], help='what accepted '
@@ -417,5 +418,10 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--accept-continuity', action=argparse.BooleanOptionalAction, default=None,
                    help='accept only a match that continues the previous frame\'s match at the '
                    "path's speed, to within one template (robust on, paper off)")
+    p.add_argument('--hindsight-frames', type=int, metavar='K', help='check every match again '
+                   'K frames later against the best path then, and discount the confidence by '
+                   'the share of matches it revised (robust 10, 0 = off; engine.Hindsight)')
+    p.add_argument('--hindsight-horizon', type=float, metavar='MATCHES', help='how many recent '
+                   'matches that share is averaged over (exponentially; default 100)')
     p.add_argument('--pr-score', choices=['quality', 'confidence'], help='what the '
                    'precision-recall curve sweeps (default: what accepted uses)')

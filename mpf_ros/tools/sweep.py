@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import time
 from pathlib import Path
 
@@ -144,6 +145,8 @@ def run_engine(distances, cfg, keep_finals: bool = False):
         if keep_finals and r.localized and engine.evidence_seen >= cfg.accept_min_evidence:
             ev = evidence_share(r.path, cfg.stationary_discount) \
                 if cfg.stationary_discount > 0 else 1.0
+            if math.isfinite(r.revision_rate):  # the hindsight discount (engine.Hindsight)
+                ev *= 1.0 - r.revision_rate
             finals.append((i, r.template, ev, engine.final_scores().astype(np.float32)))
     return results, finals, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
