@@ -65,6 +65,11 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --accept-min-evidence 0'),
     ('robust accepting a match that jumped', 'robust', {'accept_continuity': False},
      '--preset robust --no-accept-continuity'),
+    ('robust without the hindsight discount', 'robust', {'hindsight_frames': 0},
+     '--preset robust --hindsight-frames 0'),
+    ('robust as before the discount (T 0.40, none)', 'robust',
+     {'hindsight_frames': 0, 'confidence_temperature': 0.40},
+     '--preset robust --hindsight-frames 0 --confidence-temperature 0.40'),
     ('robust + weighted fusion', 'robust', {'fusion': 'weighted'},
      '--preset robust --fusion weighted'),
 ]
