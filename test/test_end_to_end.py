@@ -98,6 +98,15 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     strided_gt = demo_route.ground_truth[:80:2]
     hits = [m['template'] in strided_gt[m['frame']] for m in fast['matches'] if m['quality']]
     assert fast['recall_at_1'] == pytest.approx(sum(hits) / 40)
+    # the robust preset's matches carry the share of matches hindsight revised
+    subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
+                          str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
+                          '--preset', 'robust', '--json', str(tmp_path / 'robust.json')],
+                   check=True, cwd=ROOT)
+    robust = json.loads((tmp_path / 'robust.json').read_text())
+    rates = [m['revision_rate'] for m in robust['matches'] if m['status'] == 'localized']
+    assert rates and all(0.0 <= r <= 1.0 for r in rates)
+    assert all(m['revision_rate'] is None for m in fast['matches'])  # paper: no hindsight
     bad = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'nope'), '--query',
                                 str(tmp_path / 'query'), '--tolerance', '2'],
                          cwd=ROOT, capture_output=True, text=True)

@@ -316,6 +316,7 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--move-view-cost', '-3'], 'move_view_cost'),
     (['--query-viewpoint-shift', '0.7'], '--query-viewpoint-shift: expected a fraction'),
     (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
+    (['--preset', 'robust', '--hindsight-frames', '20'], 'hindsight_frames'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(

@@ -248,6 +248,7 @@ def main(args) -> int:
                      'quality': r.quality if r.localized else None,
                      'confidence': _finite(r.confidence) if r.localized else None,
                      'speed': _finite(r.speed) if r.localized else None,
+                     'revision_rate': _finite(r.revision_rate) if r.localized else None,
                      'accepted': r.accepted, 'sequence_length': r.sequence_length,
                      'status': r.status}
                     for r in out.results],
