@@ -364,11 +364,14 @@ def _allowed_change(speeds, free_max, c1, c2):
 # neighbours (the default's 4x and 5x, scaled down to a small map)
 @pytest.mark.parametrize('speeds, free_max', [((0.0, 0.5, 1.0, 2.0), float('inf')),
                                               ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0)])
-def test_speed_filter_equals_the_dense_recursion(speeds, free_max):
+@pytest.mark.parametrize('with_stay', [False, True])
+def test_speed_filter_equals_the_dense_recursion(speeds, free_max, with_stay):
     """The filter's O(N x states) step against the explicit (state, template) x (state,
     template) transition matrix: the same scores, and the backtracked path scores what the
-    best final state scores."""
+    best final state scores (also with a stay cost on the stationary state's own carry that
+    changes from frame to frame, ``stay_view_cost``)."""
     rng = np.random.default_rng(8)
+    stays = rng.uniform(0.0, 3.0, 12) if with_stay else np.zeros(12)
     n, mu, jit, mem = 14, 2.0, 1.0, 0.95
     f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max)
     s_n = f.n_states
@@ -386,14 +389,26 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max):
                         continue
                     t[s1, j, s2, j + d] = max(t[s1, j, s2, j + d], v)
     emissions = np.log(rng.uniform(0.05, 1.0, (12, n)))
+    (stop,) = np.flatnonzero(f.stationary)
+
+    def trans(i):  # the transitions into frame i: the stationary state's own carry (its
+        # steps 0 and 1) pays the stay cost, or a change of class to itself at mu, whichever
+        # is cheaper; never below the jump
+        ti = t.copy()
+        for j in range(n):
+            for d in (0, 1):
+                if j + d < n:
+                    ti[stop, j, stop, j + d] = max(t[stop, j, stop, j + d] - min(stays[i], mu),
+                                                   f.log_eps)
+        return ti
     dense = np.repeat(emissions[0][None, :], s_n, axis=0)
     history = [dense]
-    for e in emissions:
-        got = f.step(e)
+    for i, e in enumerate(emissions):
+        got = f.step(e, stay_cost=float(stays[i]))
         if f.t == 0:
             np.testing.assert_allclose(got, dense)
             continue
-        dense = mem * (history[-1][:, :, None, None] + t).max(axis=(0, 1)) + e[None, :]
+        dense = mem * (history[-1][:, :, None, None] + trans(i)).max(axis=(0, 1)) + e[None, :]
         history.append(dense)
         np.testing.assert_allclose(got, dense, rtol=1e-12, atol=1e-12)
     # the backtracked path, scored under the same recursion, reaches the best final score
@@ -402,7 +417,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max):
     states = f.last_states
     score = emissions[0][path[0]]
     for i in range(1, len(path)):
-        score = mem * (score + t[states[i - 1], path[i - 1], states[i], path[i]]) + \
+        score = mem * (score + trans(i)[states[i - 1], path[i - 1], states[i], path[i]]) + \
             emissions[i][path[i]]
     assert score == pytest.approx(final.max(), rel=1e-12)
     assert np.array_equal(speeds, [f.state_speed[s] for s in states])
@@ -652,3 +667,43 @@ def test_node_parameter_hindsight_frames():
     assert engine_config({**values, 'hindsight_frames': 0}).hindsight_frames == 0
     with pytest.raises(ConfigError, match='hindsight_frames'):
         engine_config({**values, 'hindsight_frames': 25})
+
+
+def test_a_path_that_stood_still_over_two_frames_pays_for_a_changing_view():
+    """stay_view_cost (robust): a stretch where every method sees one generic place (a hub)
+    a little closer than the rest; the robot drives on at 1x, its view changing by 0.8 map
+    steps a frame (under the one-frame charge's ramp) and 1.6 over two frames. Without the
+    two-frame charge the filter parks on the hub; with it, a path that stands there pays,
+    and no frame is matched as standing on the hub. A robot that really stands (the view
+    changing by 0.2 a frame and over two) is still followed as stopped."""
+    rng = np.random.default_rng(11)
+    n, k = 300, np.arange(300)
+    pos = 20 + np.arange(80)
+    frames = []
+    for t, p in enumerate(pos):
+        if 30 <= t < 60:
+            d = {m: 1.0 + 0.3 * rng.random(n) for m in METHODS}
+            for m in METHODS:
+                d[m][100] = 1.1
+        else:
+            base = 1.0 - np.exp(-0.5 * ((k - p) / 2.0) ** 2)
+            d = {m: base + 0.3 * rng.random(n) for m in METHODS}
+        frames.append(d)
+
+    def parked(stay, vc2=1.6):
+        eng = MPFEngine(n, engine_config_from_preset('robust', stay_view_cost=stay))
+        res = [eng.step(d, 0.8 if i else None, vc2 if i > 1 else None)
+               for i, d in enumerate(frames)]
+        return sum(r.template == 100 and r.speed == 0.0 for r in res[30:60])
+    assert parked(0.0) >= 5
+    assert parked(2.0) == 0
+    assert parked(2.0, vc2=None) == parked(0.0)  # no two-frame change known: no charge
+    assert engine_config_from_preset('robust').stay_view_cost == 2.0
+    assert engine_config_from_preset('paper').stay_view_cost == 0.0
+    # a stopped robot: the view changes by noise only, over one frame and over two
+    stop = route_distances(np.full(40, 50.0), n, seed=12)
+    eng = MPFEngine(n, engine_config_from_preset('robust'))
+    res = [eng.step(d, 0.2 if i else None, 0.2 if i > 1 else None) for i, d in enumerate(stop)]
+    assert all(abs(r.template - 50) <= 1 and r.speed == 0.0 for r in res[20:])
+    with pytest.raises(ConfigError, match='stay_view_cost'):
+        engine_config_from_preset('robust', stay_view_cost=-1.0)

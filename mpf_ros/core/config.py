@@ -227,6 +227,7 @@ class EngineConfig:
     stop_view_cost: float = 0.0
     view_evidence: bool = False
     move_view_cost: float = 0.0
+    stay_view_cost: float = 0.0
     confidence_radius: int = 1
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
@@ -268,7 +269,11 @@ class EngineConfig:
     ``move_view_cost`` > 0 charges the moving states of a template up to that log cost per
     frame while the view changed by less than a quarter of what the map changes at that
     template (a still view at a textured place is a stop; both in ``core/motion.py``, both
-    need the sad method and the 'speed' model); the sequence is the filter's fading memory
+    need the sad method and the 'speed' model); ``stay_view_cost`` > 0 charges a stationary
+    state that was stationary the frame before too up to that log cost while the view
+    changed by more than a map step over those two frames (``stop_view_cost``'s ramp on the
+    two-frame change: a half-speed robot or one in a stretch of weak evidence is not held
+    on one template); the sequence is the filter's fading memory
     of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
     ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
@@ -335,6 +340,7 @@ class EngineConfig:
             (isinstance(self.view_evidence, bool),
              'view_evidence: expected true or false'),
             (self.move_view_cost >= 0.0, 'move_view_cost: expected >= 0'),
+            (self.stay_view_cost >= 0.0, 'stay_view_cost: expected >= 0'),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
             (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
             (self.motion_model == 'window' or self.step_penalty == 0.0,
@@ -396,6 +402,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         'view_evidence': True,
         # ... and a still view where the map changes is a stop: the moving states pay for it
         'move_view_cost': 2.0,
+        # ... and a path that stood still over two frames pays when the view changed by a map
+        # step across them (the same ramp over two frames: a half-speed robot is not stopped)
+        'stay_view_cost': 2.0,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README),

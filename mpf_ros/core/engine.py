@@ -228,15 +228,19 @@ class MPFEngine:
         return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
 
     def step(self, distances: Mapping[str, np.ndarray],
-             view_change: float | None = None) -> MatchResult:
+             view_change: float | None = None,
+             view_change2: float | None = None) -> MatchResult:
         """Add one query frame (its ``(N,)`` distance vector per method) and match it.
         ``view_change``: how much the view changed since the previous frame, in map steps
-        (``motion.ViewChange``; None or NaN when unknown), used by ``stop_view_cost``."""
+        (``motion.ViewChange``; None or NaN when unknown), used by ``stop_view_cost``;
+        ``view_change2`` the same over two frames (``ViewChange.change2``), used by
+        ``stay_view_cost``."""
         emission, keep = self.observe(distances)
-        return self.push(emission, keep, view_change)
+        return self.push(emission, keep, view_change, view_change2)
 
     def push(self, emission: np.ndarray, keep: np.ndarray,
-             view_change: float | None = None) -> MatchResult:
+             view_change: float | None = None,
+             view_change2: float | None = None) -> MatchResult:
         cfg = self.config
         self._frame += 1
         slot = self._frame % cfg.s_max
@@ -251,7 +255,8 @@ class MPFEngine:
             self._filter.step(
                 emission, stop_cost(cfg.stop_view_cost, view_change), weight,
                 move_cost(cfg.move_view_cost, view_change, self._local,
-                          ceiling=self._ceiling))
+                          ceiling=self._ceiling),
+                stop_cost(cfg.stay_view_cost, view_change2))
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             self._previous = None
@@ -463,6 +468,8 @@ def discount_stationary(quality: float, path, c: float) -> float:
 
 #: The key of ``query_distances``-style dicts that holds the ``(n_frames,)`` view changes.
 VIEW_CHANGE = 'view_change'
+#: ... and the one that holds the view changes over two frames (``stay_view_cost``).
+VIEW_CHANGE2 = 'view_change2'
 #: ... and the one that holds the map's local steps ``(N,)`` (``motion.ViewChange.local``).
 MAP_STEPS = 'map_steps'
 
@@ -475,10 +482,11 @@ def engine_for(distances: Mapping[str, np.ndarray], config: EngineConfig) -> 'MP
 
 def frame_inputs(distances: Mapping[str, np.ndarray], methods, i: int):
     """Frame ``i`` of precomputed ``(n_frames, N)`` distances: ``(distances of frame i,
-    its view change or None)``; ``distances[VIEW_CHANGE]``, when there, holds the view
-    changes."""
-    vc = distances.get(VIEW_CHANGE)
-    return {m: distances[m][i] for m in methods}, (None if vc is None else float(vc[i]))
+    its view change or None, its view change over two frames or None)``;
+    ``distances[VIEW_CHANGE]`` and ``distances[VIEW_CHANGE2]``, when there, hold them."""
+    vc, vc2 = distances.get(VIEW_CHANGE), distances.get(VIEW_CHANGE2)
+    return {m: distances[m][i] for m in methods}, (None if vc is None else float(vc[i])), \
+        (None if vc2 is None else float(vc2[i]))
 
 
 def run_batch(distances: Mapping[str, np.ndarray], config: EngineConfig) -> list[MatchResult]:

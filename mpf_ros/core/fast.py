@@ -462,17 +462,20 @@ class _SparseFilter:
         self._idx: list = [None] * self.history
         self._scores: list = [None] * self.history
         self._jump = np.zeros((self.history, 2), np.int64)  # (state, template) of the best
+        self._stay = np.zeros(self.history)  # each frame's stay cost (backtracking)
 
     def step(self, idx: np.ndarray, emission: np.ndarray, stop_cost: float = 0.0,
-             weight: float = 1.0, move_cost: np.ndarray | None = None) -> np.ndarray:
+             weight: float = 1.0, move_cost: np.ndarray | None = None,
+             stay_cost: float = 0.0) -> np.ndarray:
         self.t += 1
         h = self.history
         s = len(self.states)
+        self._stay[self.t % h] = stay_cost
         if self.t == 0:
             cur = np.repeat(emission[None, :], s, axis=0)
         else:
             pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
-            kept = self._proto.entered(prev)
+            kept = self._proto.entered(prev, stay_cost=stay_cost)
             cur = np.full((s, idx.shape[0]), -np.inf)
             lookup = {}
             for d in {d for e in self.entries for d, _ in e}:
@@ -507,6 +510,7 @@ class _SparseFilter:
             k, s = int(path[i]), int(state[i])
             best_v, best = -np.inf, None
             p = self.states[s][2]
+            stay = self._stay[(self.t - back + 1) % h] if self.stationary[s] else 0.0
             for d, cost in self.entries[s]:
                 j = k - d
                 jp = int(np.searchsorted(pidx, j))
@@ -514,7 +518,8 @@ class _SparseFilter:
                     continue
                 col = np.where(self._proto.source_states[s], prev[:, jp], -np.inf)
                 c2 = int(np.argmax(col))
-                v, src = (prev[p, jp], p) if prev[p, jp] >= col[c2] - mu else (col[c2] - mu, c2)
+                own = prev[p, jp] - stay
+                v, src = (own, p) if own >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]
@@ -1155,7 +1160,9 @@ class FastEngine:
         cur = self._filter.step(
             idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change), weight,
             None if self._view is None else motion.move_cost(
-                cfg.move_view_cost, view_change, self._view.local, idx, self._view.ceiling))
+                cfg.move_view_cost, view_change, self._view.local, idx, self._view.ceiling),
+            0.0 if self._view is None else motion.stop_cost(cfg.stay_view_cost,
+                                                            self._view.change2))
         self._count = min(self._count + 1, cfg.s_max)
         final = cur.max(axis=0)
         self._track(idx, final)

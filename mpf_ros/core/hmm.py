@@ -313,10 +313,12 @@ class SpeedFilter:
                                        for s in range(len(states))], bool)
         self.reset()
 
-    def entered(self, prev: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    def entered(self, prev: np.ndarray, out: np.ndarray | None = None,
+                stay_cost: float = 0.0) -> np.ndarray:
         """``(states, M)``: the best score each state can be entered with from ``prev``
-        ``(states, M)`` before its step: its own previous phase at no cost, or a change of class
-        (from the classes it may be entered from) at ``change_cost``."""
+        ``(states, M)`` before its step: its own previous phase at no cost (a stationary state
+        that stays stationary at ``stay_cost``), or a change of class (from the classes it may
+        be entered from) at ``change_cost``."""
         if out is None:
             out = np.empty_like(prev)
         if len(self._groups) == 1:  # every class from every class: the best of all states
@@ -332,7 +334,8 @@ class SpeedFilter:
         for best in grp:
             best -= self.change_cost
         for i, (_, _, p) in enumerate(self.states):
-            np.maximum(prev[p], grp[self._state_group[i]], out=out[i])
+            own = prev[p] - stay_cost if stay_cost > 0 and self.stationary[i] else prev[p]
+            np.maximum(own, grp[self._state_group[i]], out=out[i])
         return out
 
     @property
@@ -344,10 +347,11 @@ class SpeedFilter:
         h, s = self.history, len(self.states)
         self._scores = np.empty((h, s, self.n))
         self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
+        self._stay = np.zeros(h)  # the stay cost of each frame's step (backtracking)
         self._kept = np.empty((s, self.n))
 
     def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
-             move_cost: np.ndarray | None = None) -> np.ndarray:
+             move_cost: np.ndarray | None = None, stay_cost: float = 0.0) -> np.ndarray:
         """Add one emission column ``(N,)``; returns the newest scores ``(states, N)``.
         ``stop_cost`` >= 0 is a log cost for the stationary states (speed 0) at this frame
         (``motion.stop_cost``: the view changed, so the camera did not stand still);
@@ -355,16 +359,19 @@ class SpeedFilter:
         is scaled by it and the memory fades by ``memory ** weight``,
         ``motion.evidence_weight``); ``move_cost`` ``(N,)`` a log cost for the states that
         step forward at this frame, per template (``motion.move_cost``: a still view where the
-        map changes)."""
+        map changes); ``stay_cost`` >= 0 a log cost for a stationary state that was stationary
+        the frame before too (``motion.stop_cost`` of the view change over two frames: a path
+        that stood still over both cannot have seen the view change by a map step)."""
         self.t += 1
         h = self.history
+        self._stay[self.t % h] = stay_cost
         cur = self._scores[self.t % h]
         if self.t == 0:
             cur[:] = emission[None, :]
             self._note_best(cur)
             return cur
         prev = self._scores[(self.t - 1) % h]
-        kept = self.entered(prev, out=self._kept)
+        kept = self.entered(prev, out=self._kept, stay_cost=stay_cost)
         cur.fill(-np.inf)
         for i, entries in enumerate(self.entries):
             row, src = cur[i], kept[i]
@@ -403,13 +410,15 @@ class SpeedFilter:
             k, s = int(path[i]), int(state[i])
             best_v, best = -np.inf, (k, s)
             p = self.states[s][2]
+            stay = self._stay[(self.t - back + 1) % h] if self.stationary[s] else 0.0
             for d, cost in self.entries[s]:
                 j = k - d
                 if j < 0:
                     continue
                 col = np.where(self.source_states[s], prev[:, j], -np.inf)
                 c2 = int(np.argmax(col))
-                v, src = (prev[p, j], p) if prev[p, j] >= col[c2] - mu else (col[c2] - mu, c2)
+                own = prev[p, j] - stay
+                v, src = (own, p) if own >= col[c2] - mu else (col[c2] - mu, c2)
                 if v + cost > best_v:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]

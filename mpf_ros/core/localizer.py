@@ -138,7 +138,8 @@ class Localizer:
         if self.fast is not None:
             result = self.fast.step(desc)
         elif self.view is not None:
-            result = self.engine.step(self.distances(desc), self.view.update(desc['sad']))
+            change = self.view.update(desc['sad'])
+            result = self.engine.step(self.distances(desc), change, self.view.change2)
         else:
             result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0

@@ -165,19 +165,37 @@ class ViewChange:
 
     def reset(self) -> None:
         self._prev = None
+        self._prev2 = None
+        #: the newest frame's view change over two frames (against the frame before the
+        #: previous one; ``stay_view_cost``), NaN while unknown
+        self.change2 = float('nan')
 
     def update(self, desc: np.ndarray) -> float:
         desc = np.asarray(desc).reshape(-1)
-        prev, self._prev = self._prev, desc.copy()
-        if prev is None or prev.shape != desc.shape or not np.isfinite(self.step):
+        prev, prev2 = self._prev, self._prev2
+        self._prev2, self._prev = self._prev, desc.copy()
+        self.change2 = self._change(desc, prev2)
+        return self._change(desc, prev)
+
+    def _change(self, desc: np.ndarray, other) -> float:
+        if other is None or other.shape != desc.shape or not np.isfinite(self.step):
             return float('nan')
-        return sad_distance(desc, prev) / self.step
+        return sad_distance(desc, other) / self.step
 
     def over(self, queries: np.ndarray) -> np.ndarray:
         """The view changes of a whole query traverse ``(T, D)`` from a fresh start: ``(T,)``
         (the first NaN)."""
+        return self.over_both(queries)[0]
+
+    def over_both(self, queries: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(view changes, view changes over two frames)`` of a whole query traverse, each
+        ``(T,)`` (NaN where there is no earlier frame)."""
         self.reset()
-        return np.array([self.update(q) for q in np.asarray(queries)])
+        one, two = [], []
+        for q in np.asarray(queries):
+            one.append(self.update(q))
+            two.append(self.change2)
+        return np.array(one, dtype=np.float64), np.array(two, dtype=np.float64)
 
 
 def view_changes(templates: np.ndarray, queries: np.ndarray) -> np.ndarray:
@@ -188,7 +206,8 @@ def view_changes(templates: np.ndarray, queries: np.ndarray) -> np.ndarray:
 def uses_view(config) -> bool:
     """Whether an engine configuration uses the view-change cue at all."""
     return config.motion_model == 'speed' and (
-        config.stop_view_cost > 0 or config.move_view_cost > 0 or config.view_evidence)
+        config.stop_view_cost > 0 or config.move_view_cost > 0 or config.view_evidence
+        or config.stay_view_cost > 0)
 
 
 def for_store(store, config) -> ViewChange | None:

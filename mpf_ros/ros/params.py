@@ -62,6 +62,10 @@ PARAMS: tuple[Param, ...] = (
           'a template while the view changed by less than a quarter of what the map changes '
           "there (a still view at a textured place is a stop; needs the sad method). 0 = off. "
           "-1 = the preset's (robust 2, paper 0)."),
+    Param('stay_view_cost', -1.0, 'Robust preset: log cost per frame for a stationary state '
+          'that was stationary the frame before too while the view changed by more than a map '
+          "step over those two frames (a half-speed robot is not held still). 0 = off; -1 = "
+          "the preset's (robust 2, paper 0). Needs the sad method."),
     Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
           "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),
     Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
@@ -166,6 +170,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),
+        stay_view_cost=given('stay_view_cost', float),
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float),
         accept_min_evidence=given('accept_min_evidence', float),

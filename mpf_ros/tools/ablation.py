@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
-from mpf_ros.core.engine import MAP_STEPS, VIEW_CHANGE, engine_for, frame_inputs
+from mpf_ros.core.engine import (MAP_STEPS, VIEW_CHANGE, VIEW_CHANGE2, engine_for,
+                                 frame_inputs)
 from mpf_ros.core.motion import ViewChange
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.tools.evaluate import plot_pr, pr_score, report, run_on_descriptors
@@ -77,7 +78,8 @@ ROWS: list[tuple[str, str, dict, str]] = [
 
 def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     """``(n_query, N)`` distances per method, from the matchers every engine run uses, and
-    (with the sad method) the query's view changes under ``VIEW_CHANGE`` and the map's local
+    (with the sad method) the query's view changes under ``VIEW_CHANGE`` (over two frames
+    under ``VIEW_CHANGE2``) and the map's local
     steps under ``MAP_STEPS`` (``core/motion.py``; an engine that does not use the view cue
     ignores them)."""
     loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
@@ -88,7 +90,7 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
                         for i in range(query.n_templates)]) for m in loc.methods}
     if 'sad' in loc.methods:
         view = ViewChange(ref.descriptors['sad'])
-        out[VIEW_CHANGE] = view.over(query.descriptors['sad'])
+        out[VIEW_CHANGE], out[VIEW_CHANGE2] = view.over_both(query.descriptors['sad'])
         out[MAP_STEPS] = view.local
     return out
 

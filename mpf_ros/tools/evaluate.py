@@ -206,6 +206,7 @@ def main(args) -> int:
         speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
+        stay_view_cost=args.stay_view_cost,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence,
@@ -404,6 +405,10 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--move-view-cost', type=float, help='log cost per frame of the moving '
                    'states of a template while the view changed by less than a quarter of '
                    'what the map changes there (robust 2, 0 = off; core/motion.py)')
+    p.add_argument('--stay-view-cost', type=float, help='log cost per frame of a stationary '
+                   'state that was stationary the frame before too while the view changed by '
+                   'more than a map step over those two frames (robust 2, 0 = off; '
+                   'core/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
                    'confidence (default 0.30 in every preset; robust: fitted '
                    'leave-one-dataset-out with the hindsight discount)')
