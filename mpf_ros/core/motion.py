@@ -41,6 +41,13 @@ Two more uses of the same cue (also beyond the paper, issue 7):
   The charge starts at half of the slowest class's change (``MOVE_FREE`` = 0.25) and is full
   at 0. Without it, evidence by view change lets a stopped robot's path coast on through the
   stop (a frame without new evidence says nothing against driving on).
+- **A view that changed over two frames** (``ViewChange.change2``, ``stay_view_cost``): a
+  stationary state that was stationary the frame before too pays ``stop_cost``'s ramp on the
+  view change over those two frames. A stopped camera's view changes by noise over two
+  frames as over one, a moving camera's grows, so a half-speed robot (every frame under the
+  one-frame ramp) or one crossing a stretch where a generic template matches a little
+  better than the route is not held on one template. The same ramp and cost: no new
+  constant.
 """
 
 from __future__ import annotations
