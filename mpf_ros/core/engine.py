@@ -260,8 +260,6 @@ class MPFEngine:
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             self._previous = None
-            if self._hindsight is not None:
-                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         scores = em = None
@@ -290,10 +288,10 @@ class MPFEngine:
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality)
-        rate = hindsight_rate(self._hindsight, self._frame, match, path)
+        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
+                                                 evidence)
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
-                                          cfg.confidence_temperature,
-                                          evidence * (1.0 - np.nan_to_num(rate)))
+                                          cfg.confidence_temperature, conf_evidence)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self._evidence_seen, previous,
@@ -412,10 +410,16 @@ def new_hindsight(cfg: EngineConfig) -> Hindsight | None:
     return Hindsight(cfg.hindsight_frames, cfg.confidence_radius, cfg.hindsight_horizon)
 
 
-def hindsight_rate(hindsight: Hindsight | None, frame: int, match: int, path) -> float:
-    """``hindsight.update`` for a localized frame; NaN without hindsight (the confidence is
-    then not discounted)."""
-    return float('nan') if hindsight is None else hindsight.update(frame, match, path)
+def hindsight_evidence(hindsight: Hindsight | None, frame: int, match: int, path,
+                       evidence: float) -> tuple[float, float]:
+    """``(evidence after the hindsight discount, revision rate)`` for a localized frame
+    (``hindsight.update``); ``(evidence, NaN)`` without hindsight. A frame that is not
+    localized needs no call: its report is simply missing when its turn to be checked
+    comes."""
+    if hindsight is None:
+        return evidence, float('nan')
+    rate = hindsight.update(frame, match, path)
+    return evidence * (1.0 - rate), rate
 
 
 def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,

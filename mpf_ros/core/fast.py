@@ -58,7 +58,7 @@ import numpy as np
 
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discounted,
-                                 hindsight_rate, localized_result, new_hindsight)
+                                 hindsight_evidence, localized_result, new_hindsight)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
@@ -725,8 +725,6 @@ class _SparseWindow:
         self._count = min(self._count + 1, cfg.s_max)
         if self._count < cfg.s_min:
             self.previous = None
-            if self._hindsight is not None:
-                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         start = self.sequence_start(self._col_quality[order])
@@ -744,10 +742,10 @@ class _SparseWindow:
             quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality)
-        rate = hindsight_rate(self._hindsight, self._frame, match, path)
+        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
+                                                 evidence)
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
-                                       cfg.confidence_temperature,
-                                       evidence * (1.0 - np.nan_to_num(rate)))
+                                       cfg.confidence_temperature, conf_evidence)
         previous, self.previous = self.previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self.evidence_seen, previous,
@@ -1168,8 +1166,6 @@ class FastEngine:
         self._track(idx, final)
         if self._count < cfg.s_min:
             self._previous = None
-            if self._hindsight is not None:
-                self._hindsight.update(self._frame, None, ())
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
@@ -1177,9 +1173,10 @@ class FastEngine:
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
         quality, evidence = discounted(cfg, path, quality)
-        rate = hindsight_rate(self._hindsight, self._frame, match, path)
-        confidence = self._last_confidence = self._confidence(
-            final, idx, pure, pos, evidence * (1.0 - np.nan_to_num(rate)))
+        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
+                                                 evidence)
+        confidence = self._last_confidence = self._confidence(final, idx, pure, pos,
+                                                              conf_evidence)
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
