@@ -129,6 +129,49 @@ def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
         FastEngine(ref, cfg, control_variate='yes')
 
 
+def _variance_run(ref, spread: float, frames: int = 300, seed: int = 0):
+    """Drive the fast path's template standardisation with synthetic distances: a frame
+    level m_t that moves (lighting, weather) and templates that follow it with slopes in
+    [1 - spread, 1 + spread] plus their own noise; 24 of the 240 templates sampled a frame.
+    Returns the fast path's variance of every template over the frames divided by the true
+    one, the slopes, and the engine."""
+    cfg = engine_config_from_preset('robust')
+    n = ref.n_templates
+    rng = np.random.default_rng(seed)
+    level = 1.0 + 0.2 * rng.standard_normal(frames)
+    offset = rng.uniform(0.0, 0.3, n)
+    slope = rng.uniform(1.0 - spread, 1.0 + spread, n)
+    dist = offset + slope * level[:, None] + 0.05 * rng.standard_normal((frames, n))
+    eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4, wide_candidates=16)
+    for t in range(frames):
+        eng._frame = t
+        idx = np.sort(rng.choice(n, 24, replace=False))
+        every = np.ones(24, bool)
+        eng._standardise(0, dist[t, idx], idx, every, every)
+    ratio = eng._template_variance(0, np.arange(n)) / dist.var(axis=0)
+    return ratio, slope, eng
+
+
+def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(demo_stores):
+    """A template's variance over the frames, from the few frames it was sampled in: right
+    for templates that follow the frame level and for those that do not (the frame means'
+    variance over all frames against a covariance from the visits made it 2-6x too large
+    on Nordland, 3x here), and the pooled variance lends a template more when the
+    templates' variances are alike than when they differ (empirical Bayes)."""
+    ref, _ = demo_stores
+    alike, _, eng_alike = _variance_run(ref, spread=0.1)
+    differ, slope, eng_differ = _variance_run(ref, spread=1.0)
+    for ratio in (alike, differ):
+        assert 0.85 < np.median(ratio) < 1.15, np.quantile(ratio, [0.1, 0.5, 0.9])
+        assert np.mean(np.abs(ratio - 1.0) < 0.25) > 0.5
+    # templates whose distances hardly follow the frame level vary 20x less than the rest
+    for lo, hi in ((0.0, 0.5), (0.5, 1.5), (1.5, 2.0)):
+        part = (slope >= lo) & (slope < hi)
+        assert 0.7 < np.median(differ[part]) < 1.4, (lo, hi, np.median(differ[part]))
+    assert np.mean(np.abs(alike - 1.0) < 0.25) > 0.9
+    assert eng_alike._prior_visits(0) > 3 * eng_differ._prior_visits(0)
+
+
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
 def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset):
     """Robust preset: while the previous frame's confidence is below 0.5 (a lost robot, or

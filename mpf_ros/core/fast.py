@@ -86,6 +86,9 @@ FAR = 4
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
 #: is fast enough: 25 ms matching at N = 20 000 on the development VM).
 AUTO_FROM = 30000
+#: Cap on the pooled variance's worth as a template's prior (``FastEngine._prior_visits``):
+#: templates whose variances are all alike would otherwise borrow without bound.
+MAX_PRIOR_VISITS = 1e4
 
 
 class _Rows:
@@ -855,8 +858,8 @@ class FastEngine:
         self._ts = config.template_standardise
         if self._ts:
             # per method and template: over the frames it was sampled in, the sums of
-            # d - mu_f and d^2 - mu_f^2, and their count (see _standardise)
-            self._sums = np.zeros((3, m, n))
+            # d - mu_f, d and d^2, and their count (see _standardise)
+            self._sums = np.zeros((4, m, n))
         self.reset()
         self.last_active = 0
 
@@ -884,8 +887,11 @@ class FastEngine:
         if self._ts:
             self._sums[:] = 0.0
             self._t1 = np.zeros(len(self.methods))
-            self._t2 = np.zeros(len(self.methods))
             self._t3 = np.zeros(len(self.methods))
+            # per method: the visits' sum of squared deviations from their template's mean
+            # over the visits, and its degrees of freedom, summed over all templates
+            self._pool = np.zeros((len(self.methods), 2))
+            self._tau = np.zeros((len(self.methods), 2))
             # per method: sums over all frames of each template's coarse similarity, and over
             # its visits of that minus the frame's mean (rows 0, 1); the sums of the frame
             # means and of the regression's cross products (``_standardise``)
@@ -989,30 +995,43 @@ class FastEngine:
         frames where it looked like the query, a biased view of its statistics).
 
         With ``mu_f`` the frame's mean distance over the map (estimated from the sample), a
-        template's mean over all frames is ``E_all[mu] + E_vis[d - mu]`` and its second
-        moment ``E_all[mu^2] + E_vis[d^2 - mu^2]``, ``E_vis`` over the frames it was sampled
-        in. Both equal the exact ones when every template is sampled every frame; a template
-        not sampled yet takes the frame's statistics (its residual is 0). The exact path's
-        prior, worth ``template_prior`` frames of the current frame's statistics, follows.
+        template's mean over all frames is ``E_all[mu] + E_vis[d - mu]``, ``E_vis`` over the
+        frames it was sampled in; a template not sampled yet takes the frame's mean (its
+        residual is 0). Its variance over the frames is its visits' own variance, shrunk
+        towards the pooled variance of all templates' visits by a prior whose worth in
+        visits is estimated from how much the templates' variances differ
+        (``_template_variance``, ``_prior_visits``; no shrinking when every template is
+        sampled every frame: then both are the exact ones). Not ``E_all[mu^2] +
+        E_vis[d^2 - mu^2] - mean^2``: that holds the frame means' variance over all frames
+        against the template's covariance with them over its few visits, which cancel for
+        a template whose distances do not follow the frame mean, and the visits' noise in
+        the covariance then came out as 2-6x the exact variance for HOG (and 1.1-1.9x for
+        SAD, CNN-D) on Nordland, inflating the closest templates' z-scores towards 0. The
+        exact path's prior, worth ``template_prior`` frames of the current frame's
+        statistics, follows.
 
         With a coarse index for the method (``control_variate``), the mean uses the coarse
         similarity ``c`` of every template in every frame: with ``u = c - (the frame's mean
         c over all N)`` and ``beta`` the slope of ``d - mu_f`` on ``u`` over the sample (pooled
         over the frames), ``E_all[d - mu] = beta E_all[u] + E_vis[d - mu - beta u]``, the first
         term exact, the second shrunk by the prior as before. Exact again when every template
-        is sampled every frame. The variance is the visits' (a control variate for it, on
-        ``c^2``, was measured and made the fast path worse)."""
+        is sampled every frame. The variance has no control variate (one on ``c^2`` was
+        measured and made the fast path worse)."""
         t = self._frame + 1
         ds = d[in_sample]
         mu, var = float(ds.mean()), float(ds.var())
         self._t1[i] += mu
-        self._t2[i] += mu * mu
         self._t3[i] += var
         s = self._sums[:, i]
         vis, dv = idx[steady], d[steady]
+        before = _squared_deviations(s[:, vis])
+        first = s[2, vis] == 0.0
         s[0, vis] += dv - mu
-        s[1, vis] += dv * dv - mu * mu
+        s[1, vis] += dv
         s[2, vis] += 1.0
+        s[3, vis] += dv * dv
+        self._pool[i, 0] += float((_squared_deviations(s[:, vis]) - before).sum())
+        self._pool[i, 1] += float(vis.shape[0] - np.count_nonzero(first))
         n_vis = s[2, idx]
         seen = n_vis > 0
         # a template's own visits are few (one frame in N / sample): shrink its residuals
@@ -1045,14 +1064,58 @@ class FastEngine:
                 seen, (s[0, idx] - beta * cv[1, idx]) / safe, 0.0)
         else:
             mean_c = mean
-        second = self._t2[i] / t + np.where(seen, (s[1, idx] + c * self._t3[i] / t) / safe,
-                                            self._t3[i] / t)
-        m2 = np.maximum(second - mean * mean, 0.0) * t
+        self._note_spread(i, idx[in_sample])
+        m2 = t * self._template_variance(i, idx)
         w0 = self.config.template_prior
         mean_eff = (t * mean_c + w0 * mu) / (t + w0)
         var_eff = (m2 + w0 * var) / (t + w0)
         std = np.sqrt(var_eff)
         return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
+
+    def _template_variance(self, i: int, idx: np.ndarray) -> np.ndarray:
+        """Each template's variance over the frames (method ``i``, templates ``idx``): its
+        visits' own, with a prior worth ``_prior_visits`` visits (times ``1 - sample / N``:
+        none when every template is sampled every frame, exact) of the pooled variance of
+        all templates' visits (before any template has two visits: the frames' variance
+        over the map)."""
+        s = self._sums[:, i]
+        n_vis = s[2, idx]
+        pool, df = self._pool[i]
+        pooled = pool / df if df > 0 else self._t3[i] / (self._frame + 1)
+        w = self._prior_visits(i) * (1.0 - self._sample_size / self.n)
+        weight = n_vis + w
+        return np.where(weight > 0, (_squared_deviations(s[:, idx]) + w * pooled)
+                        / np.where(weight > 0, weight, 1.0), pooled)
+
+    def _prior_visits(self, i: int) -> float:
+        """The worth, in visits, of the pooled variance as a prior for one template's
+        (empirical Bayes, as for moderated variances): ``2 / tau^2``, with ``tau^2`` the
+        spread of the log variances across templates beyond what their visits' sampling
+        noise explains (``_note_spread``). Templates whose variances are alike borrow much
+        from the pool, templates that differ little; ``template_prior`` until the spread is
+        known."""
+        total, frames = self._tau[i]
+        if frames < 1:
+            return self.config.template_prior
+        return float(min(MAX_PRIOR_VISITS, 2.0 / max(total / frames, 2.0 / MAX_PRIOR_VISITS)))
+
+    def _note_spread(self, i: int, sample: np.ndarray) -> None:
+        """Add this frame's estimate of ``tau^2`` for method ``i`` (``_prior_visits``) from
+        the sampled templates with at least 3 visits: the variance of their log visit
+        variances minus the mean sampling variance of a log chi-square variance with
+        ``n - 1`` degrees of freedom (``trigamma((n - 1) / 2)``). Needs 10 such templates."""
+        s = self._sums[:, i][:, sample]
+        s = s[:, s[2] >= 3]
+        ss = _squared_deviations(s)
+        keep = ss > 0
+        if np.count_nonzero(keep) < 10:
+            return
+        df = s[2, keep] - 1.0
+        x = 0.5 * df  # trigamma(x) ~ 1/x + 1/(2 x^2) + 1/(6 x^3), within 1.5 % from x = 1
+        trigamma = 1.0 / x + 0.5 / x ** 2 + 1.0 / (6.0 * x ** 3)
+        spread = float(np.log(ss[keep] / df).var() - trigamma.mean())
+        self._tau[i, 0] += max(spread, 0.0)
+        self._tau[i, 1] += 1.0
 
     def _normalise(self, d: np.ndarray, in_sample: np.ndarray) -> np.ndarray:
         """Eq. 2 (or the robust quantile form) with the range over all N estimated: the
@@ -1240,6 +1303,12 @@ class FastEngine:
         steps = np.arange(-1, self.config.v_max + 1)
         nxt = (best[:, None] + steps[None, :]).ravel()
         self._tracked = np.unique(nxt[(nxt >= 0) & (nxt < self.n)])
+
+
+def _squared_deviations(s: np.ndarray) -> np.ndarray:
+    """Sum of squared deviations from their mean of each template's visits, from its rows
+    of ``FastEngine._sums`` (sum, count, sum of squares in rows 1-3); 0 without visits."""
+    return np.maximum(s[3] - s[1] * s[1] / np.maximum(s[2], 1.0), 0.0)
 
 
 def _part(state: dict | None, prefix: str) -> dict | None:
