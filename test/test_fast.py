@@ -172,6 +172,19 @@ def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(dem
     assert eng_alike._prior_visits(0) > 3 * eng_differ._prior_visits(0)
 
 
+def test_fast_check_seed_flag(capsys):
+    """``fast-check --seed N`` reruns the fast path with another random sample; a negative or
+    non-integer seed is refused with the reason."""
+    from mpf_ros.cli import build_parser
+    parser = build_parser()
+    assert parser.parse_args(['fast-check', '--seed', '3']).seed == 3
+    assert parser.parse_args(['fast-check']).seed == 0
+    for bad in ('-1', 'x'):
+        with pytest.raises(SystemExit):
+            parser.parse_args(['fast-check', '--seed', bad])
+        assert 'expected a whole number >= 0' in capsys.readouterr().err
+
+
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
 def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset):
     """Robust preset: while the previous frame's confidence is below 0.5 (a lost robot, or

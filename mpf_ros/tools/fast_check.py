@@ -75,8 +75,9 @@ def main(args) -> int:
                        'distractors': distractors, 'n_templates': ref.n_templates}
                 for label, (codec, search, sizes) in variants(distractors).items():
                     t0 = time.perf_counter()
+                    options = None if sizes is None else {**sizes, 'seed': args.seed}
                     out = run_on_descriptors(compact if codec == 'compact' else ref, query, cfg,
-                                             search=search, fast_options=sizes)
+                                             search=search, fast_options=options)
                     s = report(out.results, g, 'standard', pr_score(cfg))
                     row[label] = {k: s[k] for k in METRICS}
                     row[label]['ms_per_frame'] = out.match_ms
@@ -107,6 +108,17 @@ def main(args) -> int:
     return 0
 
 
+def _seed(text: str) -> int:
+    import argparse
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f'expected a whole number >= 0, got {text!r}')
+    return value
+
+
 def add_arguments(p) -> None:
     p.add_argument('--data', default=str(Path(__file__).resolve().parents[2].parent / 'shared'
                                          / 'data'), help='the datasets folder (../shared/data)')
@@ -114,3 +126,7 @@ def add_arguments(p) -> None:
     p.add_argument('--datasets', nargs='+', default=list(DATASETS), choices=list(DATASETS))
     p.add_argument('--presets', type=lambda t: t.split(','), default=['paper', 'robust'])
     p.add_argument('--json', type=Path, help='write the rows as JSON')
+    p.add_argument('--seed', type=_seed, default=0,
+                   help="seed of the fast path's random sample (its only randomness; default "
+                        "0, what the node uses): rerun with others to see how much a figure "
+                        "moves with the sample alone")
