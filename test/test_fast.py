@@ -186,11 +186,15 @@ def test_fast_check_seed_flag(capsys):
 
 
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
-def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset):
+def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset, monkeypatch):
     """Robust preset: while the previous frame's confidence is below 0.5 (a lost robot, or
     no match yet) the coarse indices give ``wide_candidates`` templates instead of
     ``candidates``, a superset of the usual set; the paper preset's window model has no
-    calibrated confidence and keeps ``candidates``."""
+    calibrated confidence and keeps ``candidates``. (The ends of the ranges, which do not
+    depend on the confidence, are left out here: on the small demo map they overlap the
+    wide candidates.)"""
+    from mpf_ros.core import fast
+    monkeypatch.setattr(fast, 'EXTREMES', 0)
     ref, query = demo_stores
     cfg = engine_config_from_preset(preset)
     eng = FastEngine(ref, cfg, candidates=8, sample=8, beam=4, wide_candidates=96)
@@ -407,3 +411,40 @@ def test_fast_index_cache_keeps_the_most_recently_used_entries(tmp_path):
     # k1, the least recently used of four, and the stale half-written folder are gone
     assert fast_cache.KEEP_ENTRIES == 3 and left == ['k0', 'k2', 'k3']
     assert np.array_equal(fast_cache.load(folder, 'k3')[0]['x'], a['x'])
+
+
+def test_fast_path_holds_the_ends_of_each_methods_range(demo_stores, monkeypatch):
+    """Eq. 2 scales each method's distances by their maximum over all N templates (and the
+    minimum, each method's own best, also picks the method the fusion rule drops): with a
+    sample and candidates far smaller than the map, the active set still holds the
+    template farthest from the frame for SAD, HOG and the CNN, and CNN-D's nearest, in most
+    frames (the coarse indices' ends, ``EXTREMES``); without them it does far less often."""
+    from mpf_ros.core import fast
+    ref, query = demo_stores
+    cfg = engine_config_from_preset('paper')
+    everything = np.arange(ref.n_templates)
+
+    def held(extremes: int) -> dict:
+        monkeypatch.setattr(fast, 'EXTREMES', extremes)
+        eng = FastEngine(ref, cfg, candidates=8, sample=8, beam=4)
+        hits = {'sad': 0, 'hog': 0, 'cnn': 0, 'cnnd near': 0}
+        frames = range(0, query.n_templates, 3)
+        for i in frames:
+            desc = {m: query.descriptors[m][i] for m in cfg.methods}
+            q = eng.rows.prepare(desc)
+            idx = set(eng.active_set(q, desc)[0].tolist())
+            full = eng.rows.distances(q, everything)
+            for m in ('sad', 'hog', 'cnn'):
+                hits[m] += int(np.argmax(full[m])) in idx
+            hits['cnnd near'] += int(np.argmin(full['cnnd'])) in idx
+            eng._frame += 1  # the next block of the sample
+        return {k: v / len(frames) for k, v in hits.items()}
+
+    with_ends, without = held(16), held(0)
+    # measured on the demo route: 0.79-1.0 of the frames with the ends, 0.02-0.09 for the
+    # farthest without them (CNN-D's nearest: 0.98 against 0.86, its best template is often
+    # among the other methods' candidates)
+    for k in ('sad', 'hog', 'cnn', 'cnnd near'):
+        assert with_ends[k] >= 0.7, (k, with_ends, without)
+        assert with_ends[k] > without[k] + (0.5 if k != 'cnnd near' else 0.05), \
+            (k, with_ends, without)

@@ -17,9 +17,17 @@ frame. The fast path reads a few hundred templates' descriptors instead:
      templates that the exact path takes from every template (each method's range for the
      observation, the frame's mean and variance for template standardisation, the rival
      mass in the confidence) are estimated from it;
-   * the ``FAR`` templates farthest from the last frame per method (eq. 2's maximum is over
-     all N, and the farthest templates stay the farthest) and the ``HUBS`` templates closest
-     to every query on average (``FastEngine._note_hubs``).
+   * the ends of each method's range over all N (eq. 2 scales by the maximum, and the
+     minimum is each method's own best): the ``EXTREMES`` templates each coarse index puts
+     farthest from this frame, and CNN-D's nearest and farthest by its own coarse index
+     (CNN-D's distance is linear in a template's one-hot cells, so a low-rank product ranks
+     it); the ``FAR`` templates farthest from the last frame per method (the farthest
+     templates stay the farthest); and the ``HUBS`` templates closest to every query on
+     average (``FastEngine._note_hubs``). With the paper's floor at half of each range, a
+     maximum estimated from a few hundred templates moves the floor across much of the
+     map (Nordland: SAD's, the CNN's and CNN-D's maximum over the set was more than 1 % of
+     the range short in 31 %, 52 % and 42 % of the frames without the ends, 2 %, 6 % and
+     23 % with them).
 2. **Exact distances** of every method to the active templates only (rows gathered from the
    memory-mapped map; HOG from an int8 copy in memory, 6 KB a template).
 3. **The same observation, fusion and sequence model** over the active set: the velocity-state
@@ -83,6 +91,11 @@ BLOCK = 128
 HUBS, HUB_EVERY = 64, 8
 #: Templates per method kept in the set because they were the farthest from the last frame.
 FAR = 4
+#: Templates per method and end of the range taken from the coarse indices every frame: the
+#: farthest of each (eq. 2 scales by the maximum over all N) and CNN-D's nearest (its own
+#: best template, which the range's minimum and the fusion rule take; CNN-D has no
+#: candidates of its own).
+EXTREMES = 16
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
 #: is fast enough: 25 ms matching at N = 20 000 on the development VM).
 AUTO_FROM = 30000
@@ -185,6 +198,7 @@ class _Rows:
                 r = rows.astype(np.int64)
                 self._cnnd_cells[s:s + len(r)] = r[:, :, 0] * w + r[:, :, 1]
             self._cnnd_offsets = (np.arange(channels, dtype=np.int32) * (h * w))[None, :]
+            self._cnnd_table_size = channels * h * w
         self.reset()
 
     def export(self) -> dict[str, np.ndarray]:
@@ -300,8 +314,11 @@ class _Rows:
 
 class CoarseIndex:
     """Cosine in the first ``dims`` principal components of one method's descriptor (the
-    standardised CNN, unit HOG, or centred SAD): a ranking of all N templates for the cost
-    of an ``(N, dims)`` float32 product. The components come from a randomised SVD (range
+    standardised CNN, unit HOG), Euclidean distance there (SAD's grey levels), or for CNN-D
+    its own distance, which is linear in a template's one-hot cells (``C x H*W``: each
+    channel's cell of maximum activation) against the query's table of distances from its
+    cells: the product in the components of the one-hot rows. A ranking of all N templates
+    for the cost of an ``(N, dims)`` int8 product. The components come from a randomised SVD (range
     finder with two power iterations, fixed seed) of up to ``fit_rows`` evenly spaced
     templates: deterministic, and cheap for HOG's 6156 dimensions."""
 
@@ -313,9 +330,12 @@ class CoarseIndex:
         for ``export()``."""
         n = store.n_templates
         self.method = method
+        if method == 'cnnd':  # one-hot rows are C * H * W wide (9408 at 192 x 7 x 7)
+            chunk, fit_rows = min(chunk, 1024), min(fit_rows, 2048)
         self._rows = rows
         self._store = store
         self.euclid = method == 'sad'
+        self.linear = method == 'cnnd'  # a distance linear in the rows: no unit rows
         self._state = None
         if state is not None:
             self._from_arrays(n, state['mean'], state['axes'], state['codes'], state['scale'],
@@ -338,12 +358,13 @@ class CoarseIndex:
         self.codes = np.empty((n, dims), np.float32)
         mean32 = self.mean.astype(np.float32)
         # SAD is an L1 distance between raw grey levels: ranked by Euclidean distance in the
-        # components (no per-row normalisation); HOG and the CNN by cosine
+        # components (no per-row normalisation); CNN-D by the product with the query's
+        # table; HOG and the CNN by cosine
         held = store.stored(method)
         for s in range(0, n, chunk):
             part = np.arange(s, min(n, s + chunk))
             c = (feat(part).astype(np.float32, copy=False) - mean32) @ self.axes
-            self.codes[s:s + len(part)] = c if self.euclid else _unit_rows(c)
+            self.codes[s:s + len(part)] = c if self.euclid or self.linear else _unit_rows(c)
             if (s // chunk) % 16 == 15:  # hand the map's pages back as the pass goes
                 held.release()
         held.release()
@@ -407,6 +428,11 @@ class CoarseIndex:
     def _features(self, idx: np.ndarray) -> np.ndarray:
         if self.method == 'cnn':
             return self._rows.cnn_rows(idx)
+        if self.method == 'cnnd':  # (n, C) cells -> (n, C * H * W) one-hot rows
+            cells = self._rows._cnnd_cells[idx].astype(np.int64) + self._rows._cnnd_offsets
+            out = np.zeros((len(idx), self._rows._cnnd_table_size), np.float32)
+            np.put_along_axis(out, cells, 1.0, axis=1)
+            return out
         # not modified below: a float32 map's rows need no copy
         rows = self._store.stored(self.method).rows(idx).astype(np.float32, copy=False)
         if self.method == 'sad':
@@ -420,6 +446,11 @@ class CoarseIndex:
             f = q.get('hog')
             if f is None:
                 return None
+        elif self.method == 'cnnd':
+            # distance = one-hot row . table: rank by minus the table in the components
+            # (the mean row's product is the same for every template)
+            table = torch_from(np.ascontiguousarray(q['cnnd'], np.float32).ravel())
+            return (-self._torch.mv(self._axes_t, table).numpy()).astype(np.float32)
         else:
             f = np.asarray(desc['sad'], np.float32).ravel() / 255.0
         centred = torch_from((f - self.mean).astype(np.float32))
@@ -821,10 +852,18 @@ class FastEngine:
                 part = None
             self.coarse.append(CoarseIndex(store, self.rows, m, coarse_dims, state=part,
                                            keep_state=key is not None and state is None))
+        # CNN-D's index ranks the ends of its range only (``active_set``)
+        self.cnnd_index = None
+        if 'cnnd' in self.methods:
+            part = _part(state, 'coarse.cnnd.')
+            if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
+                part = None
+            self.cnnd_index = CoarseIndex(store, self.rows, 'cnnd', coarse_dims, state=part,
+                                          keep_state=key is not None and state is None)
         took = time.perf_counter() - t0
         if key is not None and state is None:
             arrays = {f'rows.{k}': v for k, v in self.rows.export().items()}
-            for c in self.coarse:
+            for c in self.coarse + ([self.cnnd_index] if self.cnnd_index else []):
                 arrays.update({f'coarse.{c.method}.{k}': v for k, v in c.export().items()})
             from mpf_ros.core import fast_cache
             ok, why = fast_cache.save(cache_dir, key, arrays)
@@ -949,6 +988,12 @@ class FastEngine:
         # frame, its exact distance only in the frames it is scored in (``_standardise``)
         self._coarse_now = {c.method: x for c, x in zip(self.coarse, scores)}
         scores = [x for x in scores if x is not None]
+        # the ends of each method's range over all N (eq. 2's maximum, CNN-D's minimum): the
+        # templates the coarse indices put farthest from this frame, and CNN-D's nearest
+        ends = [_top(x, EXTREMES, largest=False) for x in scores]
+        if self.cnnd_index is not None:
+            x = self.cnnd_index.scores(self.cnnd_index.query_feature(q, desc))
+            ends += [_top(x, EXTREMES), _top(x, EXTREMES, largest=False)]
         top = np.empty(0, np.int64)
         if scores:
             import torch
@@ -981,7 +1026,7 @@ class FastEngine:
         if block.shape[0] < s:
             block = np.concatenate([block, self._perm[:s - block.shape[0]]])
         self.sample = np.sort(block)
-        others = np.concatenate([top, self._tracked, self._far, self._hubs])
+        others = np.concatenate([top, self._tracked, self._far, self._hubs] + ends)
         idx = np.unique(np.concatenate([self.sample, others]))
         in_sample = _members(idx, self.sample)
         pure = in_sample & ~_members(idx, others)
@@ -1328,15 +1373,17 @@ def _members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:
     return mask
 
 
-def _top(scores, k: int) -> np.ndarray:
-    """Indices of the ``k`` largest of a torch tensor of scores."""
+def _top(scores, k: int, largest: bool = True) -> np.ndarray:
+    """Indices of the ``k`` largest (``largest=False``: smallest) of a torch tensor of
+    scores."""
     if scores is None or k <= 0:
         return np.empty(0, np.int64)
     n = scores.shape[0]
     if k >= n:
         return np.arange(n)
     import torch
-    return torch.topk(scores, k, sorted=False).indices.numpy().astype(np.int64)
+    return torch.topk(scores, k, largest=largest, sorted=False).indices.numpy().astype(
+        np.int64)
 
 
 def torch_from(a: np.ndarray):

@@ -28,7 +28,7 @@ import numpy as np
 from mpf_ros.core.store import _sha
 
 #: Bump when what ``FastEngine`` derives from a map changes.
-CACHE_VERSION = 1
+CACHE_VERSION = 2
 #: Entries kept in a folder (the most recently used): an entry is about the size of its map,
 #: and a robot whose map is rebuilt now and then should not fill its disk with old ones.
 KEEP_ENTRIES = 3
