@@ -17,8 +17,9 @@ frame. The fast path reads a few hundred templates' descriptors instead:
      templates that the exact path takes from every template (each method's range for the
      observation, the frame's mean and variance for template standardisation, the rival
      mass in the confidence) are estimated from it;
-   * the ends of each method's range over all N (eq. 2 scales by the maximum, and the
-     minimum is each method's own best): the ``EXTREMES`` templates each coarse index puts
+   * with eq. 2's min-max normalisation (the paper preset; the robust one scales by the
+     sample's quantile and needs no maximum), the ends of each method's range over all N
+     (eq. 2 scales by the maximum, and the minimum is each method's own best): the ``EXTREMES`` templates each coarse index puts
      farthest from this frame, and CNN-D's nearest and farthest by its own coarse index
      (CNN-D's distance is linear in a template's one-hot cells, so a low-rank product ranks
      it); the ``FAR`` templates farthest from the last frame per method (the farthest
@@ -92,9 +93,9 @@ HUBS, HUB_EVERY = 64, 8
 #: Templates per method kept in the set because they were the farthest from the last frame.
 FAR = 4
 #: Templates per method and end of the range taken from the coarse indices every frame: the
-#: farthest of each (eq. 2 scales by the maximum over all N) and CNN-D's nearest (its own
-#: best template, which the range's minimum and the fusion rule take; CNN-D has no
-#: candidates of its own).
+#: farthest of each (eq. 2 scales by the maximum over all N), and CNN-D's nearest and
+#: farthest by its own index (its nearest is its own best template, which the range's
+#: minimum and the fusion rule take; CNN-D has no candidates of its own).
 EXTREMES = 16
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
 #: is fast enough: 25 ms matching at N = 20 000 on the development VM).
@@ -832,6 +833,10 @@ class FastEngine:
                               "'sequence' (quality_measure); use search='exact'")
         self.config = config
         self.methods = config.methods
+        # the ends of the ranges (``EXTREMES``) where the observation scales by max D over all
+        # N (eq. 2, ``normalisation='minmax'``: the paper preset); the robust normalisation
+        # takes its scale from the sample's quantile and needs no maximum
+        self.range_ends = config.normalisation == 'minmax'
         n = self.n = store.n_templates
         self.candidates, self.beam = int(candidates), int(beam)
         # the window model (paper preset) has no calibrated confidence to widen on
@@ -854,7 +859,7 @@ class FastEngine:
                                            keep_state=key is not None and state is None))
         # CNN-D's index ranks the ends of its range only (``active_set``)
         self.cnnd_index = None
-        if 'cnnd' in self.methods:
+        if 'cnnd' in self.methods and self.range_ends:
             part = _part(state, 'coarse.cnnd.')
             if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
                 part = None
@@ -944,7 +949,8 @@ class FastEngine:
             return None, None
         from mpf_ros.core import fast_cache
         key = fast_cache.cache_key(store, self.methods, coarse_dims,
-                                   {'hog_int8_budget': HOG_INT8_BUDGET})
+                                   {'hog_int8_budget': HOG_INT8_BUDGET,
+                                    'range_ends': self.range_ends})
         if key is None:
             self.cache_status = 'not cached (a map built in memory, not loaded from a file); '
             return None, None
@@ -988,9 +994,10 @@ class FastEngine:
         # frame, its exact distance only in the frames it is scored in (``_standardise``)
         self._coarse_now = {c.method: x for c, x in zip(self.coarse, scores)}
         scores = [x for x in scores if x is not None]
-        # the ends of each method's range over all N (eq. 2's maximum, CNN-D's minimum): the
-        # templates the coarse indices put farthest from this frame, and CNN-D's nearest
-        ends = [_top(x, EXTREMES, largest=False) for x in scores]
+        # the ends of each method's range over all N (eq. 2's maximum, and CNN-D's minimum):
+        # the templates the coarse indices put farthest from this frame, and CNN-D's nearest
+        # and farthest by its own index
+        ends = []
         if self.cnnd_index is not None:
             x = self.cnnd_index.scores(self.cnnd_index.query_feature(q, desc))
             ends += [_top(x, EXTREMES), _top(x, EXTREMES, largest=False)]
@@ -1018,6 +1025,10 @@ class FastEngine:
             else:
                 top = np.arange(table.shape[1])
             top = top.astype(np.int64)
+            if EXTREMES > 0 and self.range_ends:  # each index's farthest (one call)
+                ends.append(np.arange(self.n) if EXTREMES >= self.n else torch.topk(
+                    table[:k], EXTREMES, dim=1, largest=False, sorted=False
+                ).indices.numpy().ravel().astype(np.int64))
         # the sample walks through a fixed random order of the map, a new block every frame:
         # an unbiased sample each frame, and every template visited every N / sample frames
         s, n = self._sample_size, self.n
