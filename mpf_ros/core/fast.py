@@ -17,8 +17,8 @@ frame. The fast path reads a few hundred templates' descriptors instead:
      templates that the exact path takes from every template (each method's range for the
      observation, the frame's mean and variance for template standardisation, the rival
      mass in the confidence) are estimated from it;
-   * with eq. 2's min-max normalisation (the paper preset; the robust one scales by the
-     sample's quantile and needs no maximum), the ends of each method's range over all N
+   * with eq. 2's min-max normalisation (both presets; ``normalisation='robust'`` scales by
+     the sample's quantile and needs no maximum), the ends of each method's range over all N
      (eq. 2 scales by the maximum, and the minimum is each method's own best): the ``EXTREMES`` templates each coarse index puts
      farthest from this frame, and CNN-D's nearest and farthest by its own coarse index
      (CNN-D's distance is linear in a template's one-hot cells, so a low-rank product ranks
@@ -834,7 +834,7 @@ class FastEngine:
         self.config = config
         self.methods = config.methods
         # the ends of the ranges (``EXTREMES``) where the observation scales by max D over all
-        # N (eq. 2, ``normalisation='minmax'``: the paper preset); the robust normalisation
+        # N (eq. 2, ``normalisation='minmax'``, both presets); ``normalisation='robust'``
         # takes its scale from the sample's quantile and needs no maximum
         self.range_ends = config.normalisation == 'minmax'
         n = self.n = store.n_templates
