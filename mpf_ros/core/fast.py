@@ -246,32 +246,66 @@ class _Rows:
             out['cnnd'] = self._lut[pos[:, 0] * self._grid[1] + pos[:, 1]]  # (C, HW)
         return out
 
-    _INT_MM: bool | None = None  # whether torch._int_mm runs here (checked once)
+    # per row width: whether torch._int_mm is the faster kernel on this CPU. It is 2x faster
+    # than float blocks where the CPU has AVX-512 VNNI and 7x slower where it has only AVX2
+    # (measured: 19.6 against 2.7 ms for 900 x 6156 on a 2-core AMD EPYC VM), so each width
+    # is timed once on the first rows it meets and the faster kernel kept
+    _INT_MM: dict[int, bool] = {}
 
     def _int8_dot(self, rows, qf: np.ndarray) -> np.ndarray:
-        """``rows (n, D) int8 @ qf (D,) float`` as float32: the query quantised to int8 too
-        (one scale) and multiplied with torch's int8 matrix product (``_int_mm``, AVX-512
-        VNNI / AVX2 kernels), else float blocks of rows that stay in cache."""
-        torch = self._torch
+        """``rows (n, D) int8 @ qf (D,) float`` as float32. The query is quantised to int8
+        too (one scale) and multiplied either with torch's int8 matrix product
+        (``_int_mm``) or as float blocks of rows that stay in cache, whichever ``_kernel``
+        found faster here: both multiply the same integers (exact in int32, to float32
+        rounding in the blocks), so the choice does not change the answers beyond that."""
         n = rows.shape[0]
-        if _Rows._INT_MM is not False and n >= 17:
-            peak = float(np.abs(qf).max())
-            if peak > 0:
-                qscale = peak / 127.0
-                qi = torch.zeros((qf.shape[0], 8), dtype=torch.int8)
-                qi[:, 0] = torch.from_numpy(np.rint(qf / qscale).astype(np.int8))
-                try:
-                    out = torch._int_mm(rows, qi)[:, 0].numpy().astype(np.float32) * qscale
-                    _Rows._INT_MM = True
-                    return out
-                except (RuntimeError, AttributeError):
-                    _Rows._INT_MM = False
-        qt = torch.from_numpy(np.ascontiguousarray(qf, np.float32))
-        out = np.empty(n, np.float32)
+        peak = float(np.abs(qf).max()) if qf.shape[0] else 0.0
+        if peak == 0.0:
+            return np.zeros(n, np.float32)
+        qscale = peak / 127.0
+        q8 = np.rint(qf / qscale).astype(np.int8)
+        use_mm = n >= 17 and self._kernel(rows, q8)
+        out = self._int_mm(rows, q8) if use_mm else self._float_blocks(rows, q8)
+        return out * np.float32(qscale)
+
+    def _int_mm(self, rows, q8: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        qi = torch.zeros((q8.shape[0], 8), dtype=torch.int8)
+        qi[:, 0] = torch.from_numpy(q8)
+        return torch._int_mm(rows, qi)[:, 0].numpy().astype(np.float32)
+
+    def _float_blocks(self, rows, q8: np.ndarray) -> np.ndarray:
+        torch = self._torch
+        qt = torch.from_numpy(q8.astype(np.float32))
+        out = np.empty(rows.shape[0], np.float32)
         ot = torch.from_numpy(out)
-        for a in range(0, n, BLOCK):  # float blocks that stay in cache
+        for a in range(0, rows.shape[0], BLOCK):  # float blocks that stay in cache
             ot[a:a + BLOCK] = torch.mv(rows[a:a + BLOCK].float(), qt)
         return out
+
+    def _kernel(self, rows, q8: np.ndarray) -> bool:
+        """Whether ``_int_mm`` is the faster kernel for rows of this width (timed once per
+        width, best of three each, on the rows at hand; False where it does not run)."""
+        width = int(rows.shape[1])
+        known = _Rows._INT_MM.get(width)
+        if known is not None:
+            return known
+        import time
+        try:
+            self._int_mm(rows, q8)
+        except (RuntimeError, AttributeError):
+            _Rows._INT_MM[width] = False
+            return False
+        best = {}
+        for name, fn in (('mm', self._int_mm), ('blocks', self._float_blocks)):
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                fn(rows, q8)
+                times.append(time.perf_counter() - t0)
+            best[name] = min(times)
+        _Rows._INT_MM[width] = best['mm'] < best['blocks']
+        return _Rows._INT_MM[width]
 
     def distances(self, q: dict, idx: np.ndarray) -> dict[str, np.ndarray]:
         out = {}
