@@ -97,6 +97,8 @@ FAR = 4
 #: farthest by its own index (its nearest is its own best template, which the range's
 #: minimum and the fusion rule take; CNN-D has no candidates of its own).
 EXTREMES = 16
+# the sub-sample's stride of the threshold in ``_top``
+TOP_STRIDE = 32
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
 #: is fast enough: 25 ms matching at N = 20 000 on the development VM).
 AUTO_FROM = 30000
@@ -1054,15 +1056,10 @@ class FastEngine:
                 torch.mul(table[0], w[0], out=table[k])
                 for r in range(1, k):
                     table[k].add_(table[r] * w[r])
-            if per < table.shape[1]:
-                top = torch.topk(table, per, dim=1, sorted=False).indices.numpy().ravel()
-            else:
-                top = np.arange(table.shape[1])
-            top = top.astype(np.int64)
-            if EXTREMES > 0 and self.range_ends:  # each index's farthest (one call)
-                ends.append(np.arange(self.n) if EXTREMES >= self.n else torch.topk(
-                    table[:k], EXTREMES, dim=1, largest=False, sorted=False
-                ).indices.numpy().ravel().astype(np.int64))
+            top = _top_rows(table, per) if per < table.shape[1] else np.arange(table.shape[1])
+            if EXTREMES > 0 and self.range_ends:  # each index's farthest
+                ends.append(np.arange(self.n) if EXTREMES >= self.n else
+                            _top_rows(table[:k], EXTREMES, largest=False))
         # the sample walks through a fixed random order of the map, a new block every frame:
         # an unbiased sample each frame, and every template visited every N / sample frames
         s, n = self._sample_size, self.n
@@ -1419,16 +1416,41 @@ def _members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:
 
 
 def _top(scores, k: int, largest: bool = True) -> np.ndarray:
-    """Indices of the ``k`` largest (``largest=False``: smallest) of a torch tensor of
-    scores."""
+    """Indices of the ``k`` largest (``largest=False``: smallest) of a 1-D torch tensor or
+    array of scores, in no particular order. The same set as ``torch.topk`` (up to ties):
+    on a large row a threshold from a strided sub-sample (its value with about twice ``k``
+    rows expected beyond it) leaves a few hundred rows, and the exact selection is made
+    among them; where fewer than ``k`` pass it, the whole row is selected as before. One
+    pass of a comparison instead of a selection over N (0.03 against 0.3 ms at N = 100 000
+    on the 2-core development VM)."""
     if scores is None or k <= 0:
         return np.empty(0, np.int64)
-    n = scores.shape[0]
+    x = scores.numpy() if hasattr(scores, 'numpy') else np.asarray(scores)
+    n = x.shape[0]
     if k >= n:
         return np.arange(n)
-    import torch
-    return torch.topk(scores, k, largest=largest, sorted=False).indices.numpy().astype(
-        np.int64)
+    if n >= 4096 and n >= 16 * k:
+        sub = x[::TOP_STRIDE]
+        r = min(sub.shape[0], -(-2 * k // TOP_STRIDE) + 2)
+        if largest:
+            t = np.partition(sub, sub.shape[0] - r)[sub.shape[0] - r]
+            cand = np.flatnonzero(x >= t)
+        else:
+            t = np.partition(sub, r - 1)[r - 1]
+            cand = np.flatnonzero(x <= t)
+        if cand.shape[0] >= k:
+            v = x[cand]
+            m = v.shape[0]
+            sel = np.argpartition(v, m - k)[m - k:] if largest else np.argpartition(v, k - 1)[:k]
+            return cand[sel].astype(np.int64)
+    if largest:
+        return np.argpartition(x, n - k)[n - k:].astype(np.int64)
+    return np.argpartition(x, k - 1)[:k].astype(np.int64)
+
+
+def _top_rows(table, k: int, largest: bool = True) -> np.ndarray:
+    """``_top`` of every row of a 2-D table, concatenated."""
+    return np.concatenate([_top(table[r], k, largest) for r in range(table.shape[0])])
 
 
 def torch_from(a: np.ndarray):
