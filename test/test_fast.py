@@ -448,3 +448,55 @@ def test_fast_path_holds_the_ends_of_each_methods_range(demo_stores, monkeypatch
         assert with_ends[k] >= 0.7, (k, with_ends, without)
         assert with_ends[k] > without[k] + (0.5 if k != 'cnnd near' else 0.05), \
             (k, with_ends, without)
+
+
+def test_top_k_selection_is_torch_topk():
+    """``_top``'s threshold shortcut selects the same rows as a full selection, largest and
+    smallest, on rows large enough to take it, on tied values (where the threshold passes
+    too many rows or the shortcut falls back) and on small rows."""
+    import torch
+
+    from mpf_ros.core.fast import _top, _top_rows
+    rng = np.random.default_rng(3)
+    rows = [rng.standard_normal(100_000).astype(np.float32),
+            np.round(rng.standard_normal(50_000), 1).astype(np.float32),  # many ties
+            rng.standard_normal(300).astype(np.float32)]
+    for x in rows:
+        t = torch.from_numpy(x)
+        for k in (1, 16, 64, 1024):
+            for largest in (True, False):
+                got = _top(t, k, largest)
+                assert got.shape == (min(k, x.shape[0]),) and np.unique(got).shape == got.shape
+                want = torch.topk(t, min(k, x.shape[0]), largest=largest).values.numpy()
+                # the same values (ties may pick other rows of the same value)
+                assert np.array_equal(np.sort(x[got]), np.sort(want))
+    table = torch.from_numpy(np.stack([rows[0], -rows[0]]))
+    both = _top_rows(table, 16)
+    assert set(both[:16]) == set(_top(table[0], 16)) and set(both[16:]) == set(
+        _top(table[0], 16, largest=False))
+
+
+def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monkeypatch):
+    """The int8 product of candidate rows and a query (HOG, CNN) gives the same distances
+    with torch's int8 matrix product and with float blocks (whichever this CPU runs faster
+    is used: both multiply the same quantised query)."""
+    import torch
+
+    from mpf_ros.core import fast
+    ref = demo_stores[0]
+    eng = FastEngine(ref, engine_config_from_preset('paper'))
+    rows = eng.rows
+    rng = np.random.default_rng(5)
+    codes = torch.from_numpy(rng.integers(-127, 128, (300, 560), dtype=np.int8))
+    q = rng.standard_normal(560).astype(np.float32)
+    out = {}
+    for choice in (True, False):
+        monkeypatch.setattr(fast._Rows, '_INT_MM', {560: choice})
+        out[choice] = rows._int8_dot(codes, q)
+    want = codes.numpy().astype(np.float64) @ (np.rint(q / (np.abs(q).max() / 127.0)) *
+                                                (np.abs(q).max() / 127.0))
+    for got in out.values():
+        assert np.allclose(got, want, rtol=1e-5, atol=1e-3)
+    monkeypatch.setattr(fast._Rows, '_INT_MM', {})
+    rows._int8_dot(codes, q)
+    assert fast._Rows._INT_MM.get(560) in (True, False)  # timed once, remembered
