@@ -34,6 +34,8 @@ mpf_localizer:
     move_view_cost: -1.0
     # Robust preset: log cost per frame for a stationary state that was stationary the frame before too while the view changed by more than a map step over those two frames (a half-speed robot is not held still). 0 = off; -1 = the preset's (robust 2, paper 0). Needs the sad method.
     stay_view_cost: -1.0
+    # on | off (or true | false). 'on' counts the frames of a path that stands still by the evidence they held (a stopped camera adds next to none), so a stopped robot keeps the confidence it had when it stopped. '' = the preset's (robust on, paper off).
+    stationary_by_evidence: ''
     # Paper preset: a match is accepted when its quality (lower is better) is <= this value. -1 = the preset's (0.1). (changeable at run time)
     accept_threshold: -1.0
     # Robust preset: a match is accepted when its confidence (posterior probability of being within +-1 template, higher is better) is >= this value, 0..1. -1 = the preset's (0.99). (changeable at run time)

@@ -707,3 +707,34 @@ def test_a_path_that_stood_still_over_two_frames_pays_for_a_changing_view():
     assert all(abs(r.template - 50) <= 1 and r.speed == 0.0 for r in res[20:])
     with pytest.raises(ConfigError, match='stay_view_cost'):
         engine_config_from_preset('robust', stay_view_cost=-1.0)
+
+
+def test_a_stopped_robot_keeps_the_confidence_it_had_when_it_stopped():
+    """stationary_by_evidence (robust): while the path stands still its frames count by the
+    evidence they held (a stopped camera's noise, 0.1 map steps a frame), so the confidence
+    stays near what it was once the stop was found instead of falling with the share of
+    distinct templates (1 template over 20 frames); while the path moves, every frame counts
+    and both give the same confidence."""
+    n = 200
+    pos = np.concatenate([np.arange(20.0, 60.0), np.full(40, 60.0), np.arange(61.0, 91.0)])
+    frames = route_distances(pos, n, seed=21, noise=0.6)
+    change = np.where(np.diff(pos, prepend=pos[0] - 1) > 0, 1.0, 0.1)
+
+    def run_once(by_evidence):
+        eng = MPFEngine(n, engine_config_from_preset('robust',
+                                                     stationary_by_evidence=by_evidence))
+        res = [eng.step(d, float(change[i]) if i else None) for i, d in enumerate(frames)]
+        # the path coasts on for a few frames (no map steps known here), then stands
+        assert all(abs(r.template - pos[i]) <= 1 for i, r in enumerate(res[52:], 52))
+        assert all(r.speed == 0.0 for r in res[52:80])
+        return res
+    held, diluted = run_once(True), run_once(False)
+    assert min(r.confidence for r in held[60:80]) > 0.8
+    assert max(r.confidence for r in diluted[60:80]) < 0.3
+    moving = [i for i, r in enumerate(held) if r.localized and r.speed != 0.0]
+    assert len(moving) > 60
+    assert all(held[i].confidence == diluted[i].confidence for i in moving)
+    assert engine_config_from_preset('robust').stationary_by_evidence is True
+    assert engine_config_from_preset('paper').stationary_by_evidence is False
+    with pytest.raises(ConfigError, match='stationary_by_evidence'):
+        engine_config_from_preset('robust', stationary_by_evidence='yes')

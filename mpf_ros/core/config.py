@@ -215,6 +215,7 @@ class EngineConfig:
     step_penalty: float = 0.0
     reference_speed: float = 1.0
     stationary_discount: float = 0.0
+    stationary_by_evidence: bool = False
     motion_model: str = 'window'
     # every whole step the transition band allows (up to v_max = 5) and the half steps 0.5 and
     # 1.5; the classes above speed_free_max are entered only from their neighbours
@@ -250,7 +251,10 @@ class EngineConfig:
     ``stationary_discount = c`` > 0 counts a sequence's evidence by the distinct templates k
     on its path: a path over fewer than ``c * tau`` of them (the robot stood still or crawled
     while the reference moved on) has its confidence scaled down, ``quality ** (k / (c * tau))``
-    (``engine.discount_stationary``).
+    (``engine.discount_stationary``); ``stationary_by_evidence`` counts tau there as the
+    frames of evidence the path's frames hold (``view_evidence``: ``min(1, view change)``
+    each) instead of every frame, so a camera that stood still, whose frames the filter
+    already counts as next to nothing, is not discounted a second time.
 
     ``motion_model = 'speed'`` replaces the paper's flat window of steps by a velocity-state
     HMM (``hmm.SpeedFilter``): a state is a template and a speed class of ``speed_classes``
@@ -337,6 +341,8 @@ class EngineConfig:
             (self.speed_free_max >= 0.0, 'speed_free_max: expected >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
+            (isinstance(self.stationary_by_evidence, bool),
+             'stationary_by_evidence: expected true or false'),
             (isinstance(self.view_evidence, bool),
              'view_evidence: expected true or false'),
             (self.move_view_cost >= 0.0, 'move_view_cost: expected >= 0'),
@@ -393,6 +399,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         'template_prior': 100.0,     # ... trusted gradually, as if 100 frames of prior
         'quality_measure': 'sequence',  # confidence = margin of the best whole path
         'stationary_discount': 0.5,  # a path over < tau/2 distinct templates is less trusted
+        # ... counting the path's frames by their evidence (a stop's frames count as little
+        # as the filter counts them: the confidence held before a stop is kept through it)
+        'stationary_by_evidence': True,
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
         # a stationary state pays a speed change's cost per frame while the view changes by
         # more than a map step (core/motion.py): a camera that stood still cannot see that

@@ -146,6 +146,7 @@ class MPFEngine:
         self._rule = RULES[config.fusion]
         self._emissions = np.empty((config.s_max, self.n))
         self._keep = np.zeros((config.s_max, len(self.methods)))
+        self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._col_quality = np.ones(config.s_max)
         # beyond the paper: a log cost of -step_penalty * |d - v_ref| per in-window step d
         self._step_cost = None if config.step_penalty == 0 else \
@@ -165,6 +166,9 @@ class MPFEngine:
         self._count = 0
         self._frame = -1
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
+        # the factor on the newest confidence's score differences (the stationary and the
+        # hindsight discounts): what a recomputation at another temperature needs
+        self.confidence_evidence = 1.0
         self._previous = None  # the previous frame's match (accept_continuity)
         if self._hindsight is not None:
             self._hindsight.reset()
@@ -249,6 +253,7 @@ class MPFEngine:
         weight = evidence_weight(view_change) \
             if cfg.view_evidence and self._filter is not None else 1.0
         self._evidence_seen += weight
+        self._weights[slot] = weight
         if self._filter is None:  # the column qualities feed the dynamic sequence start
             self._col_quality[slot] = column_quality(emission, cfg.r_window)
         else:
@@ -287,9 +292,10 @@ class MPFEngine:
                 raise ConfigError("quality_source 'viterbi' needs motion_model 'window'")
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
-        quality, evidence = discounted(cfg, path, quality)
+        quality, evidence = discounted(cfg, path, quality, self._weights[order[start:]], speed)
         conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
                                                  evidence)
+        self.confidence_evidence = conf_evidence
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, conf_evidence)
         previous, self._previous = self._previous, match
@@ -333,12 +339,20 @@ def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
     return float(np.exp(-(final[match] - outside)))
 
 
-def discounted(cfg: EngineConfig, path, quality: float) -> tuple[float, float]:
+def discounted(cfg: EngineConfig, path, quality: float, weights=None,
+               speed: float = float('nan')) -> tuple[float, float]:
     """``(quality, evidence share)`` after the stationary discount (``discount_stationary``,
-    with the share computed once: the confidence scales by it too)."""
+    with the share computed once: the confidence scales by it too). With
+    ``stationary_by_evidence``, while the newest state stands still (``speed`` 0) the path's
+    length is counted as the frames of evidence its frames held (``weights``,
+    ``view_evidence``): a robot that stopped learns nothing new and loses nothing, so its
+    confidence is the one it had when it stopped. Once it moves on, every frame counts
+    again: the few moving frames since the stop are what place it."""
     evidence = 1.0
     if cfg.stationary_discount > 0:
-        evidence = evidence_share(path, cfg.stationary_discount)
+        frames = float(np.sum(weights)) if cfg.stationary_by_evidence and \
+            weights is not None and speed == 0.0 else None
+        evidence = evidence_share(path, cfg.stationary_discount, frames)
         if 0.0 < quality < 1.0:
             quality = float(quality ** evidence)
     return quality, evidence
@@ -447,10 +461,12 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
         continues=cont, revision_rate=float(revision_rate))
 
 
-def evidence_share(path, c: float) -> float:
-    """``min(1, k / (c * tau))`` for a path of tau frames over k distinct templates."""
-    tau = len(path)
-    if tau == 0:
+def evidence_share(path, c: float, frames: float | None = None) -> float:
+    """``min(1, k / (c * tau))`` for a path of tau frames over k distinct templates;
+    ``frames``: tau counted as that many frames of evidence instead (1 when there is none:
+    a path that saw nothing new is not discounted below what one frame would be)."""
+    tau = len(path) if frames is None else max(1.0, float(frames))
+    if len(path) == 0:
         return 1.0
     return min(1.0, len(set(int(p) for p in path)) / (c * tau))
 

@@ -778,6 +778,7 @@ class _SparseWindow:
         self._frame = -1
         self.evidence_seen = 0.0  # frames since the reset (the window model counts 1 each)
         self.final = None
+        self.confidence_evidence = 1.0  # as MPFEngine.confidence_evidence
         self.previous = None  # the previous frame's match (accept_continuity)
         if self._hindsight is not None:
             self._hindsight.reset()
@@ -815,6 +816,7 @@ class _SparseWindow:
         quality, evidence = discounted(cfg, path, quality)
         conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
                                                  evidence)
+        self.confidence_evidence = conf_evidence
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, conf_evidence)
         previous, self.previous = self.previous, match
@@ -934,6 +936,7 @@ class FastEngine:
         from mpf_ros.core.fusion import RULES
         self._rule = RULES[config.fusion]
         self._keep = np.zeros((config.s_max, m))
+        self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
         self._ts = config.template_standardise
         if self._ts:
@@ -947,6 +950,7 @@ class FastEngine:
         self._frame = -1
         self._count = 0
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
+        self.confidence_evidence = 1.0  # as MPFEngine.confidence_evidence
         self._previous = None  # the previous frame's match (accept_continuity)
         if self._hindsight is not None:
             self._hindsight.reset()
@@ -1299,12 +1303,14 @@ class FastEngine:
             col = SparseColumn(idx, emission, float(np.median(typical)) if typical.size
                                else floor, self.n)
             result = self._window.push(col, keep)
+            self.confidence_evidence = self._window.confidence_evidence
             self._track_from(self._window.final if result.localized else col)
             return result
         slot = self._frame % cfg.s_max
         self._keep[slot] = keep
         weight = motion.evidence_weight(view_change) if cfg.view_evidence else 1.0
         self._evidence_seen += weight
+        self._weights[slot] = weight
         cur = self._filter.step(
             idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change), weight,
             None if self._view is None else motion.move_cost(
@@ -1322,12 +1328,14 @@ class FastEngine:
         match = int(idx[pos])
         outside = _max_outside(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
-        quality, evidence = discounted(cfg, path, quality)
+        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        quality, evidence = discounted(cfg, path, quality, self._weights[order],
+                                       float(speeds[-1]))
         conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
                                                  evidence)
+        self.confidence_evidence = conf_evidence
         confidence = self._last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
-        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,

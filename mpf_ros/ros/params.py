@@ -66,6 +66,10 @@ PARAMS: tuple[Param, ...] = (
           'that was stationary the frame before too while the view changed by more than a map '
           "step over those two frames (a half-speed robot is not held still). 0 = off; -1 = "
           "the preset's (robust 2, paper 0). Needs the sad method."),
+    Param('stationary_by_evidence', '', "on | off (or true | false). 'on' counts the frames of "
+          'a path that stands still by the evidence they held (a stopped camera adds next to '
+          'none), so a stopped robot keeps the confidence it had when it stopped. '
+          "'' = the preset's (robust on, paper off)."),
     Param('accept_threshold', -1.0, 'Paper preset: a match is accepted when its quality (lower '
           "is better) is <= this value. -1 = the preset's (0.1).", runtime=True),
     Param('accept_confidence', -1.0, 'Robust preset: a match is accepted when its confidence '
@@ -171,6 +175,8 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),
         stay_view_cost=given('stay_view_cost', float),
+        stationary_by_evidence=given('stationary_by_evidence',
+                                     _on_off('stationary_by_evidence')),
         accept_threshold=given('accept_threshold', float),
         accept_confidence=given('accept_confidence', float),
         accept_min_evidence=given('accept_min_evidence', float),

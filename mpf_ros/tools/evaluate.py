@@ -207,6 +207,7 @@ def main(args) -> int:
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
         stay_view_cost=args.stay_view_cost,
+        stationary_by_evidence=args.stationary_by_evidence,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
         accept_confidence=args.accept_confidence,
@@ -421,6 +422,10 @@ def add_engine_arguments(p) -> None:
                    'accepted, 0..1 (with --accept-on confidence)')
     p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
                    'once the traverse holds this many frames of evidence (robust 10, paper 0)')
+    p.add_argument('--stationary-by-evidence', action=argparse.BooleanOptionalAction,
+                   default=None, help="count a standing path's frames by the evidence they "
+                   'held in the stationary discount: a stopped robot keeps its confidence '
+                   '(robust on, paper off)')
     p.add_argument('--accept-continuity', action=argparse.BooleanOptionalAction, default=None,
                    help='accept only a match that continues the previous frame\'s match at the '
                    "path's speed, to within one template (robust on, paper off)")

@@ -12,14 +12,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import engine_for, evidence_share, frame_inputs
+from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
@@ -143,10 +142,8 @@ def run_engine(distances, cfg, keep_finals: bool = False):
         results.append(r)
         # the frames that can be accepted (accept_min_evidence): what the calibration fits
         if keep_finals and r.localized and engine.evidence_seen >= cfg.accept_min_evidence:
-            ev = evidence_share(r.path, cfg.stationary_discount) \
-                if cfg.stationary_discount > 0 else 1.0
-            if math.isfinite(r.revision_rate):  # the hindsight discount (engine.Hindsight)
-                ev *= 1.0 - r.revision_rate
+            # the stationary and hindsight discounts the engine applied to this confidence
+            ev = float(engine.confidence_evidence)
             finals.append((i, r.template, ev, engine.final_scores().astype(np.float32)))
     return results, finals, (time.perf_counter() - t0) * 1000.0 / max(n_frames, 1)
 
