@@ -888,21 +888,17 @@ class FastEngine:
         # the fusion rule and the observation's range are taken from
         # (CNN-D alone has none: its candidates are the sample and the live states)
         kinds = [m for m in ('cnn', 'hog', 'sad') if m in self.methods]
-        self.coarse = []
-        for m in kinds:
+        build = key is not None and state is None  # fitted here and cached afterwards
+
+        def index(m: str) -> CoarseIndex:
             part = _part(state, f'coarse.{m}.')
             if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
-                part = None
-            self.coarse.append(CoarseIndex(store, self.rows, m, coarse_dims, state=part,
-                                           keep_state=key is not None and state is None))
+                part = None  # an incomplete cached part: fitted again
+            return CoarseIndex(store, self.rows, m, coarse_dims, state=part, keep_state=build)
+        self.coarse = [index(m) for m in kinds]
         # CNN-D's index ranks the ends of its range only (``active_set``)
-        self.cnnd_index = None
-        if 'cnnd' in self.methods and self.range_ends:
-            part = _part(state, 'coarse.cnnd.')
-            if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
-                part = None
-            self.cnnd_index = CoarseIndex(store, self.rows, 'cnnd', coarse_dims, state=part,
-                                          keep_state=key is not None and state is None)
+        self.cnnd_index = index('cnnd') if 'cnnd' in self.methods and self.range_ends \
+            else None
         took = time.perf_counter() - t0
         if key is not None and state is None:
             arrays = {f'rows.{k}': v for k, v in self.rows.export().items()}

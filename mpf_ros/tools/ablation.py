@@ -70,8 +70,6 @@ ROWS: list[tuple[str, str, dict, str]] = [
      '--preset robust --accept-min-evidence 0'),
     ('robust accepting a match that jumped', 'robust', {'accept_continuity': False},
      '--preset robust --no-accept-continuity'),
-    ('robust discounting a stop by its frames', 'robust', {'stationary_by_evidence': False},
-     '--preset robust --no-stationary-by-evidence'),
     ('robust without the hindsight discount', 'robust', {'hindsight_frames': 0},
      '--preset robust --hindsight-frames 0'),
     ('robust as before the discount (T 0.40, none)', 'robust',
