@@ -37,14 +37,15 @@ def run(cfg, frames, n):
     return [eng.step(d) for d in frames]
 
 
-@pytest.mark.parametrize('speed', [0.0, 0.5, 1.0, 2.0, 3.0])
+@pytest.mark.parametrize('speed', [0.0, 1 / 3, 0.5, 1.0, 2.0, 3.0])
 def test_robust_preset_tracks_every_speed_without_being_told(speed):
     n = 400
     start = 20.0
     pos = start + speed * np.arange(60)
     res = run(engine_config_from_preset('robust'), route_distances(pos, n, seed=1), n)
     late = res[30:]
-    err = [abs(r.template - p) for r, p in zip(late, pos[30:])]
+    # within one template (the confidence radius) of the template nearest to the robot
+    err = [abs(r.template - np.floor(p + 0.5)) for r, p in zip(late, pos[30:])]
     assert max(err) <= 1, (speed, err)
     assert all(r.speed == pytest.approx(speed) for r in late[-10:])
 
@@ -221,9 +222,19 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     values['accept_continuity'] = 'off'
     assert engine_config(values).accept_continuity is False
     # the speed classes: '' = the preset's; a list of numbers; anything else refused
-    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    assert engine_config(values).speed_classes == (0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0,
+                                                   5.0)
     values['speed_classes'] = '0,0.5,1,1.5,2,3'
     assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
+    values['speed_classes'] = '0,1/3,1,2'                # fractions are read as such
+    assert engine_config(values).speed_classes == (0.0, 1 / 3, 1.0, 2.0)
+    values['speed_free_min'] = 0.0                       # the crawl entered from anywhere
+    assert engine_config(values).speed_free_min == 0.0
+    values['speed_free_min'] = 5.0
+    with pytest.raises(ConfigError, match='speed_free_min: expected 0 .. speed_free_max'):
+        validate(values)
+    values['speed_free_min'] = -1.0                      # the preset's
+    assert engine_config(values).speed_free_min == 0.5
     values['speed_classes'] = '0,1,fast'
     with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
         validate(values)
@@ -352,20 +363,26 @@ def test_protocol_on_stored_descriptors(demo_stores, demo_route):
             query_stride=2, reference_stride=1, speed_profile='mixed'), None)
 
 
-def _allowed_change(speeds, free_max, c1, c2):
-    """May class c2 be entered from class c1 by a change (the model's rule, written out)?"""
-    free = [c for c, v in enumerate(speeds) if v <= free_max]
-    if c2 in free:
-        return c1 in free or (c2 == max(free) and c1 == c2 + 1)
+def _allowed_change(speeds, free_max, free_min, c1, c2):
+    """May class c2 be entered from class c1 by a change (the model's rule, written out)?
+    Free classes (standing still, and free_min .. free_max) from each other; the others
+    (crawls below free_min, the fast classes above free_max) only from a neighbour, and a
+    free class from a restricted neighbour too."""
+    free = [c for c, v in enumerate(speeds) if v <= free_max and (v == 0 or v >= free_min)]
+    if c1 in free and c2 in free:
+        return True
     return abs(c1 - c2) <= 1
 
 
 # free_max inf: every class from every class; 1.0: the 2x and 3x classes only from their
-# neighbours (the default's 4x and 5x, scaled down to a small map)
-@pytest.mark.parametrize('speeds, free_max', [((0.0, 0.5, 1.0, 2.0), float('inf')),
-                                              ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0)])
+# neighbours (the default's 4x and 5x, scaled down to a small map); free_min 0.5: the 1/3
+# class only from standing still and half speed (and they from it)
+@pytest.mark.parametrize('speeds, free_max, free_min', [
+    ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0),
+    ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0),
+    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5)])
 @pytest.mark.parametrize('with_stay', [False, True])
-def test_speed_filter_equals_the_dense_recursion(speeds, free_max, with_stay):
+def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, with_stay):
     """The filter's O(N x states) step against the explicit (state, template) x (state,
     template) transition matrix: the same scores, and the backtracked path scores what the
     best final state scores (also with a stay cost on the stationary state's own carry that
@@ -373,7 +390,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, with_stay):
     rng = np.random.default_rng(8)
     stays = rng.uniform(0.0, 3.0, 12) if with_stay else np.zeros(12)
     n, mu, jit, mem = 14, 2.0, 1.0, 0.95
-    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max)
+    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max, free_min)
     s_n = f.n_states
     t = np.full((s_n, n, s_n, n), f.log_eps)
     for s2, entries in enumerate(f.entries):
@@ -383,7 +400,8 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, with_stay):
                 for s1 in range(s_n):
                     if s1 == prev_phase:
                         v = cost
-                    elif _allowed_change(speeds, free_max, f.states[s1][0], f.states[s2][0]):
+                    elif _allowed_change(speeds, free_max, free_min, f.states[s1][0],
+                                         f.states[s2][0]):
                         v = cost - mu
                     else:
                         continue

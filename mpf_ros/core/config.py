@@ -217,13 +217,17 @@ class EngineConfig:
     stationary_discount: float = 0.0
     stationary_by_evidence: bool = False
     motion_model: str = 'window'
-    # every whole step the transition band allows (up to v_max = 5) and the half steps 0.5 and
-    # 1.5; the classes above speed_free_max are entered only from their neighbours
-    speed_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    # every whole step the transition band allows (up to v_max = 5), the half steps 0.5 and
+    # 1.5 and a crawl at a third of the mapping speed; the classes above speed_free_max and
+    # below speed_free_min are entered only from their neighbours
+    speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
     speed_change_cost: float = 2.0
     #: classes up to this speed may change to any other at once; faster ones only to and
     #: from their neighbours (``hmm.SpeedFilter``)
     speed_free_max: float = 3.0
+    #: moving classes slower than this (the crawl at 1/3) are entered only from their
+    #: neighbours too, standing still and half speed (0: none)
+    speed_free_min: float = 0.5
     speed_jitter_cost: float = 1.0
     stop_view_cost: float = 0.0
     view_evidence: bool = False
@@ -262,7 +266,10 @@ class EngineConfig:
     ``speed_change_cost`` (log), a step one template off the class's own step costs
     ``speed_jitter_cost``, and the class's own steps cost nothing, so no speed is preferred
     (a class faster than ``speed_free_max`` is entered only from its neighbouring classes:
-    a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame)
+    a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame;
+    likewise a moving class slower than ``speed_free_min``, the crawl at 1/3, only from
+    standing still and half speed, so a path that falls behind the robot does not take up
+    a crawl at once)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
@@ -339,6 +346,8 @@ class EngineConfig:
              'speed_classes: at least one class must be <= v_max / reference_speed'),
             (self.speed_change_cost >= 0.0, 'speed_change_cost: expected >= 0'),
             (self.speed_free_max >= 0.0, 'speed_free_max: expected >= 0'),
+            (0.0 <= self.speed_free_min <= self.speed_free_max,
+             'speed_free_min: expected 0 .. speed_free_max'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
             (isinstance(self.stationary_by_evidence, bool),

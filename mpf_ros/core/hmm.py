@@ -237,8 +237,9 @@ class SpeedFilter:
     phase ``f`` steps ``floor((f + 1) v) - floor(f v)`` templates, so 1/2 alternates 0 and 1
     and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
     ``jitter_cost``; going to any other class (any phase) costs ``change_cost``, except that a
-    class faster than ``free_max`` is entered only from its neighbouring classes (and the
-    fastest class up to ``free_max`` also from the next one above it). So a path
+    class faster than ``free_max``, or slower than ``free_min`` but moving, is entered only
+    from its neighbouring classes (and a class that is not restricted so also from a
+    restricted neighbour: 3x from 4x, half speed from a crawl). So a path
     pays for *changes* of speed and for jitter, never for the speed itself: a robot that
     drives at 0.5x, 1x, 2x, 3x, 4x or 5x the mapping speed, or stands still, is followed by a
     straight path of its own class. The paper's jump from the best state to anywhere is kept
@@ -257,7 +258,7 @@ class SpeedFilter:
 
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
                  jitter_cost: float, memory: float, eps: float, history: int,
-                 free_max: float = math.inf) -> None:
+                 free_max: float = math.inf, free_min: float = 0.0) -> None:
         self.n = int(n)
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
@@ -290,15 +291,19 @@ class SpeedFilter:
         # from any of them (a robot starts, stops and changes speed at once); a faster class
         # only from its neighbours (a robot reaches 5x through 4x), so a path cannot leap
         # far ahead of the robot in one frame through the fast classes
+        # (and a class slower than free_min, other than standing still, likewise: a robot
+        # slows to a crawl through half speed or starts from a stop, so a path that falls
+        # behind the robot does not take up a crawl at once)
         n_cls = len(self.speeds)
-        free = [c for c, v in enumerate(self.speeds) if v <= free_max + 1e-9]
-        top = max(free) if free else -1
+        free = {c for c, v in enumerate(self.speeds)
+                if v <= free_max + 1e-9 and (v == 0.0 or v >= free_min - 1e-9)}
         sources = []
         for c in range(n_cls):
-            if c in free:
-                src = set(free) | ({top + 1} if c == top and top + 1 < n_cls else set())
+            near = {x for x in (c - 1, c, c + 1) if 0 <= x < n_cls}
+            if c in free:  # any free class, and a restricted neighbour
+                src = free | {x for x in near if x not in free}
             else:
-                src = {x for x in (c - 1, c, c + 1) if 0 <= x < n_cls}
+                src = near
             sources.append(frozenset(src))
         cls_of = np.array([c for c, _, _ in states])
         # a class's states are consecutive rows: (first, end) of each (per-class maxima)

@@ -4,6 +4,7 @@ the core's configuration. ``config/localizer.yaml`` lists the same defaults."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from fractions import Fraction
 from typing import Any, Mapping
 
 from mpf_ros.core.config import EngineConfig, engine_config_from_preset
@@ -49,7 +50,10 @@ PARAMS: tuple[Param, ...] = (
     Param('speed_classes', '', "Robust preset: the velocity-state model's speed classes, "
           "comma-separated templates per frame in units of reference_speed, e.g. "
           "'0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their "
-          "neighbours; README: Faster than 3x). '' = the preset's (0,0.5,1,1.5,2,3,4,5)."),
+          "neighbours; README: Faster than 3x). '' = the preset's (0,1/3,0.5,1,1.5,2,3,4,5)."),
+    Param('speed_free_min', -1.0, 'Robust preset: moving speed classes slower than this are '
+          'entered only from their neighbouring classes (a robot slows to a crawl through '
+          "half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
@@ -153,10 +157,10 @@ def _on_off(name: str):
 
 def _speed_classes(v) -> tuple[float, ...]:
     try:
-        return tuple(float(x) for x in str(v).split(','))
-    except ValueError:
-        raise ConfigError(f"speed_classes: expected comma-separated numbers such as "
-                          f"'0,0.5,1,1.5,2,3', got {v!r}") from None
+        return tuple(float(Fraction(x.strip())) for x in str(v).split(','))
+    except (ValueError, ZeroDivisionError):
+        raise ConfigError(f"speed_classes: expected comma-separated numbers or fractions such "
+                          f"as '0,1/3,0.5,1,1.5,2,3', got {v!r}") from None
 
 
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
@@ -171,6 +175,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         r_window=given('r_window', int), v_max=given('v_max', int),
         reference_speed=given('reference_speed', float),
         speed_classes=given('speed_classes', _speed_classes),
+        speed_free_min=given('speed_free_min', float),
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),

@@ -7,6 +7,7 @@ import json
 import logging
 import time
 from dataclasses import dataclass
+from fractions import Fraction
 from pathlib import Path
 from typing import Sequence
 
@@ -203,7 +204,8 @@ def main(args) -> int:
         template_prior=args.template_prior, step_penalty=args.step_penalty,
         reference_speed=args.reference_speed,
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
-        speed_classes=args.speed_classes, speed_change_cost=args.speed_change_cost,
+        speed_classes=args.speed_classes, speed_free_min=args.speed_free_min,
+        speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
         stay_view_cost=args.stay_view_cost,
@@ -378,12 +380,13 @@ def add_arguments(p) -> None:
     add_engine_arguments(p)
 
 
-def _speeds(text: str) -> tuple[float, ...]:
+def speed_list(text: str) -> tuple[float, ...]:
+    """Comma-separated speeds, each a number or a fraction (``0,1/3,0.5,1``)."""
     try:
-        return tuple(float(v) for v in text.split(',') if v.strip())
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f'expected comma-separated numbers, got {text!r}') \
-            from err
+        return tuple(float(Fraction(v.strip())) for v in text.split(',') if v.strip())
+    except (ValueError, ZeroDivisionError) as err:
+        raise argparse.ArgumentTypeError(f'expected comma-separated numbers or fractions '
+                                         f'such as 0,1/3,0.5,1, got {text!r}') from err
 
 
 def add_engine_arguments(p) -> None:
@@ -391,8 +394,12 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--motion-model', choices=['window', 'speed'], help="window: the paper's "
                    'flat window of 0..V_max steps over a dynamic-length sequence; speed: the '
                    'velocity-state HMM (robust preset)')
-    p.add_argument('--speed-classes', type=_speeds, help='speed classes of the velocity-state '
-                   'model, templates per frame, comma separated (default 0,0.5,1,1.5,2,3)')
+    p.add_argument('--speed-classes', type=speed_list, help='speed classes of the velocity-state '
+                   'model, templates per frame, comma separated, fractions such as 1/3 allowed '
+                   '(default: the preset\'s)')
+    p.add_argument('--speed-free-min', type=float, help='moving speed classes slower than '
+                   'this are entered only from their neighbouring classes (a robot slows to a '
+                   'crawl through half speed); 0: none')
     p.add_argument('--speed-change-cost', type=float, help='log cost of a change of speed '
                    'class')
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '

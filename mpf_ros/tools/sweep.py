@@ -22,7 +22,7 @@ from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
-from mpf_ros.tools.evaluate import pr_score, report
+from mpf_ros.tools.evaluate import pr_score, report, speed_list
 
 #: name -> (reference folder, query folder, ground truth), relative to --data
 DATASETS = {
@@ -45,6 +45,8 @@ SPEEDS = {
     # faster than the speeds the issue names (not in the default list: --speeds picks them)
     'query stride 4': (4, 1, None),
     'query stride 5': (5, 1, None),
+    # slower than the protocol's half speed: a robot at a third of the mapping speed
+    'reference stride 3': (1, 3, None),
 }
 #: the speeds a sweep runs unless --speeds names others (the 42 runs of the README's table)
 DEFAULT_SPEEDS = ('stride 1', 'query stride 2', 'query stride 3', 'reference stride 2',
@@ -107,15 +109,18 @@ def cell_case(spec, data: Path, cache: Path):
     return query_distances(r2, q2), g2
 
 
-def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -> list:
+def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
+             speed_classes: tuple[float, ...] | None = None,
+             speed_free_min: float | None = None) -> list:
     """One cell for every preset: ``[(row, (finals, correct, n_pos, continues) or None),
-    ...]`` (``continues``: each final's ``MatchResult.continues``). Runs in this process or on
-    a cluster worker."""
+    ...]`` (``continues``: each final's ``MatchResult.continues``). ``speed_classes``
+    replaces the classes of the presets with the velocity-state model (``--speed-classes``).
+    Runs in this process or on a cluster worker."""
     name, direction, speed = spec
     dist, gt = cell_case(spec, Path(data), Path(cache))
     out = []
     for preset in presets:
-        cfg = engine_config_from_preset(preset)
+        cfg = preset_config(preset, speed_classes, speed_free_min)
         keep = calibrate and preset == 'robust'
         results, finals, ms = run_engine(dist, cfg, keep)
         s = report(results, gt, 'standard', pr_score(cfg))
@@ -130,6 +135,22 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool) -
             extra = (finals, correct, n_pos, cont)
         out.append((row, extra))
     return out
+
+
+def preset_config(preset: str, speed_classes: tuple[float, ...] | None = None,
+                  speed_free_min: float | None = None):
+    """The engine configuration of ``preset``, with ``speed_classes`` and ``speed_free_min``
+    where the preset has the velocity-state model (the others have no classes)."""
+    cfg = engine_config_from_preset(preset)
+    if cfg.motion_model == 'speed':
+        over = {}
+        if speed_classes:
+            over['speed_classes'] = tuple(speed_classes)
+        if speed_free_min is not None:
+            over['speed_free_min'] = float(speed_free_min)
+        if over:
+            cfg = engine_config_from_preset(preset, **over)
+    return cfg
 
 
 def run_engine(distances, cfg, keep_finals: bool = False):
@@ -238,14 +259,15 @@ def main(args) -> int:
         if bad:
             raise MPFError(f'{kind}: unknown {bad}; expected a subset of {list(known)}')
     presets = args.presets.split(',')
-    for p in presets:
-        engine_config_from_preset(p)  # refuse an unknown preset before any work
+    for p in presets:  # refuse an unknown preset or bad classes before any work
+        preset_config(p, args.speed_classes, args.speed_free_min)
     rows, collected = [], {}
     print('| dataset | direction | speed | preset | R@1 | R@100%P | P accepted | R accepted | '
           'accepted (wrong) | engine ms |')
     print('|---|---|---|---|---|---|---|---|---|---|')
     specs = cell_specs(args)
-    common = (str(args.data), str(args.cache), presets, bool(args.calibrate))
+    common = (str(args.data), str(args.cache), presets, bool(args.calibrate),
+              tuple(args.speed_classes) if args.speed_classes else None, args.speed_free_min)
 
     def show(cell) -> None:
         for row, extra in cell:
@@ -292,6 +314,13 @@ def add_arguments(p) -> None:
                    'log-loss fit printed beside it)')
     p.add_argument('--temperatures', default='0.2,0.25,0.3,0.35,0.4,0.45,0.5,0.6',
                    help='candidate temperatures for --calibrate')
+    p.add_argument('--speed-classes', type=speed_list, metavar='V,V,...',
+                   help='speed classes of the velocity-state model (robust preset), templates '
+                   'per frame, comma separated; fractions such as 1/3 are read as such '
+                   '(default: the preset\'s)')
+    p.add_argument('--speed-free-min', type=float, metavar='V',
+                   help='robust preset: moving classes slower than V are entered only from '
+                   'their neighbouring classes (default: the preset\'s)')
     p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
     p.add_argument('--cluster', metavar='ADDRESS|local:N',
                    help='run the cells on a Dask cluster (a scheduler address or local:N); '
