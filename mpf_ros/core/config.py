@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from fractions import Fraction
 from typing import Any, Mapping
 
 from mpf_ros.core.errors import ConfigError
@@ -29,6 +30,12 @@ NORMALISATIONS = ('minmax', 'robust')
 QUALITY_MEASURES = ('path', 'sequence')
 MOTION_MODELS = ('window', 'speed')
 ACCEPT_RULES = ('quality', 'confidence')
+
+
+def parse_speeds(text: str) -> tuple[float, ...]:
+    """Comma-separated speeds, each a number or a fraction (``'0,1/3,0.5,1'``); ``ValueError``
+    (or ``ZeroDivisionError``) for anything else."""
+    return tuple(float(Fraction(v.strip())) for v in str(text).split(',') if v.strip())
 
 
 def parse_methods(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:

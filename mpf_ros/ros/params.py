@@ -4,10 +4,9 @@ the core's configuration. ``config/localizer.yaml`` lists the same defaults."""
 from __future__ import annotations
 
 from dataclasses import dataclass
-from fractions import Fraction
 from typing import Any, Mapping
 
-from mpf_ros.core.config import EngineConfig, engine_config_from_preset
+from mpf_ros.core.config import EngineConfig, engine_config_from_preset, parse_speeds
 from mpf_ros.core.errors import ConfigError
 
 
@@ -157,7 +156,7 @@ def _on_off(name: str):
 
 def _speed_classes(v) -> tuple[float, ...]:
     try:
-        return tuple(float(Fraction(x.strip())) for x in str(v).split(','))
+        return parse_speeds(v)
     except (ValueError, ZeroDivisionError):
         raise ConfigError(f"speed_classes: expected comma-separated numbers or fractions such "
                           f"as '0,1/3,0.5,1,1.5,2,3', got {v!r}") from None

@@ -7,7 +7,6 @@ import json
 import logging
 import time
 from dataclasses import dataclass
-from fractions import Fraction
 from pathlib import Path
 from typing import Sequence
 
@@ -382,8 +381,9 @@ def add_arguments(p) -> None:
 
 def speed_list(text: str) -> tuple[float, ...]:
     """Comma-separated speeds, each a number or a fraction (``0,1/3,0.5,1``)."""
+    from mpf_ros.core.config import parse_speeds
     try:
-        return tuple(float(Fraction(v.strip())) for v in text.split(',') if v.strip())
+        return parse_speeds(text)
     except (ValueError, ZeroDivisionError) as err:
         raise argparse.ArgumentTypeError(f'expected comma-separated numbers or fractions '
                                          f'such as 0,1/3,0.5,1, got {text!r}') from err
