@@ -328,6 +328,8 @@ def test_ground_truth_follows_the_protocol():
     (['--query-viewpoint-shift', '0.7'], '--query-viewpoint-shift: expected a fraction'),
     (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
     (['--preset', 'robust', '--hindsight-frames', '20'], 'hindsight_frames'),
+    (['--preset', 'robust', '--speed-free-min', '-1'], 'speed_free_min: expected 0'),
+    (['--preset', 'robust', '--speed-classes', '0,1/0'], '--speed-classes: expected'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(
