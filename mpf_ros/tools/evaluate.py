@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mpf_ros.core.config import EngineConfig
+from mpf_ros.core.config import EngineConfig, parse_speeds
 from mpf_ros.core.engine import MatchResult
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
@@ -381,7 +381,6 @@ def add_arguments(p) -> None:
 
 def speed_list(text: str) -> tuple[float, ...]:
     """Comma-separated speeds, each a number or a fraction (``0,1/3,0.5,1``)."""
-    from mpf_ros.core.config import parse_speeds
     try:
         return parse_speeds(text)
     except (ValueError, ZeroDivisionError) as err:

@@ -114,7 +114,8 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
              speed_free_min: float | None = None) -> list:
     """One cell for every preset: ``[(row, (finals, correct, n_pos, continues) or None),
     ...]`` (``continues``: each final's ``MatchResult.continues``). ``speed_classes``
-    replaces the classes of the presets with the velocity-state model (``--speed-classes``).
+    and ``speed_free_min`` replace those of the presets with the velocity-state model
+    (``--speed-classes``, ``--speed-free-min``).
     Runs in this process or on a cluster worker."""
     name, direction, speed = spec
     dist, gt = cell_case(spec, Path(data), Path(cache))
