@@ -668,6 +668,28 @@ def test_a_matcher_that_revises_itself_is_trusted_less():
     assert engine_config_from_preset('paper').hindsight_frames == 0
 
 
+def test_hindsight_checks_only_the_reports_that_could_be_accepted():
+    """The start of a traverse (the first frames before ``accept_min_evidence``, here a robot
+    whose first 6 frames show far-away places) is matched wrongly and then revised, as it
+    should be: those reports could never be accepted, so revising them says nothing about the
+    margins of the ones that are, and the revision rate stays 0 on the clean route after
+    them. Counted (every report eligible, as with no evidence gate) the start's revisions
+    would discount the whole route's confidence."""
+    n = 400
+    rng = np.random.default_rng(3)
+    pos = np.concatenate([rng.uniform(200, 380, 6), 30 + np.arange(70)])
+    frames = route_distances(pos, n, seed=5)
+    gated = run(engine_config_from_preset('robust'), frames, n)
+    every = run(engine_config_from_preset('robust', accept_min_evidence=0.0), frames, n)
+    loc = [i for i, r in enumerate(gated) if r.localized]
+    assert gated[loc[0]].template > 150  # the start is matched to the far-away places
+    assert all(gated[i].revision_rate == 0.0 for i in loc)
+    assert max(every[i].revision_rate for i in loc) > 0.5
+    late = [i for i in loc if i >= 30]
+    assert all(gated[i].accepted for i in late)
+    assert sum(every[i].accepted for i in late) < len(late)
+
+
 @pytest.mark.parametrize('bad, message', [
     ({'hindsight_frames': -1}, 'hindsight_frames: expected a whole number'),
     ({'hindsight_frames': 20}, 'at most|s_max - 1'),

@@ -294,8 +294,9 @@ class MPFEngine:
             quality = float(np.mean([ratio_at(values[i], int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality, self._weights[order[start:]], speed)
-        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
-                                                 evidence)
+        conf_evidence, rate = hindsight_evidence(
+            self._hindsight, self._frame, match, path, evidence,
+            self._evidence_seen >= cfg.accept_min_evidence)
         self.confidence_evidence = conf_evidence
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, conf_evidence)
@@ -378,7 +379,9 @@ class Hindsight:
     when the two differ by more than ``radius`` templates (the confidence radius: the report
     said the robot was within it). ``rate`` is the revised share of the checked reports, an
     exponential average over about ``horizon`` of them (all of them while fewer have been
-    checked; 0 before the first check). A matcher that often moves its own past reports is
+    checked; 0 before the first check). Only the reports that could be accepted are checked
+    (``hindsight_evidence``'s ``eligible``): the first frames of a traverse are matched before
+    the sequence has a memory and are revised as a matter of course. A matcher that often moves its own past reports is
     one whose score margins overstate the evidence (a changed viewpoint, broken methods), so
     the confidence counts its score differences by ``1 - rate`` of their face value, as the
     stationary discount counts a path that stood still (``engine.discounted``). Reports that
@@ -426,14 +429,17 @@ def new_hindsight(cfg: EngineConfig) -> Hindsight | None:
 
 
 def hindsight_evidence(hindsight: Hindsight | None, frame: int, match: int, path,
-                       evidence: float) -> tuple[float, float]:
+                       evidence: float, eligible: bool = True) -> tuple[float, float]:
     """``(evidence after the hindsight discount, revision rate)`` for a localized frame
     (``hindsight.update``); ``(evidence, NaN)`` without hindsight. A frame that is not
     localized needs no call: its report is simply missing when its turn to be checked
-    comes."""
+    comes. ``eligible``: whether this report could be accepted (``accept_min_evidence``
+    frames of evidence seen); one that could not (the first frames of a traverse, before
+    the sequence has any memory) is kept out of the check: revising it says nothing about
+    the margins of the reports that are accepted."""
     if hindsight is None:
         return evidence, float('nan')
-    rate = hindsight.update(frame, match, path)
+    rate = hindsight.update(frame, match if eligible else None, path)
     return evidence * (1.0 - rate), rate
 
 

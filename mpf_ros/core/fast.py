@@ -815,8 +815,9 @@ class _SparseWindow:
             quality = float(np.mean([values[i].ratio_at(int(path[i]), cfg.r_window)
                                      for i in range(len(path))]))
         quality, evidence = discounted(cfg, path, quality)
-        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
-                                                 evidence)
+        conf_evidence, rate = hindsight_evidence(
+            self._hindsight, self._frame, match, path, evidence,
+            self.evidence_seen >= cfg.accept_min_evidence)
         self.confidence_evidence = conf_evidence
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, conf_evidence)
@@ -1328,8 +1329,9 @@ class FastEngine:
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         quality, evidence = discounted(cfg, path, quality, self._weights[order],
                                        float(speeds[-1]))
-        conf_evidence, rate = hindsight_evidence(self._hindsight, self._frame, match, path,
-                                                 evidence)
+        conf_evidence, rate = hindsight_evidence(
+            self._hindsight, self._frame, match, path, evidence,
+            self._evidence_seen >= cfg.accept_min_evidence)
         self.confidence_evidence = conf_evidence
         confidence = self._last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
