@@ -671,10 +671,11 @@ def test_a_matcher_that_revises_itself_is_trusted_less():
 def test_hindsight_checks_only_the_reports_that_could_be_accepted():
     """The start of a traverse (the first frames before ``accept_min_evidence``, here a robot
     whose first 6 frames show far-away places) is matched wrongly and then revised, as it
-    should be: those reports could never be accepted, so revising them says nothing about the
-    margins of the ones that are, and the revision rate stays 0 on the clean route after
-    them. Counted (every report eligible, as with no evidence gate) the start's revisions
-    would discount the whole route's confidence."""
+    should be: those reports could never be accepted, so once a report that could be has
+    been checked (10 frames past the gate) the rate is over those alone, 0 on the clean route.
+    Until then the start's record is the only one there is, and it holds the first frames
+    past the gate back. Counted for good (every report eligible, as with no evidence gate)
+    the start's revisions would discount the route long after."""
     n = 400
     rng = np.random.default_rng(3)
     pos = np.concatenate([rng.uniform(200, 380, 6), 30 + np.arange(70)])
@@ -683,8 +684,12 @@ def test_hindsight_checks_only_the_reports_that_could_be_accepted():
     every = run(engine_config_from_preset('robust', accept_min_evidence=0.0), frames, n)
     loc = [i for i, r in enumerate(gated) if r.localized]
     assert gated[loc[0]].template > 150  # the start is matched to the far-away places
-    assert all(gated[i].revision_rate == 0.0 for i in loc)
-    assert max(every[i].revision_rate for i in loc) > 0.5
+    first_check = 10 + engine_config_from_preset('robust').hindsight_frames  # gate + lag
+    assert all(gated[i].revision_rate == 0.0 for i in loc if i >= first_check)
+    early = [i for i in loc if 10 <= i < first_check]
+    assert max(gated[i].revision_rate for i in early) > 0.5  # the start's record, meanwhile
+    assert not any(gated[i].accepted for i in early if gated[i].revision_rate > 0.5)
+    assert min(every[i].revision_rate for i in loc if first_check <= i < 30) > 0.1
     late = [i for i in loc if i >= 30]
     assert all(gated[i].accepted for i in late)
     assert sum(every[i].accepted for i in late) < len(late)

@@ -379,9 +379,14 @@ class Hindsight:
     when the two differ by more than ``radius`` templates (the confidence radius: the report
     said the robot was within it). ``rate`` is the revised share of the checked reports, an
     exponential average over about ``horizon`` of them (all of them while fewer have been
-    checked; 0 before the first check). Only the reports that could be accepted are checked
-    (``hindsight_evidence``'s ``eligible``): the first frames of a traverse are matched before
-    the sequence has a memory and are revised as a matter of course. A matcher that often moves its own past reports is
+    checked; 0 before the first check). Once a report that could be accepted (``eligible``:
+    past the evidence gate, ``accept_min_evidence``) has been checked, the rate is over those
+    reports only: the first frames of a traverse are matched before the sequence has a memory
+    and are revised as a matter of course, which says nothing about the margins of the
+    reports that are accepted. Until then the start's reports are the only record there is,
+    and the rate is theirs (a traverse whose start kept moving is not trusted at once: the
+    first frames past the gate would otherwise be accepted on no record at all). A matcher
+    that often moves its own past reports is
     one whose score margins overstate the evidence (a changed viewpoint, broken methods), so
     the confidence counts its score differences by ``1 - rate`` of their face value, as the
     stationary discount counts a path that stood still (``engine.discounted``). Reports that
@@ -397,27 +402,35 @@ class Hindsight:
     def reset(self) -> None:
         self._reports = np.full(self.lag + 1, -1, np.int64)  # match per frame (ring), -1: none
         self._frames = np.full(self.lag + 1, -1, np.int64)
-        self._revised = 0.0
-        self._checked = 0.0
+        self._eligible = np.zeros(self.lag + 1, bool)
+        self._revised = self._checked = 0.0  # every checked report
+        self._revised_e = self._checked_e = 0.0  # the eligible ones
 
     @property
     def rate(self) -> float:
+        if self._checked_e > 0:
+            return self._revised_e / self._checked_e
         return self._revised / self._checked if self._checked > 0 else 0.0
 
-    def update(self, frame: int, match: int | None, path) -> float:
-        """Frame ``frame``'s report (``match``, None when not localized) and its best path
-        ``path`` (oldest first): checks the report of ``frame - lag`` against it, keeps this
-        one, and returns the updated ``rate``."""
+    def update(self, frame: int, match: int | None, path, eligible: bool = True) -> float:
+        """Frame ``frame``'s report (``match``, None when not localized; ``eligible``: it
+        could be accepted) and its best path ``path`` (oldest first): checks the report of
+        ``frame - lag`` against it, keeps this one, and returns the updated ``rate``."""
         old = frame - self.lag
         slot = old % (self.lag + 1)
         if match is not None and old >= 0 and self._frames[slot] == old and \
                 self._reports[slot] >= 0 and len(path) > self.lag:
-            revised = abs(int(path[-1 - self.lag]) - int(self._reports[slot])) > self.radius
-            self._revised = self.decay * self._revised + float(revised)
+            revised = float(abs(int(path[-1 - self.lag]) - int(self._reports[slot]))
+                            > self.radius)
+            self._revised = self.decay * self._revised + revised
             self._checked = self.decay * self._checked + 1.0
+            if self._eligible[slot]:
+                self._revised_e = self.decay * self._revised_e + revised
+                self._checked_e = self.decay * self._checked_e + 1.0
         slot = frame % (self.lag + 1)
         self._frames[slot] = frame
         self._reports[slot] = -1 if match is None else int(match)
+        self._eligible[slot] = bool(eligible)
         return self.rate
 
 
@@ -434,12 +447,11 @@ def hindsight_evidence(hindsight: Hindsight | None, frame: int, match: int, path
     (``hindsight.update``); ``(evidence, NaN)`` without hindsight. A frame that is not
     localized needs no call: its report is simply missing when its turn to be checked
     comes. ``eligible``: whether this report could be accepted (``accept_min_evidence``
-    frames of evidence seen); one that could not (the first frames of a traverse, before
-    the sequence has any memory) is kept out of the check: revising it says nothing about
-    the margins of the reports that are accepted."""
+    frames of evidence seen); the rate is over those once one of them has been checked
+    (``Hindsight``)."""
     if hindsight is None:
         return evidence, float('nan')
-    rate = hindsight.update(frame, match if eligible else None, path)
+    rate = hindsight.update(frame, match, path, eligible)
     return evidence * (1.0 - rate), rate
 
 
