@@ -386,6 +386,12 @@ class EngineConfig:
             if not ok:
                 raise ConfigError(f'{msg}; got {self}')
 
+    def past_gate(self, evidence_seen: float) -> bool:
+        """Whether a match made after ``evidence_seen`` frames of evidence may be accepted
+        (``accept_min_evidence``): the acceptance rule's gate, and which matches the hindsight
+        share and the temperature fit are over."""
+        return evidence_seen >= self.accept_min_evidence
+
     def acceptance_rule(self) -> str:
         """What ``accepted`` means under this configuration, for logs and summaries."""
         rule = f'confidence >= {self.accept_confidence:g}' if self.accept_on == 'confidence' \

@@ -296,7 +296,7 @@ class MPFEngine:
         quality, evidence = discounted(cfg, path, quality, self._weights[order[start:]], speed)
         conf_evidence, rate = hindsight_evidence(
             self._hindsight, self._frame, match, path, evidence,
-            self._evidence_seen >= cfg.accept_min_evidence)
+            cfg.past_gate(self._evidence_seen))
         self.confidence_evidence = conf_evidence
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, conf_evidence)
@@ -469,7 +469,7 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
         kept = kept / len(cfg.methods)
     accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
         else quality <= cfg.accept_threshold
-    accepted = accepted and evidence_seen >= cfg.accept_min_evidence
+    accepted = accepted and cfg.past_gate(evidence_seen)
     cont = continues(previous, match, speed)
     accepted = accepted and (cont or not cfg.accept_continuity)
     return MatchResult(

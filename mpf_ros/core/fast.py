@@ -817,7 +817,7 @@ class _SparseWindow:
         quality, evidence = discounted(cfg, path, quality)
         conf_evidence, rate = hindsight_evidence(
             self._hindsight, self._frame, match, path, evidence,
-            self.evidence_seen >= cfg.accept_min_evidence)
+            cfg.past_gate(self.evidence_seen))
         self.confidence_evidence = conf_evidence
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
                                        cfg.confidence_temperature, conf_evidence)
@@ -1331,7 +1331,7 @@ class FastEngine:
                                        float(speeds[-1]))
         conf_evidence, rate = hindsight_evidence(
             self._hindsight, self._frame, match, path, evidence,
-            self._evidence_seen >= cfg.accept_min_evidence)
+            cfg.past_gate(self._evidence_seen))
         self.confidence_evidence = conf_evidence
         confidence = self._last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)

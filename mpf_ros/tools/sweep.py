@@ -163,7 +163,7 @@ def run_engine(distances, cfg, keep_finals: bool = False):
         r = engine.step(*frame_inputs(distances, cfg.methods, i))
         results.append(r)
         # the frames that can be accepted (accept_min_evidence): what the calibration fits
-        if keep_finals and r.localized and engine.evidence_seen >= cfg.accept_min_evidence:
+        if keep_finals and r.localized and cfg.past_gate(engine.evidence_seen):
             # the stationary and hindsight discounts the engine applied to this confidence
             ev = float(engine.confidence_evidence)
             finals.append((i, r.template, ev, engine.final_scores().astype(np.float32)))
