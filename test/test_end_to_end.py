@@ -98,6 +98,12 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     strided_gt = demo_route.ground_truth[:80:2]
     hits = [m['template'] in strided_gt[m['frame']] for m in fast['matches'] if m['quality']]
     assert fast['recall_at_1'] == pytest.approx(sum(hits) / 40)
+    # the breakdown: one speed (2x), no speed change, and the map's places split in two
+    rows = {r['group']: r for r in fast['breakdown']}
+    assert rows['speed 2x']['recall_at_1'] == pytest.approx(fast['recall_at_1'])
+    assert not any('since a speed change' in g for g in rows)
+    assert rows['featureless place']['n_correct'] + rows['textured place']['n_correct'] == \
+        sum(hits)
     # the robust preset's matches carry the share of matches hindsight revised
     subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',

@@ -13,8 +13,9 @@ from mpf_ros.core.engine import MPFEngine
 from mpf_ros.core.errors import ConfigError, MPFError
 from mpf_ros.core.hmm import SpeedFilter, posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
-from mpf_ros.core.speeds import (PROFILES, profile, query_stride,
-                                 reference_stride_ground_truth, schedule_ground_truth)
+from mpf_ros.core.speeds import (PROFILES, breakdown, featureless_frames, frames_since_change,
+                                 profile, query_stride, reference_stride_ground_truth,
+                                 schedule_ground_truth)
 
 ROOT = Path(__file__).resolve().parents[1]
 METHODS = ('sad', 'hog', 'cnn', 'cnnd')
@@ -785,3 +786,41 @@ def test_a_stopped_robot_keeps_the_confidence_it_had_when_it_stopped():
     assert engine_config_from_preset('paper').stationary_by_evidence is False
     with pytest.raises(ConfigError, match='stationary_by_evidence'):
         engine_config_from_preset('robust', stationary_by_evidence='yes')
+
+
+def test_breakdown_shows_what_a_speed_change_and_a_featureless_place_cost():
+    # 12 frames: 1x for 6, then 2x; wrong on the first two frames at 2x and at frame 10,
+    # which lies in a featureless stretch of the map (templates 14-17)
+    speed = np.array([1.0] * 6 + [2.0] * 6)
+    assert frames_since_change(speed).tolist() == [0, 1, 2, 3, 4, 5, 0, 1, 2, 3, 4, 5]
+    truth = [0, 1, 2, 3, 4, 5, 7, 9, 11, 13, 15, 17]
+    gt = GroundTruth([frozenset({t}) for t in truth])
+    templates = list(truth)
+    templates[6], templates[7], templates[10] = 30, 31, 20
+    accepted = [True] * 12
+    accepted[7] = False
+    local = np.ones(40)
+    local[14:18] = 0.05
+    featureless = featureless_frames(gt, local, 0.25)
+    assert np.flatnonzero(featureless).tolist() == [10, 11]
+    rows = {r['group']: r for r in breakdown(templates, [True] * 12, accepted, gt, speed,
+                                             featureless)}
+    assert rows['speed 1x']['recall_at_1'] == 1.0
+    assert rows['speed 2x']['recall_at_1'] == pytest.approx(3 / 6)
+    # frames 0-2 and 6-8: 6 frames, 2 wrong (6 and 7), one of them accepted
+    since = rows['0-2 frames since a speed change']
+    assert (since['n_frames'], since['n_correct']) == (6, 4)
+    assert (since['n_accepted'], since['n_accepted_wrong']) == (5, 1)
+    assert rows['3-7 frames since a speed change']['recall_at_1'] == pytest.approx(5 / 6)
+    assert rows['featureless place']['recall_at_1'] == pytest.approx(1 / 2)
+    assert rows['textured place']['recall_at_1'] == pytest.approx(8 / 10)
+    # one speed all along: no rows by frames since a change; no mask: no place rows
+    rows = {r['group'] for r in breakdown(templates, [True] * 12, accepted, gt,
+                                          np.full(12, 2.0))}
+    assert rows == {'speed 2x'}
+    # a profile carries its speed per frame, a stride its constant one
+    p = profile('mixed', 300)
+    assert p.speed.shape == p.source.shape and set(p.speed.tolist()) == {0, 0.5, 1, 2, 3}
+    assert np.array_equal(np.diff(p.source)[p.speed[:-1] == 2], np.full(
+        int((p.speed[:-1] == 2).sum()), 2))
+    assert query_stride(10, 3).speed.tolist() == [3.0] * 4

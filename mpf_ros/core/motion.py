@@ -205,6 +205,19 @@ class ViewChange:
         return np.array(one, dtype=np.float64), np.array(two, dtype=np.float64)
 
 
+def store_local_steps(store) -> np.ndarray | None:
+    """``local_steps`` of a map (a ``TemplateStore``) from its SAD descriptors ``(N,)``, or
+    None when it has no sad method."""
+    if 'sad' not in store.descriptors:
+        return None
+    stored = store.stored('sad') if hasattr(store, 'stored') else None
+    templates = stored.array() if stored is not None else store.descriptors['sad']
+    adjacent = adjacent_distances(templates)
+    if stored is not None:
+        stored.release()
+    return local_steps(adjacent, _median_step(adjacent))
+
+
 def view_changes(templates: np.ndarray, queries: np.ndarray) -> np.ndarray:
     """``ViewChange`` over a whole query traverse ``(T, D)``: ``(T,)`` (the first NaN)."""
     return ViewChange(templates).over(queries)

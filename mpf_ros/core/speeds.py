@@ -45,6 +45,10 @@ class QuerySchedule:
     source: np.ndarray   # (T,) int, index into the query traverse
     repeat: np.ndarray   # (T,) bool, same source as the previous output frame
     name: str
+    #: (T,) float, the robot's speed at each output frame in query frames per output frame
+    #: (the profile segment's, or the stride); None where the schedule has no speed (key
+    #: frames chosen by view change)
+    speed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return int(self.source.shape[0])
@@ -54,7 +58,8 @@ def query_stride(n_query: int, k: int) -> QuerySchedule:
     if k < 1:
         raise ConfigError(f'query stride: expected an integer >= 1, got {k}')
     src = np.arange(0, n_query, k, dtype=np.int64)
-    return QuerySchedule(src, np.zeros(src.shape, bool), f'query stride {k}')
+    return QuerySchedule(src, np.zeros(src.shape, bool), f'query stride {k}',
+                         np.full(src.shape, float(k)))
 
 
 def profile(name: str, n_query: int) -> QuerySchedule:
@@ -66,7 +71,7 @@ def profile(name: str, n_query: int) -> QuerySchedule:
     segments = PROFILES[name]
     if all(v == 0 for v, _ in segments):
         raise ConfigError(f'speed profile {name!r} never moves')
-    pos, src = 0.0, []
+    pos, src, speed = 0.0, [], []
     while True:
         for v, count in segments:
             for _ in range(count):
@@ -74,8 +79,10 @@ def profile(name: str, n_query: int) -> QuerySchedule:
                 if i >= n_query:
                     s = np.asarray(src, dtype=np.int64)
                     rep = np.r_[False, s[1:] == s[:-1]] if s.size else np.zeros(0, bool)
-                    return QuerySchedule(s, rep, f'profile {name}')
+                    return QuerySchedule(s, rep, f'profile {name}',
+                                         np.asarray(speed, dtype=np.float64))
                 src.append(i)
+                speed.append(float(v))
                 pos += v
 
 
@@ -122,3 +129,70 @@ def check_stride(name: str, value) -> int:
     if k != value or k < 1:
         raise ConfigError(f'{name}: expected an integer >= 1, got {value!r}')
     return k
+
+
+#: Buckets of ``frames_since_change`` in ``breakdown``: the first frames at a new speed, the
+#: next few, and the rest.
+SINCE_CHANGE_BUCKETS = ((0, 2), (3, 7), (8, None))
+
+
+def frames_since_change(speed: np.ndarray) -> np.ndarray:
+    """``(T,)`` int: how many frames ago the robot's speed last changed (0 at the first frame
+    of a new speed; the traverse's first segment counts from its start)."""
+    v = np.asarray(speed, dtype=np.float64)
+    out = np.zeros(v.shape, dtype=np.int64)
+    for t in range(1, v.size):
+        out[t] = 0 if v[t] != v[t - 1] else out[t - 1] + 1
+    return out
+
+
+def featureless_frames(gt: GroundTruth, local: np.ndarray, below: float) -> np.ndarray:
+    """``(T,)`` bool: the frames whose every correct template lies where the map changes by
+    less than ``below`` of its median step (``motion.local_steps``: a tunnel, a black
+    frame, a blank wall), so that neither the view nor the map can tell a stop from driving
+    on there. False for a frame without a correct template."""
+    loc = np.asarray(local, dtype=np.float64)
+    return np.array([bool(s) and all(0 <= j < loc.size and np.isfinite(loc[j]) and
+                                     loc[j] < below for j in s) for s in gt.sets], bool)
+
+
+def breakdown(templates, localized, accepted, gt: GroundTruth, speed: np.ndarray | None,
+              featureless: np.ndarray | None = None) -> list[dict]:
+    """R@1 and the ``accepted`` flags of one run by group of frames: by the robot's speed
+    (``speed``: times the mapping speed, per frame), by frames since its last speed change
+    (``SINCE_CHANGE_BUCKETS``) and, given ``featureless`` (``featureless_frames``), on
+    featureless and textured places. Each row: ``group``, ``n_frames``, ``n_with_match``,
+    ``n_correct``, ``recall_at_1`` (over the frames with a correct template; None where there is none),
+    ``n_accepted``, ``n_accepted_wrong``. Where the R@1 of a run with speed changes is lost:
+    a causal filter takes a frame or more to follow a new speed."""
+    n = len(templates)
+    correct = np.array([bool(ok) and gt.correct(i, int(t))
+                        for i, (t, ok) in enumerate(zip(templates, localized))], bool)
+    has = np.array([gt.has_match(i) for i in range(n)], bool)
+    acc = np.array([bool(ok) and bool(a) for ok, a in zip(localized, accepted)], bool)
+    groups: list[tuple[str, np.ndarray]] = []
+    if speed is not None and len(speed) == n:
+        v = np.asarray(speed, dtype=np.float64)
+        for x in np.unique(v):
+            groups.append((f'speed {x:g}x', v == x))
+        since = frames_since_change(v)
+        if np.any(since[1:] == 0):  # the speed changes within the traverse
+            for lo, hi in SINCE_CHANGE_BUCKETS:
+                mask = since >= lo if hi is None else (since >= lo) & (since <= hi)
+                label = f'{lo}+ frames since a speed change' if hi is None else \
+                    f'{lo}-{hi} frames since a speed change'
+                groups.append((label, mask))
+    if featureless is not None and len(featureless) == n:
+        f = np.asarray(featureless, bool)
+        groups.append(('featureless place', f))
+        groups.append(('textured place', ~f & has))
+    rows = []
+    for label, mask in groups:
+        m = np.asarray(mask, bool)
+        k = int((m & has).sum())
+        rows.append({'group': label, 'n_frames': int(m.sum()), 'n_with_match': k,
+                     'n_correct': int((correct & m & has).sum()),
+                     'recall_at_1': float((correct & m & has).sum() / k) if k else None,
+                     'n_accepted': int((acc & m).sum()),
+                     'n_accepted_wrong': int((acc & m & ~correct).sum())})
+    return rows

@@ -236,6 +236,7 @@ def main(args) -> int:
     summary = report(out.results, gt, args.recall, score)
     label = 'seqslam' if args.baseline else \
         f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'
+    summary['breakdown'] = frame_breakdown(out.results, gt, ref, schedule, args)
     summary.update({
         'label': label, 'reference': str(args.reference), 'query': str(args.query),
         'methods': list(cfg.methods) if not args.baseline else ['sad'],
@@ -262,6 +263,8 @@ def main(args) -> int:
           f'{summary["recall_at_threshold"]:.3f} ({summary["n_accepted"]} accepted, '
           f'{summary["n_accepted_wrong"]} wrong)  '
           f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
+    if args.breakdown:
+        print(breakdown_table(summary['breakdown']))
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(summary, indent=1))
@@ -269,6 +272,33 @@ def main(args) -> int:
         plot_pr({label: summary}, Path(args.plot), f'{Path(args.query).name} vs '
                 f'{Path(args.reference).name}')
     return 0
+
+
+def frame_breakdown(results: Sequence[MatchResult], gt: GroundTruth, ref: TemplateStore,
+                    schedule, args) -> list[dict]:
+    """``speeds.breakdown`` of one run: by the robot's speed (times the mapping speed, so a
+    reference stride K shows as 1/K), by frames since a speed change, and on featureless
+    against textured places of the map (where it changes by less than ``motion.MOVE_FREE``
+    of its median step; needs the sad method)."""
+    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
+    from mpf_ros.core.speeds import breakdown, featureless_frames
+    speed = None
+    if schedule.speed is not None:
+        speed = np.asarray(schedule.speed, np.float64) / int(args.reference_stride)
+    local = store_local_steps(ref)
+    featureless = None if local is None else featureless_frames(gt, local, MOVE_FREE)
+    return breakdown([r.template for r in results], [r.localized for r in results],
+                     [r.accepted for r in results], gt, speed, featureless)
+
+
+def breakdown_table(rows: list[dict]) -> str:
+    """The ``breakdown`` rows as the text ``evaluate --breakdown`` prints."""
+    lines = ['frames                              n   R@1    accepted (wrong)']
+    for r in rows:
+        r1 = '  -  ' if r['recall_at_1'] is None else f"{r['recall_at_1']:.3f}"
+        lines.append(f"{r['group']:<32} {r['n_frames']:>5}  {r1}  {r['n_accepted']:>6} "
+                     f"({r['n_accepted_wrong']})")
+    return '\n'.join(lines)
 
 
 def fast_options(args) -> dict:
@@ -344,6 +374,10 @@ def add_arguments(p) -> None:
                    help='recall convention (REFERENCE.md section 5)')
     p.add_argument('--json', type=Path, help='write the metrics as JSON')
     p.add_argument('--plot', type=Path, help='write a precision-recall figure (PNG)')
+    p.add_argument('--breakdown', action='store_true',
+                   help='also print R@1 and the accepted matches by the robot\'s speed, by '
+                   'frames since a speed change and on featureless against textured places '
+                   '(the JSON always holds them, key "breakdown")')
     p.add_argument('--topic', help='image topic when a traverse is a bag')
     p.add_argument('--cache', help='folder to cache extracted descriptors in')
     p.add_argument('--device', choices=['cpu', 'cuda'], help='CNN device')

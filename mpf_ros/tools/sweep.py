@@ -87,9 +87,10 @@ def cell_specs(args) -> list[tuple[str, str, str]]:
             for direction in ('forward', 'reverse') for speed in args.speeds]
 
 
-def cell_case(spec, data: Path, cache: Path):
+def cell_case(spec, data: Path, cache: Path, details: bool = False):
     """The distances and ground truth of one cell (what ``evaluate`` with the cell's flags
-    computes)."""
+    computes); with ``details`` also the robot's speed per frame (times the mapping speed)
+    and which frames lie at featureless places of the map (``evaluate``'s breakdown)."""
     from mpf_ros.core.extractor import FeatureExtractor
     from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.traverse import extractor_config
@@ -104,9 +105,17 @@ def cell_case(spec, data: Path, cache: Path):
     ns = argparse.Namespace(query_stride=qs, reference_stride=rs, speed_profile=prof)
     if prof is not None and not _EXTRACTOR:
         _EXTRACTOR.append(FeatureExtractor(extractor_config()))
+    schedule = speed_protocol.schedule_for(ns, query.n_templates, query)
     r2, q2, g2 = speed_protocol.apply(ref, query, gt, ns, source,
-                                      extractor=_EXTRACTOR[0] if _EXTRACTOR else None)
-    return query_distances(r2, q2), g2
+                                      extractor=_EXTRACTOR[0] if _EXTRACTOR else None,
+                                      schedule=schedule)
+    if not details:
+        return query_distances(r2, q2), g2
+    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
+    from mpf_ros.core.speeds import featureless_frames
+    local = store_local_steps(r2)
+    featureless = None if local is None else featureless_frames(g2, local, MOVE_FREE)
+    return query_distances(r2, q2), g2, schedule.speed / rs, featureless
 
 
 def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
@@ -118,7 +127,9 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
     (``--speed-classes``, ``--speed-free-min``).
     Runs in this process or on a cluster worker."""
     name, direction, speed = spec
-    dist, gt = cell_case(spec, Path(data), Path(cache))
+    from mpf_ros.core.speeds import breakdown
+    dist, gt, frame_speed, featureless = cell_case(spec, Path(data), Path(cache),
+                                                   details=True)
     out = []
     for preset in presets:
         cfg = preset_config(preset, speed_classes, speed_free_min)
@@ -127,7 +138,11 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
         s = report(results, gt, 'standard', pr_score(cfg))
         row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
                'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
-               'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS}}
+               'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS},
+               'breakdown': breakdown([r.template for r in results],
+                                      [r.localized for r in results],
+                                      [r.accepted for r in results], gt, frame_speed,
+                                      featureless)}
         extra = None
         if keep:
             correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
@@ -294,12 +309,56 @@ def main(args) -> int:
         for spec in specs:
             show(run_cell(spec, *common))
     out = {'rows': rows}
+    pooled = pooled_breakdown(rows)
+    if pooled:
+        print(pooled_table(pooled))
+        out['pooled_breakdown'] = pooled
     if args.calibrate:
         out['calibration'] = calibrate(collected, args)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
+
+
+#: the groups of ``speeds.breakdown`` that ``pooled_breakdown`` sums over the cells
+POOLED_GROUPS = ('0-2 frames since a speed change', '3-7 frames since a speed change',
+                 '8+ frames since a speed change', 'featureless place', 'textured place')
+
+
+def pooled_breakdown(rows: list[dict]) -> list[dict]:
+    """The breakdown rows of every cell summed per (preset, dataset, kind of run, group):
+    the runs at one constant speed (strides) and the runs whose speed changes (profiles)
+    apart, so that what a speed change costs and what featureless places cost can be read
+    beside each other."""
+    sums: dict[tuple, list[int]] = {}
+    for row in rows:
+        kind = 'profiles' if row['speed'].startswith('profile') else 'constant speed'
+        for b in row.get('breakdown', ()):
+            if b['group'] not in POOLED_GROUPS:
+                continue
+            key = (row['preset'], row['dataset'], kind, b['group'])
+            acc = sums.setdefault(key, [0, 0, 0, 0, 0])
+            acc[0] += b['n_frames']
+            acc[1] += b['n_with_match']
+            acc[2] += b['n_correct']
+            acc[3] += b['n_accepted']
+            acc[4] += b['n_accepted_wrong']
+    return [{'preset': k[0], 'dataset': k[1], 'runs': k[2], 'group': k[3], 'n_frames': v[0],
+             'n_with_match': v[1], 'n_correct': v[2],
+             'recall_at_1': v[2] / v[1] if v[1] else None,
+             'n_accepted': v[3], 'n_accepted_wrong': v[4]} for k, v in sums.items()]
+
+
+def pooled_table(pooled: list[dict]) -> str:
+    lines = ['', 'R@1 and accepted (wrong) by group of frames, pooled over each dataset\'s runs '
+             '(both directions):', '| preset | dataset | runs | frames | number | R@1 | accepted '
+             '(wrong) |', '|---|---|---|---|---|---|---|']
+    for p in pooled:
+        r1 = '-' if p['recall_at_1'] is None else f"{p['recall_at_1']:.3f}"
+        lines.append(f"| {p['preset']} | {p['dataset']} | {p['runs']} | {p['group']} | "
+                     f"{p['n_frames']} | {r1} | {p['n_accepted']} ({p['n_accepted_wrong']}) |")
+    return '\n'.join(lines)
 
 
 def add_arguments(p) -> None:
