@@ -807,13 +807,18 @@ def test_breakdown_shows_what_a_speed_change_and_a_featureless_place_cost():
                                              featureless)}
     assert rows['speed 1x']['recall_at_1'] == 1.0
     assert rows['speed 2x']['recall_at_1'] == pytest.approx(3 / 6)
-    # frames 0-2 and 6-8: 6 frames, 2 wrong (6 and 7), one of them accepted
-    since = rows['0-2 frames since a speed change']
+    # frames 0-2 and 6-8 (all textured): 6 frames, 2 wrong (6 and 7), one of them accepted
+    since = rows['0-2 frames since a speed change, textured place']
     assert (since['n_frames'], since['n_correct']) == (6, 4)
     assert (since['n_accepted'], since['n_accepted_wrong']) == (5, 1)
-    assert rows['3-7 frames since a speed change']['recall_at_1'] == pytest.approx(5 / 6)
+    # frames 3-5 and 9 (10 and 11 are featureless): all right
+    later = rows['3-7 frames since a speed change, textured place']
+    assert (later['n_frames'], later['recall_at_1']) == (4, 1.0)
     assert rows['featureless place']['recall_at_1'] == pytest.approx(1 / 2)
     assert rows['textured place']['recall_at_1'] == pytest.approx(8 / 10)
+    # without the mask the buckets take every frame
+    rows = {r['group']: r for r in breakdown(templates, [True] * 12, accepted, gt, speed)}
+    assert rows['3-7 frames since a speed change']['recall_at_1'] == pytest.approx(5 / 6)
     # one speed all along: no rows by frames since a change; no mask: no place rows
     rows = {r['group'] for r in breakdown(templates, [True] * 12, accepted, gt,
                                           np.full(12, 2.0))}

@@ -160,8 +160,8 @@ def breakdown(templates, localized, accepted, gt: GroundTruth, speed: np.ndarray
               featureless: np.ndarray | None = None) -> list[dict]:
     """R@1 and the ``accepted`` flags of one run by group of frames: by the robot's speed
     (``speed``: times the mapping speed, per frame), by frames since its last speed change
-    (``SINCE_CHANGE_BUCKETS``) and, given ``featureless`` (``featureless_frames``), on
-    featureless and textured places. Each row: ``group``, ``n_frames``, ``n_with_match``,
+    (``SINCE_CHANGE_BUCKETS``; on textured places only when ``featureless`` is given) and,
+    given ``featureless`` (``featureless_frames``), on featureless and textured places. Each row: ``group``, ``n_frames``, ``n_with_match``,
     ``n_correct``, ``recall_at_1`` (over the frames with a correct template; None where there is none),
     ``n_accepted``, ``n_accepted_wrong``. Where the R@1 of a run with speed changes is lost:
     a causal filter takes a frame or more to follow a new speed."""
@@ -171,19 +171,25 @@ def breakdown(templates, localized, accepted, gt: GroundTruth, speed: np.ndarray
     has = np.array([gt.has_match(i) for i in range(n)], bool)
     acc = np.array([bool(ok) and bool(a) for ok, a in zip(localized, accepted)], bool)
     groups: list[tuple[str, np.ndarray]] = []
+    f = None
+    if featureless is not None and len(featureless) == n:
+        f = np.asarray(featureless, bool)
     if speed is not None and len(speed) == n:
         v = np.asarray(speed, dtype=np.float64)
         for x in np.unique(v):
             groups.append((f'speed {x:g}x', v == x))
         since = frames_since_change(v)
         if np.any(since[1:] == 0):  # the speed changes within the traverse
+            # on textured places only, where the mask is known: featureless ones are lost
+            # whatever the speed does, and have their own row
+            where = np.ones(n, bool) if f is None else ~f
+            tail = '' if f is None else ', textured place'
             for lo, hi in SINCE_CHANGE_BUCKETS:
                 mask = since >= lo if hi is None else (since >= lo) & (since <= hi)
                 label = f'{lo}+ frames since a speed change' if hi is None else \
                     f'{lo}-{hi} frames since a speed change'
-                groups.append((label, mask))
-    if featureless is not None and len(featureless) == n:
-        f = np.asarray(featureless, bool)
+                groups.append((label + tail, mask & where))
+    if f is not None:
         groups.append(('featureless place', f))
         groups.append(('textured place', ~f & has))
     rows = []

@@ -322,8 +322,10 @@ def main(args) -> int:
 
 
 #: the groups of ``speeds.breakdown`` that ``pooled_breakdown`` sums over the cells
-POOLED_GROUPS = ('0-2 frames since a speed change', '3-7 frames since a speed change',
-                 '8+ frames since a speed change', 'featureless place', 'textured place')
+POOLED_GROUPS = ('0-2 frames since a speed change, textured place',
+                 '3-7 frames since a speed change, textured place',
+                 '8+ frames since a speed change, textured place', 'featureless place',
+                 'textured place')
 
 
 def pooled_breakdown(rows: list[dict]) -> list[dict]:
