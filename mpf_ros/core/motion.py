@@ -205,16 +205,24 @@ class ViewChange:
         return np.array(one, dtype=np.float64), np.array(two, dtype=np.float64)
 
 
+def _from_sad(store, use):
+    """``use(templates)`` on a map's SAD descriptors ``(N, D)``, read from the stored file
+    where the store is memory-mapped (and released after)."""
+    stored = store.stored('sad') if hasattr(store, 'stored') else None
+    templates = stored.array() if stored is not None else store.descriptors['sad']
+    try:
+        return use(templates)
+    finally:
+        if stored is not None:
+            stored.release()
+
+
 def store_local_steps(store) -> np.ndarray | None:
     """``local_steps`` of a map (a ``TemplateStore``) from its SAD descriptors ``(N,)``, or
     None when it has no sad method."""
     if 'sad' not in store.descriptors:
         return None
-    stored = store.stored('sad') if hasattr(store, 'stored') else None
-    templates = stored.array() if stored is not None else store.descriptors['sad']
-    adjacent = adjacent_distances(templates)
-    if stored is not None:
-        stored.release()
+    adjacent = _from_sad(store, adjacent_distances)
     return local_steps(adjacent, _median_step(adjacent))
 
 
@@ -236,9 +244,4 @@ def for_store(store, config) -> ViewChange | None:
     if not uses_view(config) or 'sad' not in config.methods or \
             'sad' not in store.descriptors:
         return None
-    stored = store.stored('sad') if hasattr(store, 'stored') else None
-    templates = stored.array() if stored is not None else store.descriptors['sad']
-    vc = ViewChange(templates)
-    if stored is not None:
-        stored.release()
-    return vc
+    return _from_sad(store, ViewChange)
