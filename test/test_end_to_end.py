@@ -89,10 +89,12 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     assert out['n_queries'] == 80 and out['recall_at_1'] > 0.5
     assert (tmp_path / 'pr.png').stat().st_size > 1000
     # every 2nd query frame: half the queries, each scored against its own ground truth
-    subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
+    shown = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'),
+                          '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
-                          '--fusion', 'none', '--query-stride', '2', '--json',
-                          str(tmp_path / 'fast.json')], check=True, cwd=ROOT)
+                          '--fusion', 'none', '--query-stride', '2', '--breakdown', '--json',
+                          str(tmp_path / 'fast.json')], check=True, cwd=ROOT,
+                   capture_output=True, text=True)
     fast = json.loads((tmp_path / 'fast.json').read_text())
     assert fast['n_queries'] == 40 and fast['query_stride'] == 2
     strided_gt = demo_route.ground_truth[:80:2]
@@ -104,6 +106,8 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     assert not any('since a speed change' in g for g in rows)
     assert rows['featureless place']['n_correct'] + rows['textured place']['n_correct'] == \
         sum(hits)
+    printed = [line for line in shown.stdout.splitlines() if line.startswith('speed 2x')]
+    assert printed and f"{rows['speed 2x']['recall_at_1']:.3f}" in printed[0]
     # the robust preset's matches carry the share of matches hindsight revised
     subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',

@@ -293,10 +293,11 @@ def frame_breakdown(results: Sequence[MatchResult], gt: GroundTruth, ref: Templa
 
 def breakdown_table(rows: list[dict]) -> str:
     """The ``breakdown`` rows as the text ``evaluate --breakdown`` prints."""
-    lines = ['frames                              n   R@1    accepted (wrong)']
+    width = max([len('frames')] + [len(r['group']) for r in rows])
+    lines = [f"{'frames':<{width}}      n  R@1    accepted (wrong)"]
     for r in rows:
         r1 = '  -  ' if r['recall_at_1'] is None else f"{r['recall_at_1']:.3f}"
-        lines.append(f"{r['group']:<32} {r['n_frames']:>5}  {r1}  {r['n_accepted']:>6} "
+        lines.append(f"{r['group']:<{width}} {r['n_frames']:>6}  {r1}  {r['n_accepted']:>6} "
                      f"({r['n_accepted_wrong']})")
     return '\n'.join(lines)
 
