@@ -161,10 +161,11 @@ def breakdown(templates, localized, accepted, gt: GroundTruth, speed: np.ndarray
     """R@1 and the ``accepted`` flags of one run by group of frames: by the robot's speed
     (``speed``: times the mapping speed, per frame), by frames since its last speed change
     (``SINCE_CHANGE_BUCKETS``; on textured places only when ``featureless`` is given) and,
-    given ``featureless`` (``featureless_frames``), on featureless and textured places. Each row: ``group``, ``n_frames``, ``n_with_match``,
-    ``n_correct``, ``recall_at_1`` (over the frames with a correct template; None where there is none),
-    ``n_accepted``, ``n_accepted_wrong``. Where the R@1 of a run with speed changes is lost:
-    a causal filter takes a frame or more to follow a new speed."""
+    given ``featureless`` (``featureless_frames``), on featureless and textured places.
+    Each row: ``group``, ``n_frames``, ``n_with_match``, ``n_correct``, ``recall_at_1``
+    (over the frames with a correct template; None where there is none), ``n_accepted``,
+    ``n_accepted_wrong``. Where the R@1 of a run with speed changes is lost: a causal
+    filter takes a frame or more to follow a new speed."""
     n = len(templates)
     correct = np.array([bool(ok) and gt.correct(i, int(t))
                         for i, (t, ok) in enumerate(zip(templates, localized))], bool)

@@ -280,15 +280,21 @@ def frame_breakdown(results: Sequence[MatchResult], gt: GroundTruth, ref: Templa
     reference stride K shows as 1/K), by frames since a speed change, and on featureless
     against textured places of the map (where it changes by less than ``motion.MOVE_FREE``
     of its median step; needs the sad method)."""
-    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
-    from mpf_ros.core.speeds import breakdown, featureless_frames
+    from mpf_ros.core.speeds import breakdown
     speed = None
     if schedule.speed is not None:
         speed = np.asarray(schedule.speed, np.float64) / int(args.reference_stride)
-    local = store_local_steps(ref)
-    featureless = None if local is None else featureless_frames(gt, local, MOVE_FREE)
     return breakdown([r.template for r in results], [r.localized for r in results],
-                     [r.accepted for r in results], gt, speed, featureless)
+                     [r.accepted for r in results], gt, speed, map_featureless(ref, gt))
+
+
+def map_featureless(ref: TemplateStore, gt: GroundTruth) -> np.ndarray | None:
+    """``speeds.featureless_frames`` of a run against the map ``ref``: where the map changes
+    by less than ``motion.MOVE_FREE`` of its median step; None without the sad method."""
+    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
+    from mpf_ros.core.speeds import featureless_frames
+    local = store_local_steps(ref)
+    return None if local is None else featureless_frames(gt, local, MOVE_FREE)
 
 
 def breakdown_table(rows: list[dict]) -> str:

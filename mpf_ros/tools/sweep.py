@@ -22,7 +22,7 @@ from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
-from mpf_ros.tools.evaluate import pr_score, report, speed_list
+from mpf_ros.tools.evaluate import map_featureless, pr_score, report, speed_list
 
 #: name -> (reference folder, query folder, ground truth), relative to --data
 DATASETS = {
@@ -111,11 +111,7 @@ def cell_case(spec, data: Path, cache: Path, details: bool = False):
                                       schedule=schedule)
     if not details:
         return query_distances(r2, q2), g2
-    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
-    from mpf_ros.core.speeds import featureless_frames
-    local = store_local_steps(r2)
-    featureless = None if local is None else featureless_frames(g2, local, MOVE_FREE)
-    return query_distances(r2, q2), g2, schedule.speed / rs, featureless
+    return query_distances(r2, q2), g2, schedule.speed / rs, map_featureless(r2, g2)
 
 
 def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
