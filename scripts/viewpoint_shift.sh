@@ -2,7 +2,8 @@
 # The robust preset under a synthetic viewpoint change of the query (README, "Under a
 # synthetic viewpoint change"): every dataset of ../shared/data, both directions, the query's
 # view shifted sideways by +-0.15 of its width, at stride 1, query stride 2 and the mixed
-# profile. Usage: bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
+# profile (SPEEDS="s1 q2 mixed" by default; also q3, r2 = reference stride 2, ramp, stopgo).
+# Usage: [SPEEDS="..."] bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
 # one evaluate JSON per run, then the README table and SUMMARY (default OUT_DIR/summary.json;
 # docs/viewpoint_shift.json is one); about 25 minutes on 2 cores, the first time extracting the
 # shifted queries into .mpf_cache).
@@ -22,8 +23,13 @@ for ds in gardens_point corridor nordland_64x32; do
   for dir in fwd rev; do
     if [ $dir = fwd ]; then R=$A; Q=$B; else R=$B; Q=$A; fi
     for sh in 0.15 -0.15; do
-      for sp in s1 q2 mixed; do
-        case $sp in s1) s=();; q2) s=(--query-stride 2);; mixed) s=(--speed-profile mixed);; esac
+      for sp in ${SPEEDS:-s1 q2 mixed}; do
+        case $sp in
+          s1) s=();; q2) s=(--query-stride 2);; q3) s=(--query-stride 3);;
+          r2) s=(--reference-stride 2);; mixed) s=(--speed-profile mixed);;
+          ramp) s=(--speed-profile ramp);; stopgo) s=(--speed-profile stop-and-go);;
+          *) echo "SPEEDS: unknown '$sp' (expected s1 q2 q3 r2 mixed ramp stopgo)" >&2; exit 2;;
+        esac
         out=$OUT/${ds}_${dir}_${sh}_${sp}.json
         echo -n "$ds $dir $sh $sp: "
         "$PY" -m mpf_ros evaluate --reference "$R" --query "$Q" --gt "$GT" --preset robust \

@@ -603,6 +603,15 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
     rows, table = summarise(tmp_path)
     assert len(rows) == 1 and rows[0]['direction'] == 'reverse' and rows[0]['shift'] == 0.15
     assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) |' in table
+    # a run at one of the script's other speeds (SPEEDS=...) adds its column, and only it
+    (tmp_path / 'corridor_rev_0.15_r2.json').write_text(json.dumps(
+        {**run, 'speed_profile': None, 'recall_at_1': 0.5}))
+    rows, table = summarise(tmp_path)
+    assert len(rows) == 2 and rows[1]['speed'] == 'reference stride 2'
+    assert '| stride 1 | query stride 2 | profile mixed | reference stride 2 |' in table
+    assert '|---|---|---|---|---|---|' in table and 'ramp' not in table
+    assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) | 0.50 / 0.000 (1, 1) |' \
+        in table
 
 
 def test_hindsight_counts_the_reports_a_later_path_moved():

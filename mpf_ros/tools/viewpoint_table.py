@@ -13,18 +13,24 @@ NAMES = {('gardens_point', 'fwd'): 'Gardens Point day -> night',
          ('nordland_64x32', 'fwd'): 'Nordland summer -> winter',
          ('nordland_64x32', 'rev'): 'Nordland winter -> summer'}
 SPEEDS = {'s1': 'stride 1', 'q2': 'query stride 2', 'mixed': 'profile mixed'}
+# the script's other speeds (``SPEEDS=...``): a column only when a run of it is in the folder
+MORE_SPEEDS = {'q3': 'query stride 3', 'r2': 'reference stride 2', 'ramp': 'profile ramp',
+               'stopgo': 'profile stop-and-go'}
 KEYS = ('n_queries', 'recall_at_1', 'auc', 'recall_at_100p', 'precision_at_threshold',
         'recall_at_threshold', 'n_accepted', 'n_accepted_wrong', 'query_stride', 'speed_profile',
         'query_viewpoint_shift')
 
 
 def summarise(folder: Path) -> tuple[list[dict], str]:
-    rows, lines = [], ['| dataset, direction | shift | ' + ' | '.join(SPEEDS.values()) + ' |',
-                       '|---|---|---|---|---|']
+    speeds = dict(SPEEDS)
+    speeds.update({sp: name for sp, name in MORE_SPEEDS.items()
+                   if any(folder.glob(f'*_{sp}.json'))})
+    rows, lines = [], ['| dataset, direction | shift | ' + ' | '.join(speeds.values()) + ' |',
+                       '|---|---|' + '---|' * len(speeds)]
     for (ds, dr), name in NAMES.items():
         for sh in ('0.15', '-0.15'):
             cells = []
-            for sp, speed in SPEEDS.items():
+            for sp, speed in speeds.items():
                 f = folder / f'{ds}_{dr}_{sh}_{sp}.json'
                 if not f.is_file():
                     cells.append('-')
@@ -49,8 +55,9 @@ def main(argv=None) -> int:
     print(table)
     if args.json:
         args.json.write_text(json.dumps({
-            'command': 'bash scripts/viewpoint_shift.sh OUT_DIR && python -m '
-                       'mpf_ros.tools.viewpoint_table OUT_DIR --json docs/viewpoint_shift.json',
+            'command': '[SPEEDS="s1 q2 mixed q3 r2 ramp stopgo"] bash scripts/viewpoint_shift.sh '
+                       'OUT_DIR && python -m mpf_ros.tools.viewpoint_table OUT_DIR --json '
+                       'docs/viewpoint_shift.json',
             'rows': rows}, indent=1))
     return 0
 
