@@ -39,19 +39,24 @@ def match_msg_definition() -> str:
     raise MPFError('Match.msg not found (install mpf_ros_msgs or run from the source tree)')
 
 
-#: fields appended to Match.msg after the first release (issue 7), newest last
-APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed')
+#: fields appended to Match.msg after the first release (issue 7), newest last; each
+#: release of the message has a prefix of them (none, confidence + speed, all)
+APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed', 'float32 revision_rate')
+#: how many of APPENDED_MATCH_FIELDS each released Match definition has, newest first
+MATCH_RELEASES = (3, 2, 0)
 
 
-def typestore(legacy: bool = False):
-    """A rosbags typestore of ROS 2 Jazzy with mpf_ros_msgs/Match. ``legacy``: the Match of
-    the first release, without the appended fields, to read bags recorded with it."""
+def typestore(legacy: bool = False, appended: int | None = None):
+    """A rosbags typestore of ROS 2 Jazzy with mpf_ros_msgs/Match. ``appended``: keep only the
+    first ``appended`` of ``APPENDED_MATCH_FIELDS`` (an older release of the message, to read
+    bags recorded with it); ``legacy``: the first release, without any of them."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
     text = match_msg_definition()
-    if legacy:
-        text = '\n'.join(line for line in text.splitlines()
-                         if line.strip() not in APPENDED_MATCH_FIELDS)
+    keep = 0 if legacy else (len(APPENDED_MATCH_FIELDS) if appended is None else int(appended))
+    drop = set(APPENDED_MATCH_FIELDS[keep:])
+    if drop:
+        text = '\n'.join(line for line in text.splitlines() if line.strip() not in drop)
     store.register(get_types_from_msg(text, MATCH_TYPE))
     return store
 
@@ -203,7 +208,7 @@ def read_bag_images(path: Path, topic: str | None = None, stamp_source: str = 'h
 def read_match_messages(path: Path, topic: str = '/mpf/match') -> list:
     """Recorded mpf_ros_msgs/Match messages of a bag, in recording order."""
     from rosbags.rosbag2 import Reader
-    stores = [typestore(), typestore(legacy=True)]
+    stores = [typestore(appended=k) for k in MATCH_RELEASES]
     out = []
     with Reader(path) as reader:
         conns = [c for c in reader.connections if c.topic == topic]
@@ -216,8 +221,9 @@ def read_match_messages(path: Path, topic: str = '/mpf/match') -> list:
                     break
                 except Exception as err:  # noqa: BLE001 - try the older definition next
                     if i == len(stores) - 1:
-                        raise MPFError(f'{path}: a {topic} message fits neither the current '
-                                       f'nor the first Match definition: {err}') from err
+                        raise MPFError(f'{path}: a {topic} message fits none of the Match '
+                                       f'definitions released (the current one and '
+                                       f'{len(stores) - 1} older): {err}') from err
             out.append(msg)
     return out
 

@@ -157,12 +157,15 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     assert s['n_accepted'] >= 20 and s['n_accepted_wrong'] == 0
 
 
-@pytest.mark.parametrize('legacy', [False, True])
-def test_evaluate_scores_recorded_match_messages(tmp_path, legacy):
+@pytest.mark.parametrize('appended', [3, 2, 0])
+def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
     pytest.importorskip('rosbags')
     from mpf_ros.bags import MATCH_TYPE, typestore
     from rosbags.rosbag2 import StoragePlugin, Writer
-    ts = typestore(legacy=legacy)  # legacy: a bag recorded before confidence was added
+    # every release of Match: the current one, the one before revision_rate (confidence and
+    # speed appended) and the first (none of them)
+    legacy = appended == 0
+    ts = typestore(appended=appended)
     Match = ts.types[MATCH_TYPE]
     Header = ts.types['std_msgs/msg/Header']
     Time = ts.types['builtin_interfaces/msg/Time']
@@ -173,6 +176,8 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, legacy):
             loc = i >= 4
             extra = {} if legacy else {'confidence': 1.0 - 0.05 * i if loc else float('nan'),
                                        'speed': 1.0 if loc else float('nan')}
+            if appended == 3:
+                extra['revision_rate'] = 0.1 if loc else float('nan')
             m = Match(header=Header(stamp=Time(sec=i, nanosec=0), frame_id='camera'),
                       localized=loc, template_index=(i if i != 7 else 30) if loc else -1,
                       template_name='', template_stamp=Time(sec=0, nanosec=0),

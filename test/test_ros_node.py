@@ -113,17 +113,20 @@ def test_ament_layout_is_what_ros2_run_executes():
         assert os.access(prefix / 'lib' / 'mpf_ros' / tool, os.X_OK)
 
 
-@pytest.mark.parametrize('pipeline', [False, True])
-def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline):
+@pytest.mark.parametrize('pipeline,preset', [(False, 'paper'), (True, 'paper'),
+                                             (False, 'robust')])
+def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     """Frame by frame what ``evaluate`` computes offline, with the node's one worker and with
-    its two-stage pipeline (extraction of the next frame beside matching of this one)."""
+    its two-stage pipeline (extraction of the next frame beside matching of this one), for
+    the paper preset and the robust one (whose confidence, speed and hindsight's revision
+    rate come from the velocity-state model)."""
     env, node = ros_env
     from mpf_ros.ros.play import play
-    offline = data / 'offline.json'
+    offline = data / f'offline_{preset}.json'
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference',
                     str(data / 'map.npz'), '--query', str(data / 'query_bag'), '--topic',
-                    '/test/image', '--tolerance', '3', '--fusion', 'mpf', '--json',
-                    str(offline)], check=True, cwd=ROOT, env=env)
+                    '/test/image', '--tolerance', '3', '--fusion', 'mpf', '--preset', preset,
+                    '--json', str(offline)], check=True, cwd=ROOT, env=env)
     expected = json.loads(offline.read_text())['matches']
     assert len(expected) == N_QUERY
 
@@ -131,7 +134,8 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline):
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/test/image',
-                             'fusion': 'mpf', 'queue_size': 100, 'pipeline': pipeline})
+                             'fusion': 'mpf', 'queue_size': 100, 'pipeline': pipeline,
+                             'preset': preset})
     try:
         client = LifecycleClient(node)
         assert client.wait(60), 'localizer services did not appear'
@@ -163,11 +167,19 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline):
             assert msg.quality == pytest.approx(exp['quality'], rel=1e-6)
             assert msg.confidence == pytest.approx(exp['confidence'], rel=1e-5, abs=1e-6)
             assert msg.speed == pytest.approx(exp['speed'])
+            if exp['revision_rate'] is None:  # no hindsight (the paper preset)
+                assert np.isnan(msg.revision_rate)
+            else:
+                assert msg.revision_rate == pytest.approx(exp['revision_rate'], abs=1e-6)
             assert msg.template_name == f'ref{exp["template"]:03d}.png'
             assert list(msg.methods) == ['sad', 'hog', 'cnn', 'cnnd']
             assert abs(sum(msg.vote_weights) - 3.0) < 1e-5  # MPF keeps 3 of 4 per frame
         else:
             assert np.isnan(msg.quality) and np.isnan(msg.confidence)
+            assert np.isnan(msg.revision_rate)
+    # the robust preset's hindsight fills revision_rate once its first check is due
+    rates = [m.revision_rate for m in received if m.localized]
+    assert all(np.isnan(rates)) == (preset == 'paper')
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
     assert stats['frames_lost'] in ('0', 'not reported')

@@ -259,7 +259,9 @@ class LocalizerNode(LifecycleNode):
                      f'({store.names[result.template]})',
                      f'quality {result.quality:.3f}  confidence {result.confidence:.3f}  '
                      f'speed {result.speed:.2f}  '
-                     f'{"ACCEPTED" if result.accepted else "not accepted"}']
+                     + (f'revised {result.revision_rate:.0%}  '
+                        if math.isfinite(result.revision_rate) else '')
+                     + f'{"ACCEPTED" if result.accepted else "not accepted"}']
             accepted = bool(result.accepted)
         else:
             thumb, accepted = None, None
@@ -515,6 +517,7 @@ class LocalizerNode(LifecycleNode):
         out.accepted = bool(result.accepted)
         out.confidence = float(result.confidence)
         out.speed = float(result.speed)
+        out.revision_rate = float(result.revision_rate) if result.localized else float('nan')
         out.sequence_length = int(result.sequence_length)
         out.frame_index = int(result.frame)
         out.methods = list(loc.methods)

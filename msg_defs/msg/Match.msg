@@ -38,3 +38,10 @@ float32 confidence
 # Estimated speed in templates per camera frame (the velocity-state model's speed class;
 # the last step of the path with the paper's window model); NaN when not localized.
 float32 speed
+# The share of the engine's recent matches (about the last 100 checked, each checked again
+# hindsight_frames later against the best path then) that it moved by more than
+# confidence_radius templates: how often it corrects itself on this traverse (robust preset,
+# already folded into confidence; NaN without hindsight, e.g. the paper preset, or when not
+# localized). A share well above a few percent means the view or the route has changed from
+# the map's and the matches are less reliable than usual.
+float32 revision_rate
