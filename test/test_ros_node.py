@@ -182,6 +182,9 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     assert all(np.isnan(rates)) == (preset == 'paper')
     stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
+    assert stats['frames_accepted'] == str(sum(e['accepted'] for e in expected))
+    last = [e['revision_rate'] for e in expected if e['status'] == 'localized'][-1]
+    assert stats['revision_rate'] == ('nan' if last is None else f'{last:.3f}')
     assert stats['frames_lost'] in ('0', 'not reported')
     assert '0 dropped, 0 rejected' in out
 

@@ -383,6 +383,8 @@ class LocalizerNode(LifecycleNode):
     def _reset_counters(self) -> None:
         self._received = self._processed = self._dropped = self._rejected = self._lost = 0
         self._failed = 0
+        self._accepted = 0
+        self._revision_rate = math.nan  # the newest localized frame's (hindsight)
         self._refusal_kinds: dict[str, list] = {}
         self._last_refusal = ''
         self._lost_reported = True
@@ -555,6 +557,9 @@ class LocalizerNode(LifecycleNode):
                 self.get_logger().warning(f'debug image failed: {err}',
                                           throttle_duration_sec=10.0)
         self._processed += 1
+        self._accepted += bool(result.accepted)
+        if result.localized:
+            self._revision_rate = float(result.revision_rate)
         self._window_count += 1
         self._latency_ms.append((time.monotonic() - t_in) * 1000.0)
         now = self.get_clock().now().nanoseconds * 1e-9
@@ -595,6 +600,9 @@ class LocalizerNode(LifecycleNode):
             'last_rejection': self._last_refusal[:200],
             'frames_lost': str(self._lost) if self._lost_reported else 'not reported',
             'map_templates': str(self._store.n_templates if self._store else 0),
+            'frames_accepted': str(self._accepted),
+            # hindsight's share of recent matches the engine moved (Match.revision_rate)
+            'revision_rate': f'{self._revision_rate:.3f}',
         }
         if self._stamp_latency_ms:
             values['stamp_to_publish_ms_median'] = f'{np.median(self._stamp_latency_ms):.1f}'
