@@ -598,16 +598,25 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
     run = {'reference': 'r', 'query': 'q', 'n_queries': 111, 'recall_at_1': 0.3, 'auc': 0.2,
            'recall_at_100p': 0.0, 'precision_at_threshold': 0.0, 'recall_at_threshold': 0.0,
            'n_accepted': 1, 'n_accepted_wrong': 1, 'query_stride': 1,
-           'speed_profile': 'mixed', 'query_viewpoint_shift': 0.15}
+           'speed_profile': 'mixed', 'query_viewpoint_shift': 0.15, 'preset': 'robust'}
     (tmp_path / 'corridor_rev_0.15_mixed.json').write_text(json.dumps(run))
     rows, table = summarise(tmp_path)
     assert len(rows) == 1 and rows[0]['direction'] == 'reverse' and rows[0]['shift'] == 0.15
+    assert 'breakdown' not in rows[0]  # a run from before evaluate had one
     assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) |' in table
     # a run at one of the script's other speeds (SPEEDS=...) adds its column, and only it
+    group = '8+ frames since a speed change, textured place'
     (tmp_path / 'corridor_rev_0.15_r2.json').write_text(json.dumps(
-        {**run, 'speed_profile': None, 'recall_at_1': 0.5}))
+        {**run, 'speed_profile': None, 'recall_at_1': 0.5, 'breakdown': [
+            {'group': group, 'n_frames': 9, 'n_with_match': 8, 'n_correct': 4,
+             'n_accepted': 1, 'n_accepted_wrong': 1}]}))
     rows, table = summarise(tmp_path)
     assert len(rows) == 2 and rows[1]['speed'] == 'reference stride 2'
+    from mpf_ros.tools.sweep import pooled_breakdown
+    assert pooled_breakdown(rows) == [{
+        'preset': 'robust', 'dataset': 'corridor', 'runs': 'constant speed', 'group': group,
+        'n_frames': 9, 'n_with_match': 8, 'n_correct': 4, 'recall_at_1': 0.5,
+        'n_accepted': 1, 'n_accepted_wrong': 1}]
     assert '| stride 1 | query stride 2 | profile mixed | reference stride 2 |' in table
     assert '|---|---|---|---|---|---|' in table and 'ramp' not in table
     assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) | 0.50 / 0.000 (1, 1) |' \

@@ -18,7 +18,9 @@ MORE_SPEEDS = {'q3': 'query stride 3', 'r2': 'reference stride 2', 'ramp': 'prof
                'stopgo': 'profile stop-and-go'}
 KEYS = ('n_queries', 'recall_at_1', 'auc', 'recall_at_100p', 'precision_at_threshold',
         'recall_at_threshold', 'n_accepted', 'n_accepted_wrong', 'query_stride', 'speed_profile',
-        'query_viewpoint_shift')
+        'query_viewpoint_shift', 'preset')
+#: kept when the run has it (evaluate JSONs from before 2026-12-20 have no breakdown)
+OPTIONAL_KEYS = ('breakdown',)
 
 
 def summarise(folder: Path) -> tuple[list[dict], str]:
@@ -38,7 +40,8 @@ def summarise(folder: Path) -> tuple[list[dict], str]:
                 d = json.loads(f.read_text())
                 rows.append({'dataset': ds, 'direction': 'forward' if dr == 'fwd' else 'reverse',
                              'shift': float(sh), 'speed': speed, 'reference': d['reference'],
-                             'query': d['query'], **{k: d[k] for k in KEYS}})
+                             'query': d['query'], **{k: d[k] for k in KEYS},
+                             **{k: d[k] for k in OPTIONAL_KEYS if k in d}})
                 cells.append(f"{d['recall_at_1']:.2f} / {d['precision_at_threshold']:.3f} "
                              f"({d['n_accepted']}, {d['n_accepted_wrong']})")
             sign = '+' if not sh.startswith('-') else ''
@@ -51,14 +54,19 @@ def main(argv=None) -> int:
     p.add_argument('folder', type=Path)
     p.add_argument('--json', type=Path, help='write the summary (docs/viewpoint_shift.json)')
     args = p.parse_args(argv)
+    from mpf_ros.tools.sweep import pooled_breakdown, pooled_table
     rows, table = summarise(args.folder)
     print(table)
+    # where the shifted runs' R@1 and wrong acceptances fall: after a speed change or not
+    pooled = pooled_breakdown(rows)
+    if pooled:
+        print(pooled_table(pooled))
     if args.json:
         args.json.write_text(json.dumps({
             'command': '[SPEEDS="s1 q2 mixed q3 r2 ramp stopgo"] bash scripts/viewpoint_shift.sh '
                        'OUT_DIR && python -m mpf_ros.tools.viewpoint_table OUT_DIR --json '
                        'docs/viewpoint_shift.json',
-            'rows': rows}, indent=1))
+            'rows': rows, 'pooled_breakdown': pooled}, indent=1))
     return 0
 
 
