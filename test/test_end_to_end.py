@@ -140,8 +140,12 @@ def test_corridor_real_data(extractor):
 def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     """Gardens Point day -> night with the night camera turned by ~15 % of its field of view
     (a stand-in for the other side of the path): the robust preset matches worse, and what it
-    accepts stays right (README, "Under a synthetic viewpoint change": 47 accepted, 0 wrong)."""
+    accepts stays right (README, "Under a synthetic viewpoint change": 105 accepted, 0 wrong),
+    also with the robot at half the mapping speed (reference stride 2: 104 accepted, 0 wrong)."""
+    import argparse
     from functools import partial
+
+    from mpf_ros.tools import speed_protocol
 
     from mpf_ros.core.config import engine_config_from_preset
     from mpf_ros.core.imageops import viewpoint_shift
@@ -155,6 +159,13 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
                gt, 'standard', 'confidence')
     assert s['recall_at_1'] >= 0.85
     assert s['n_accepted'] >= 20 and s['n_accepted_wrong'] == 0
+    args = argparse.Namespace(query_stride=1, reference_stride=2, speed_profile=None)
+    ref2, query2, gt2 = speed_protocol.apply(ref, query, gt, args)
+    assert ref2.n_templates == (ref.n_templates + 1) // 2
+    s2 = report(run_on_descriptors(ref2, query2, engine_config_from_preset('robust')).results,
+                gt2, 'standard', 'confidence')
+    assert s2['recall_at_1'] >= 0.85
+    assert s2['n_accepted'] >= 50 and s2['n_accepted_wrong'] == 0
 
 
 @pytest.mark.parametrize('appended', [3, 2, 0])
