@@ -46,14 +46,14 @@ APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed', 'float32 revisio
 MATCH_RELEASES = (3, 2, 0)
 
 
-def typestore(legacy: bool = False, appended: int | None = None):
+def typestore(appended: int | None = None):
     """A rosbags typestore of ROS 2 Jazzy with mpf_ros_msgs/Match. ``appended``: keep only the
     first ``appended`` of ``APPENDED_MATCH_FIELDS`` (an older release of the message, to read
-    bags recorded with it); ``legacy``: the first release, without any of them."""
+    bags recorded with it; 0: the first release); None: the current one."""
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
     store = get_typestore(Stores.ROS2_JAZZY)
     text = match_msg_definition()
-    keep = 0 if legacy else (len(APPENDED_MATCH_FIELDS) if appended is None else int(appended))
+    keep = len(APPENDED_MATCH_FIELDS) if appended is None else int(appended)
     drop = set(APPENDED_MATCH_FIELDS[keep:])
     if drop:
         text = '\n'.join(line for line in text.splitlines() if line.strip() not in drop)

@@ -519,7 +519,7 @@ class LocalizerNode(LifecycleNode):
         out.accepted = bool(result.accepted)
         out.confidence = float(result.confidence)
         out.speed = float(result.speed)
-        out.revision_rate = float(result.revision_rate) if result.localized else float('nan')
+        out.revision_rate = float(result.revision_rate)
         out.sequence_length = int(result.sequence_length)
         out.frame_index = int(result.frame)
         out.methods = list(loc.methods)

@@ -280,12 +280,18 @@ def frame_breakdown(results: Sequence[MatchResult], gt: GroundTruth, ref: Templa
     reference stride K shows as 1/K), by frames since a speed change, and on featureless
     against textured places of the map (where it changes by less than ``motion.MOVE_FREE``
     of its median step; needs the sad method)."""
-    from mpf_ros.core.speeds import breakdown
     speed = None
     if schedule.speed is not None:
         speed = np.asarray(schedule.speed, np.float64) / int(args.reference_stride)
+    return results_breakdown(results, gt, speed, map_featureless(ref, gt))
+
+
+def results_breakdown(results: Sequence[MatchResult], gt: GroundTruth, speed, featureless
+                      ) -> list[dict]:
+    """``speeds.breakdown`` of an engine's results (``evaluate`` and the sweep's cells)."""
+    from mpf_ros.core.speeds import breakdown
     return breakdown([r.template for r in results], [r.localized for r in results],
-                     [r.accepted for r in results], gt, speed, map_featureless(ref, gt))
+                     [r.accepted for r in results], gt, speed, featureless)
 
 
 def map_featureless(ref: TemplateStore, gt: GroundTruth) -> np.ndarray | None:

@@ -22,7 +22,8 @@ from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
-from mpf_ros.tools.evaluate import map_featureless, pr_score, report, speed_list
+from mpf_ros.tools.evaluate import (map_featureless, pr_score, report, results_breakdown,
+                                    speed_list)
 
 #: name -> (reference folder, query folder, ground truth), relative to --data
 DATASETS = {
@@ -123,7 +124,6 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
     (``--speed-classes``, ``--speed-free-min``).
     Runs in this process or on a cluster worker."""
     name, direction, speed = spec
-    from mpf_ros.core.speeds import breakdown
     dist, gt, frame_speed, featureless = cell_case(spec, Path(data), Path(cache),
                                                    details=True)
     out = []
@@ -135,10 +135,7 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
         row = {'dataset': name, 'direction': direction, 'speed': speed, 'preset': preset,
                'engine_ms': ms, 'n_queries': s['n_queries'], 'n_accepted': s['n_accepted'],
                'n_accepted_wrong': s['n_accepted_wrong'], **{k: s[k] for k in METRICS},
-               'breakdown': breakdown([r.template for r in results],
-                                      [r.localized for r in results],
-                                      [r.accepted for r in results], gt, frame_speed,
-                                      featureless)}
+               'breakdown': results_breakdown(results, gt, frame_speed, featureless)}
         extra = None
         if keep:
             correct = np.array([gt.correct(i, m) for i, m, _, _ in finals])
