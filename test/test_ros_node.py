@@ -133,9 +133,12 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     received, diags = [], []
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
+    # the reader's history as deep as the bag: with the default KEEP_LAST 10, a node whose
+    # executor is starved for 10 frame periods (a loaded 2-core CI machine once lost a frame
+    # this way, unreported: DDS overwrites the oldest unread sample) answers 59 of 60
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/test/image',
-                             'fusion': 'mpf', 'queue_size': 100, 'pipeline': pipeline,
-                             'preset': preset})
+                             'fusion': 'mpf', 'queue_size': 100, 'qos_depth': 100,
+                             'pipeline': pipeline, 'preset': preset})
     try:
         client = LifecycleClient(node)
         assert client.wait(60), 'localizer services did not appear'
@@ -155,8 +158,10 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
         node.destroy_subscription(sub)
         node.destroy_subscription(dsub)
     stamps = [(m.header.stamp.sec, m.header.stamp.nanosec) for m in received]
+    stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
+    counts = {k: stats.get(k) for k in ('frames_received', 'frames_processed', 'frames_lost')}
     assert len(received) == N_QUERY, \
-        f'{len(received)} of {N_QUERY} frames answered (stamps {stamps})\n{out}'
+        f'{len(received)} of {N_QUERY} frames answered, node {counts} (stamps {stamps})\n{out}'
     for msg, exp in zip(received, expected):
         assert msg.frame_index == exp['frame']
         assert msg.localized == (exp['status'] == 'localized')
@@ -180,7 +185,6 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     # the robust preset's hindsight fills revision_rate once its first check is due
     rates = [m.revision_rate for m in received if m.localized]
     assert all(np.isnan(rates)) == (preset == 'paper')
-    stats = {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
     assert stats['frames_dropped'] == '0' and stats['frames_rejected'] == '0'
     assert stats['frames_accepted'] == str(sum(e['accepted'] for e in expected))
     last = [e['revision_rate'] for e in expected if e['status'] == 'localized'][-1]
