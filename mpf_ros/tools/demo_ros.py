@@ -52,8 +52,12 @@ def main(args) -> int:
     bag = work / 'query_bag'
     make_bag(work / 'query', bag, topic='/demo/image', rate=args.hz)
 
+    # a replay wants every frame answered: the writer keeps every image until the node has
+    # it (play's guarantee) and the node's reader holds 5 s of frames at 20 Hz, so that a
+    # moment in which its executor does not run (a loaded machine) loses nothing; a camera
+    # driver at the defaults (qos_depth 10, queue_size 2) would rather drop stale frames
     params = {'map_path': map_path, 'image_topic': '/demo/image', 'methods': ','.join(cfg.methods),
-              'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100}
+              'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100, 'qos_depth': 100}
     node_proc = start_localizer(params)
     received: list = []
     arrival: list[float] = []
@@ -81,7 +85,7 @@ def main(args) -> int:
             if not client.change('configure'):
                 raise RuntimeError('configure failed (see the node log above)')
             client.change('activate')
-            play(bag, hz=args.hz, wait_subscribers=1, node=node, restamp=True)
+            play(bag, hz=args.hz, wait_subscribers=1, node=node, restamp=True, guarantee=True)
             deadline = time.monotonic() + 30
             while len(received) < n_query and time.monotonic() < deadline:
                 time.sleep(0.05)
