@@ -5,7 +5,7 @@ import pytest
 
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import MPFEngine, run_batch
-from mpf_ros.core.fusion import drop_furthest_from_mean, vote_within_window
+from mpf_ros.core.fusion import RULES, drop_furthest_from_mean, vote_within_window
 from mpf_ros.core.metrics import GroundTruth, pr_curve, summarise
 
 METHODS = ('sad', 'hog', 'cnn', 'cnnd')
@@ -25,6 +25,27 @@ def test_paper_rule_drops_method_furthest_from_mean():
 
 def test_paper_rule_needs_three_methods():
     assert drop_furthest_from_mean(_obs([10, 80]), ('sad', 'hog'), 10).all()
+
+
+@pytest.mark.parametrize('fusion', sorted(RULES))
+@pytest.mark.parametrize('m', [2, 3, 4])
+def test_rules_over_a_subset_of_the_map_are_the_rules_over_the_map(fusion, m):
+    """The fast path's sparse columns (``index``: each column's template) give what the rule
+    gives over the whole map when the templates left out score lowest: best indices and +-R
+    in templates, not in columns (the weighted rule with two methods too)."""
+    rng = np.random.default_rng(m)
+    for trial in range(40):
+        full = np.full((m, 300), 1e-6)
+        cols = np.sort(rng.choice(300, 40, replace=False))
+        sub = rng.uniform(0.05, 0.95, (m, 40))
+        if trial % 2:  # methods that agree to within a few templates
+            for i in range(m):
+                sub[i, min(39, 20 + int(rng.integers(0, 3)))] = 0.99
+        full[:, cols] = sub
+        want = RULES[fusion](full, METHODS[:m], 10)
+        got = RULES[fusion](sub, METHODS[:m], 10, index=cols)
+        assert got.dtype == want.dtype
+        np.testing.assert_allclose(got, want, rtol=1e-12)
 
 
 def test_code_rule_keeps_all_when_all_agree_or_none_agree():

@@ -72,7 +72,7 @@ from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
 from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
-from mpf_ros.core.config import CODE_RULE_PRIORITY
+from mpf_ros.core.fusion import RULES
 
 _log = logging.getLogger('mpf_ros')
 
@@ -931,8 +931,6 @@ class FastEngine:
         else:
             self._filter = None
             self._window = _SparseWindow(n, config)
-        from mpf_ros.core.fusion import RULES
-        self._rule = RULES[config.fusion]
         self._keep = np.zeros((config.s_max, m))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
@@ -1227,36 +1225,9 @@ class FastEngine:
         return np.maximum(o, eps)
 
     def _fuse(self, obs: np.ndarray, idx: np.ndarray) -> np.ndarray:
-        """The fusion rules of ``core/fusion.py`` with template indices (not positions in the
+        """The fusion rule of ``core/fusion.py`` with template indices (not positions in the
         active set) as the rules' "best index"."""
-        cfg, methods = self.config, self.methods
-        m = obs.shape[0]
-        keep = np.ones(m, dtype=bool)
-        if cfg.fusion == 'none' or m < 3:
-            return keep
-        best_pos = obs.argmax(axis=1)
-        best = idx[best_pos].astype(np.float64)
-        if cfg.fusion == 'mpf':
-            keep[int(np.argmax(np.abs(best - best.mean())))] = False
-            return keep
-        if cfg.fusion == 'mpf-code':
-            close = np.abs(best[:, None] - best[None, :]) <= cfg.r_window
-            scores = close.sum(axis=1) - 1
-            if np.all(scores == 0) or np.all(scores == m - 1):
-                return keep
-            top = scores.max()
-            order = [methods.index(p) for p in CODE_RULE_PRIORITY if p in methods]
-            winner = next(i for i in order if scores[i] == top)
-            others = [i for i in range(m) if i != winner]
-            keep[others[int(np.argmin(obs[others, best_pos[winner]]))]] = False
-            return keep
-        # weighted: 1 - the quality ratio of each method's own log observation
-        logs = np.log(obs)
-        w = np.array([max(0.0, 1.0 - _ratio(row, idx, int(np.argmax(row)), cfg.r_window))
-                      for row in logs])
-        if w.sum() <= 0:
-            return np.ones(m)
-        return w * (m / w.sum())
+        return RULES[self.config.fusion](obs, self.methods, self.config.r_window, index=idx)
 
     # -- one frame -------------------------------------------------------------------------
     def step(self, desc) -> MatchResult:
@@ -1468,13 +1439,6 @@ def torch_from(a: np.ndarray):
 def _max_outside(values: np.ndarray, idx: np.ndarray, k: int, r: int) -> float:
     out = (idx < k - r) | (idx > k + r)
     return float(values[out].max()) if out.any() else -np.inf
-
-
-def _ratio(row: np.ndarray, idx: np.ndarray, pos: int, r: int) -> float:
-    outside = _max_outside(row, idx, int(idx[pos]), r)
-    if not np.isfinite(outside) or outside == 0.0:
-        return 1.0
-    return float(row[pos] / outside)
 
 
 def resolve_search(search: str, n_templates: int, config: EngineConfig) -> str:
