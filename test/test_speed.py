@@ -422,7 +422,11 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, wit
                     ti[stop, j, stop, j + d] = max(t[stop, j, stop, j + d] - min(stays[i], mu),
                                                    f.log_eps)
         return ti
-    dense = np.repeat(emissions[0][None, :], s_n, axis=0)
+    # the first frame: a restricted class (faster than free_max, or moving slower than
+    # free_min) has paid the change that enters it
+    start = np.array([mu if v > free_max + 1e-9 or 0 < v < free_min - 1e-9 else 0.0
+                      for v in f.state_speed])
+    dense = emissions[0][None, :] - start[:, None]
     history = [dense]
     for i, e in enumerate(emissions):
         got = f.step(e, stay_cost=float(stays[i]))
@@ -621,6 +625,14 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
     assert '|---|---|---|---|---|---|' in table and 'ramp' not in table
     assert '| Corridor query -> ref | +0.15 | - | - | 0.30 / 0.000 (1, 1) | 0.50 / 0.000 (1, 1) |' \
         in table
+    # another shift (SHIFTS=...) adds its rows after the smaller one's; a dataset without
+    # runs (DATASETS=...) has none
+    (tmp_path / 'corridor_rev_-0.3_mixed.json').write_text(json.dumps(
+        {**run, 'query_viewpoint_shift': -0.3}))
+    rows, table = summarise(tmp_path)
+    assert [r['shift'] for r in rows] == [0.15, 0.15, -0.3]
+    assert table.index('| +0.15 |') < table.index('| -0.3 | - | - | 0.30 / 0.000 (1, 1) | - |')
+    assert 'Gardens Point' not in table and 'Nordland' not in table
 
 
 def test_hindsight_counts_the_reports_a_later_path_moved():
@@ -654,6 +666,25 @@ def test_hindsight_counts_the_reports_a_later_path_moved():
     for f in range(2, 60):
         h3.update(f, f, (f - 1, f))
     assert 0.0 < h3.rate < 0.01
+
+
+def test_hindsight_sets_the_start_aside_once_the_route_outnumbers_it():
+    """The start's reports (not eligible: before the evidence gate) are revised as a matter
+    of course; the rate is over the eligible ones alone only once as many of them have been
+    checked: a single unrevised check after a start that kept moving is no record."""
+    from mpf_ros.core.engine import Hindsight
+    h = Hindsight(lag=1, radius=0, horizon=1e6)
+    h.update(0, 100, (100,), eligible=False)
+    for f in range(1, 4):  # the start: each report moved by the next path (3 of 3)
+        h.update(f, 100 + 10 * f, (f, 100 + 10 * f), eligible=False)
+    assert h.rate == 1.0
+    h.update(4, 4, (3, 4), eligible=True)  # checks frame 3's report (start): moved
+    assert h.rate == 1.0
+    rates = [h.update(f, f, (f - 1, f), eligible=True) for f in range(5, 10)]
+    # frame 4 is the first eligible report checked (at 5): 4 of 5 checks revised, then 4 of
+    # 6, 4 of 7; from the 4th eligible check (as many as the start's 4) their own rate, 0
+    assert rates[:3] == pytest.approx([4 / 5, 4 / 6, 4 / 7], rel=1e-4)
+    assert rates[3:] == [0.0, 0.0]
 
 
 def test_a_matcher_that_revises_itself_is_trusted_less():
@@ -690,11 +721,12 @@ def test_a_matcher_that_revises_itself_is_trusted_less():
 def test_hindsight_checks_only_the_reports_that_could_be_accepted():
     """The start of a traverse (the first frames before ``accept_min_evidence``, here a robot
     whose first 6 frames show far-away places) is matched wrongly and then revised, as it
-    should be: those reports could never be accepted, so once a report that could be has
-    been checked (10 frames past the gate) the rate is over those alone, 0 on the clean route.
-    Until then the start's record is the only one there is, and it holds the first frames
-    past the gate back. Counted for good (every report eligible, as with no evidence gate)
-    the start's revisions would discount the route long after."""
+    should be: those reports could never be accepted, so once as many reports that could be
+    have been checked (from 10 frames past the gate) as the start's, the rate is over those
+    alone, 0 on the clean route. Until then the start's record counts, and it holds the first
+    frames past the gate back: one or two unrevised checks are no record. Counted for good
+    (every report eligible, as with no evidence gate) the start's revisions would discount
+    the route long after."""
     n = 400
     rng = np.random.default_rng(3)
     pos = np.concatenate([rng.uniform(200, 380, 6), 30 + np.arange(70)])
@@ -704,10 +736,14 @@ def test_hindsight_checks_only_the_reports_that_could_be_accepted():
     loc = [i for i, r in enumerate(gated) if r.localized]
     assert gated[loc[0]].template > 150  # the start is matched to the far-away places
     first_check = 10 + engine_config_from_preset('robust').hindsight_frames  # gate + lag
-    assert all(gated[i].revision_rate == 0.0 for i in loc if i >= first_check)
-    early = [i for i in loc if 10 <= i < first_check]
+    n_start = sum(1 for i in loc if i < 9)  # reported before the gate's 10 frames
+    settled = next(i for i in loc if i >= first_check and gated[i].revision_rate == 0.0)
+    assert 0 < settled - first_check < n_start  # the start counts until outnumbered
+    assert all(gated[i].revision_rate == 0.0 for i in loc if i >= settled)
+    assert min(gated[i].revision_rate for i in loc if first_check <= i < settled) > 0.3
+    early = [i for i in loc if 10 <= i < settled]
     assert max(gated[i].revision_rate for i in early) > 0.5  # the start's record, meanwhile
-    assert not any(gated[i].accepted for i in early if gated[i].revision_rate > 0.5)
+    assert not any(gated[i].accepted for i in early if gated[i].revision_rate > 0.3)
     assert min(every[i].revision_rate for i in loc if first_check <= i < 30) > 0.1
     late = [i for i in loc if i >= 30]
     assert all(gated[i].accepted for i in late)

@@ -309,9 +309,10 @@ class EngineConfig:
     exponential average over about ``hindsight_horizon`` of them) that hindsight moved by more
     than ``confidence_radius`` templates scales the score differences of the confidence down,
     as the stationary discount does: a traverse on which the engine often revises itself
-    is not trusted at face value (robust: k = 10, half the memory's ``s_max``). Once a match
-    made past ``accept_min_evidence`` has been checked, the share is over those matches
-    only (the start of a traverse is revised as a matter of course)."""
+    is not trusted at face value (robust: k = 10, half the memory's ``s_max``). Once matches
+    made past ``accept_min_evidence`` have been checked, the share is over those matches
+    only, once there are as many of them as the start's (the start of a traverse is revised
+    as a matter of course)."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))

@@ -379,13 +379,16 @@ class Hindsight:
     when the two differ by more than ``radius`` templates (the confidence radius: the report
     said the robot was within it). ``rate`` is the revised share of the checked reports, an
     exponential average over about ``horizon`` of them (all of them while fewer have been
-    checked; 0 before the first check). Once a report that could be accepted (``eligible``:
-    past the evidence gate, ``accept_min_evidence``) has been checked, the rate is over those
+    checked; 0 before the first check). Once as many reports that could be accepted
+    (``eligible``: past the evidence gate, ``accept_min_evidence``) have been checked as the
+    start's reports before them (weighted alike by the average), the rate is over those
     reports only: the first frames of a traverse are matched before the sequence has a memory
     and are revised as a matter of course, which says nothing about the margins of the
-    reports that are accepted. Until then the start's reports are the only record there is,
-    and the rate is theirs (a traverse whose start kept moving is not trusted at once: the
-    first frames past the gate would otherwise be accepted on no record at all). A matcher
+    reports that are accepted. Until then the rate is over all checked reports, the start's
+    included (a traverse whose start kept moving is not trusted at once: the first frames
+    past the gate would otherwise be accepted on no record at all, and one or two checks of
+    them are no record either: a lost start followed by a few unrevised reports had its
+    first wrong match accepted with the start set aside after one check). A matcher
     that often moves its own past reports is
     one whose score margins overstate the evidence (a changed viewpoint, broken methods), so
     the confidence counts its score differences by ``1 - rate`` of their face value, as the
@@ -408,7 +411,8 @@ class Hindsight:
 
     @property
     def rate(self) -> float:
-        if self._checked_e > 0:
+        start = self._checked - self._checked_e  # the start's checked reports (averaged)
+        if self._checked_e > 0 and self._checked_e >= start:
             return self._revised_e / self._checked_e
         return self._revised / self._checked if self._checked > 0 else 0.0
 

@@ -544,7 +544,7 @@ class _SparseFilter:
         s = len(self.states)
         self._stay[self.t % h] = stay_cost
         if self.t == 0:
-            cur = np.repeat(emission[None, :], s, axis=0)
+            cur = emission[None, :] - self._proto.start_cost[:, None]
         else:
             pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
             kept = self._proto.entered(prev, stay_cost=stay_cost)

@@ -316,6 +316,12 @@ class SpeedFilter:
         self.source_states = np.array([[cls_of[j] in sources[cls_of[s]]
                                         for j in range(len(states))]
                                        for s in range(len(states))], bool)
+        # the first frame's log cost per state: a restricted class is entered only through a
+        # change from a neighbour, so a path in it has paid at least one change, also when it
+        # is already there at the start (otherwise a crawl or a 5x path would be free at
+        # the start of a traverse and nowhere else)
+        self.start_cost = np.array([0.0 if cls_of[s] in free else self.change_cost
+                                    for s in range(len(states))])
         self.reset()
 
     def entered(self, prev: np.ndarray, out: np.ndarray | None = None,
@@ -372,7 +378,7 @@ class SpeedFilter:
         self._stay[self.t % h] = stay_cost
         cur = self._scores[self.t % h]
         if self.t == 0:
-            cur[:] = emission[None, :]
+            np.subtract(emission[None, :], self.start_cost[:, None], out=cur)
             self._note_best(cur)
             return cur
         prev = self._scores[(self.t - 1) % h]

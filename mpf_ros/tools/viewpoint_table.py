@@ -23,6 +23,22 @@ KEYS = ('n_queries', 'recall_at_1', 'auc', 'recall_at_100p', 'precision_at_thres
 OPTIONAL_KEYS = ('breakdown',)
 
 
+def _shifts(folder: Path, prefix: str) -> list[str]:
+    """The shifts of the runs named ``PREFIX<shift>_<speed>.json`` in ``folder`` (the script's
+    ``SHIFTS``), each magnitude's + before its -; none when the dataset was not run."""
+    found = {f.stem[len(prefix):].rsplit('_', 1)[0] for f in folder.glob(f'{prefix}*_*.json')}
+    found = {sh for sh in found if _is_number(sh)}
+    return sorted(found, key=lambda sh: (abs(float(sh)), float(sh) < 0))
+
+
+def _is_number(text: str) -> bool:
+    try:
+        float(text)
+    except ValueError:
+        return False
+    return True
+
+
 def summarise(folder: Path) -> tuple[list[dict], str]:
     speeds = dict(SPEEDS)
     speeds.update({sp: name for sp, name in MORE_SPEEDS.items()
@@ -30,7 +46,7 @@ def summarise(folder: Path) -> tuple[list[dict], str]:
     rows, lines = [], ['| dataset, direction | shift | ' + ' | '.join(speeds.values()) + ' |',
                        '|---|---|' + '---|' * len(speeds)]
     for (ds, dr), name in NAMES.items():
-        for sh in ('0.15', '-0.15'):
+        for sh in _shifts(folder, f'{ds}_{dr}_'):
             cells = []
             for sp, speed in speeds.items():
                 f = folder / f'{ds}_{dr}_{sh}_{sp}.json'
@@ -63,9 +79,10 @@ def main(argv=None) -> int:
         print(pooled_table(pooled))
     if args.json:
         args.json.write_text(json.dumps({
-            'command': '[SPEEDS="s1 q2 mixed q3 r2 ramp stopgo"] bash scripts/viewpoint_shift.sh '
-                       'OUT_DIR && python -m mpf_ros.tools.viewpoint_table OUT_DIR --json '
-                       'docs/viewpoint_shift.json',
+            'command': '[SPEEDS="s1 q2 mixed q3 r2 ramp stopgo"] [SHIFTS="0.15 -0.15"] '
+                       '[DATASETS="gardens_point corridor nordland_64x32"] bash '
+                       'scripts/viewpoint_shift.sh OUT_DIR && python -m '
+                       'mpf_ros.tools.viewpoint_table OUT_DIR --json SUMMARY.json',
             'rows': rows, 'pooled_breakdown': pooled}, indent=1))
     return 0
 
