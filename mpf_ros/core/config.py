@@ -276,7 +276,8 @@ class EngineConfig:
     a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame;
     likewise a moving class slower than ``speed_free_min``, the crawl at 1/3, only from
     standing still and half speed, so a path that falls behind the robot does not take up
-    a crawl at once)
+    a crawl at once; a state of such a restricted class starts a traverse at
+    ``speed_change_cost``, the change every other path into it pays)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
