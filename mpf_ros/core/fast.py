@@ -70,7 +70,7 @@ from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discount
                                  hindsight_evidence, localized_result, new_hindsight)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
-from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast
+from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast, max_outside_among
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.fusion import RULES
 
@@ -1295,7 +1295,7 @@ class FastEngine:
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
         match = int(idx[pos])
-        outside = _max_outside(final, idx, match, cfg.r_window)
+        outside = max_outside_among(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         quality, evidence = discounted(cfg, path, quality, self._weights[order],
@@ -1434,11 +1434,6 @@ def _top_rows(table, k: int, largest: bool = True) -> np.ndarray:
 def torch_from(a: np.ndarray):
     import torch
     return torch.from_numpy(np.ascontiguousarray(a))
-
-
-def _max_outside(values: np.ndarray, idx: np.ndarray, k: int, r: int) -> float:
-    out = (idx < k - r) | (idx > k + r)
-    return float(values[out].max()) if out.any() else -np.inf
 
 
 def resolve_search(search: str, n_templates: int, config: EngineConfig) -> str:

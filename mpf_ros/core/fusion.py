@@ -13,6 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpf_ros.core.config import CODE_RULE_PRIORITY
+from mpf_ros.core.hmm import column_quality, max_outside_among
 
 
 def _templates(columns: np.ndarray, index: np.ndarray | None) -> np.ndarray:
@@ -68,21 +69,18 @@ def distinctiveness_weights(obs: np.ndarray, methods: tuple[str, ...], r_window:
     (max over the largest value outside +-R; 1 = no distinct peak). The weights are scaled to
     sum to the number of methods, so the emission keeps the scale of the plain sum. Returns
     float weights ``(M,)``."""
-    from mpf_ros.core.hmm import column_quality
     logs = np.log(obs)
     w = np.array([max(0.0, 1.0 - (column_quality(row, r_window) if index is None else
-                                  _sparse_quality(row, index, r_window))) for row in logs])
+                                  _quality_among(row, index, r_window))) for row in logs])
     if w.sum() <= 0:
         return np.ones(obs.shape[0])
     return w * (obs.shape[0] / w.sum())
 
 
-def _sparse_quality(row: np.ndarray, index: np.ndarray, r_window: int) -> float:
-    """``hmm.column_quality`` of a column over the templates ``index``: its best value over
-    the best outside +-R templates of that best one's template (1.0 if none or 0)."""
+def _quality_among(row: np.ndarray, index: np.ndarray, r_window: int) -> float:
+    """``hmm.column_quality`` of a column held over the templates ``index`` only."""
     pos = int(np.argmax(row))
-    out = np.abs(index - index[pos]) > r_window
-    outside = float(row[out].max()) if out.any() else -np.inf
+    outside = max_outside_among(row, index, int(index[pos]), r_window)
     if not np.isfinite(outside) or outside == 0.0:
         return 1.0
     return float(row[pos] / outside)

@@ -84,6 +84,14 @@ def max_outside(e: np.ndarray, k: int, r_window: int) -> float:
     return outside
 
 
+def max_outside_among(values: np.ndarray, idx: np.ndarray, k: int, r_window: int) -> float:
+    """``max_outside`` of a column held over the templates ``idx`` only (``values[i]`` at
+    template ``idx[i]``): the largest value at a template outside ``[k - R, k + R]``;
+    ``-inf`` if there is none."""
+    out = (idx < k - r_window) | (idx > k + r_window)
+    return float(values[out].max()) if out.any() else -np.inf
+
+
 def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
     """``e[k] / max(e outside [k - R, k + R])``; 1.0 if that outside set is empty."""
     outside = max_outside(e, k, r_window)
