@@ -383,7 +383,10 @@ def _allowed_change(speeds, free_max, free_min, c1, c2):
 @pytest.mark.parametrize('speeds, free_max, free_min', [
     ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0),
     ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0),
-    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5)])
+    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5),
+    # restricted at both ends and three multi-phase classes (1/3, 1/2, 3/2): the shared
+    # maximum over the free classes and the per-class maxima over phases
+    ((0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0), 2.0, 0.5)])
 @pytest.mark.parametrize('with_stay', [False, True])
 def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, with_stay):
     """The filter's O(N x states) step against the explicit (state, template) x (state,

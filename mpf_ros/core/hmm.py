@@ -236,6 +236,31 @@ def add_frame(model, cur: np.ndarray, emission: np.ndarray, weight: float, stop_
         cur[model.moving] -= move_cost[None, :]
 
 
+def shifted_max(row: np.ndarray, src: np.ndarray, step: int, jitter: tuple[int, ...],
+                cost: float, tmp: np.ndarray) -> None:
+    """``row[k] = max(src[k - step], max(src[k - d] for d in jitter) + cost)`` over the
+    templates (``-inf`` where no source lies inside the map): a speed state's best entry at
+    its own step and, at ``cost``, one template off it (``SpeedFilter.step``). The jitter
+    steps are maximised before their common cost is added (the same values: adding a
+    constant keeps the order), in place, with ``tmp`` (``(N,)``) as scratch."""
+    n = row.shape[0]
+    if step < n:
+        row[:step] = -np.inf
+        row[step:] = src[:n - step]
+    else:
+        row.fill(-np.inf)
+    jitter = [d for d in jitter if d < n]
+    if not jitter:
+        return
+    lo = min(jitter)
+    part = tmp[lo:]
+    part[:] = -np.inf
+    for d in jitter:
+        np.maximum(tmp[d:], src[:n - d], out=tmp[d:])
+    part += cost
+    np.maximum(row[lo:], part, out=row[lo:])
+
+
 class SpeedFilter:
     """Velocity-state HMM over ``(template, speed state)`` with a fading memory (beyond the
     paper), streaming in O(N * states) per frame.
@@ -295,6 +320,9 @@ class SpeedFilter:
         self.entries = [[(d, -self.jitter_cost * abs(d - step))
                          for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
                         for _, step, _ in states]
+        # the jitter steps of each state (one template off its own step), for ``step``
+        self._jitter_steps = [tuple(d for d, _ in e if d != step)
+                              for e, (_, step, _) in zip(self.entries, states)]
         # which classes a class may be entered from at change_cost: any class up to free_max
         # from any of them (a robot starts, stops and changes speed at once); a faster class
         # only from its neighbours (a robot reaches 5x through 4x), so a path cannot leap
@@ -320,6 +348,11 @@ class SpeedFilter:
         groups = sorted(set(sources), key=sorted)  # the distinct source sets
         self._groups = [sorted(g) for g in groups]
         self._state_group = [groups.index(sources[c]) for c in cls_of]
+        # the free classes' maximum is shared by every group that holds them all: each such
+        # group is that one maximum and its few other classes (``entered``)
+        self._free = sorted(free)
+        self._group_rest = [sorted(set(g) - free) if free <= set(g) else None
+                            for g in self._groups]
         # per state, the states it may be entered from by a change (backtracking)
         self.source_states = np.array([[cls_of[j] in sources[cls_of[s]]
                                         for j in range(len(states))]
@@ -343,11 +376,19 @@ class SpeedFilter:
         if len(self._groups) == 1:  # every class from every class: the best of all states
             grp = [prev.max(axis=0)]
         else:  # row by row: a reduction over a fancy-indexed stack costs 10x more here
-            cls_max = [prev[a:b].max(axis=0) for a, b in self._class_rows]
+            cls_max = self._class_max(prev)
+            free = None
+            if len(self._free) > 1 and any(r is not None for r in self._group_rest):
+                free = cls_max[self._free[0]].copy()
+                for c in self._free[1:]:
+                    np.maximum(free, cls_max[c], out=free)
             grp = []
-            for g in self._groups:
-                best = cls_max[g[0]].copy()
-                for c in g[1:]:
+            for g, rest in zip(self._groups, self._group_rest):
+                if free is not None and rest is not None:
+                    best, g = free.copy(), rest
+                else:
+                    best, g = cls_max[g[0]].copy(), g[1:]
+                for c in g:
                     np.maximum(best, cls_max[c], out=best)
                 grp.append(best)
         for best in grp:
@@ -355,6 +396,25 @@ class SpeedFilter:
         for i, (_, _, p) in enumerate(self.states):
             own = prev[p] - stay_cost if stay_cost > 0 and self.stationary[i] else prev[p]
             np.maximum(own, grp[self._state_group[i]], out=out[i])
+        return out
+
+    def _class_max(self, prev: np.ndarray) -> list[np.ndarray]:
+        """Each class's best score over its phases ``[(N,)]``: a one-phase class's own row
+        (a view, read only), the others pairwise maxima into buffers of their own (a
+        reduction over the axis of a few rows costs several times more). ``prev`` may be
+        narrower than the map (the fast path's sparse filter passes its active columns)."""
+        out = []
+        for c, (a, b) in enumerate(self._class_rows):
+            if b - a == 1:
+                out.append(prev[a])
+                continue
+            buf = self._class_buf.get(c)
+            if buf is None or buf.shape != prev.shape[1:]:  # the fast path's sparse columns
+                buf = self._class_buf[c] = np.empty(prev.shape[1:], prev.dtype)
+            m = np.maximum(prev[a], prev[a + 1], out=buf)
+            for r in range(a + 2, b):
+                np.maximum(m, prev[r], out=m)
+            out.append(m)
         return out
 
     @property
@@ -368,6 +428,9 @@ class SpeedFilter:
         self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
         self._stay = np.zeros(h)  # the stay cost of each frame's step (backtracking)
         self._kept = np.empty((s, self.n))
+        self._tmp = np.empty(self.n)
+        self._class_buf = {c: np.empty(self.n) for c, (a, b) in enumerate(self._class_rows)
+                           if b - a > 1}
 
     def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
              move_cost: np.ndarray | None = None, stay_cost: float = 0.0) -> np.ndarray:
@@ -391,14 +454,9 @@ class SpeedFilter:
             return cur
         prev = self._scores[(self.t - 1) % h]
         kept = self.entered(prev, out=self._kept, stay_cost=stay_cost)
-        cur.fill(-np.inf)
-        for i, entries in enumerate(self.entries):
-            row, src = cur[i], kept[i]
-            for d, cost in entries:
-                if d == 0:
-                    np.maximum(row, src + cost, out=row)
-                elif d < self.n:
-                    np.maximum(row[d:], src[:-d] + cost, out=row[d:])
+        for i, (_, step, _) in enumerate(self.states):
+            shifted_max(cur[i], kept[i], step, self._jitter_steps[i], -self.jitter_cost,
+                        self._tmp)
         js, jk = self._jump[(self.t - 1) % h]
         np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
         add_frame(self, cur, emission, weight, stop_cost, move_cost)
