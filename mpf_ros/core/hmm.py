@@ -409,7 +409,7 @@ class SpeedFilter:
                 out.append(prev[a])
                 continue
             buf = self._class_buf.get(c)
-            if buf is None or buf.shape != prev.shape[1:]:  # the fast path's sparse columns
+            if buf is None or buf.shape != prev.shape[1:]:  # first use, or sparse columns
                 buf = self._class_buf[c] = np.empty(prev.shape[1:], prev.dtype)
             m = np.maximum(prev[a], prev[a + 1], out=buf)
             for r in range(a + 2, b):
@@ -429,8 +429,7 @@ class SpeedFilter:
         self._stay = np.zeros(h)  # the stay cost of each frame's step (backtracking)
         self._kept = np.empty((s, self.n))
         self._tmp = np.empty(self.n)
-        self._class_buf = {c: np.empty(self.n) for c, (a, b) in enumerate(self._class_rows)
-                           if b - a > 1}
+        self._class_buf: dict = {}  # a multi-phase class's maximum (``_class_max``)
 
     def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
              move_cost: np.ndarray | None = None, stay_cost: float = 0.0) -> np.ndarray:
