@@ -261,11 +261,13 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
     received, diags = [], []
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
-    pub = node.create_publisher(Image, '/bad/image', 10)
-    # a queue for all five frames: on a loaded machine the first ones would otherwise be
-    # dropped (counted, by design) before they are checked, and this test is about the checks
+    pub = node.create_publisher(Image, '/bad/image', 20)
+    # a queue and a reader for all twelve frames: on a loaded machine the first ones would
+    # otherwise be dropped (counted, by design) before they are checked, and this test is
+    # about the checks
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/bad/image',
-                             'methods': 'sad,hog', 'autostart': True, 'queue_size': 10})
+                             'methods': 'sad,hog', 'autostart': True, 'queue_size': 20,
+                             'qos_depth': 20})
     try:
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
@@ -273,14 +275,20 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
         time.sleep(1.0)  # let discovery finish on the node's side too
         good = Image(height=120, width=160, encoding='mono8', step=160,
                      data=np.full(160 * 120, 90, np.uint8).tobytes())
-        for msg in (Image(height=120, width=160, encoding='yuv422', step=320,
-                          data=bytes(320 * 120)),
-                    Image(height=120, width=160, encoding='rgb8', step=480, data=bytes(1000)),
-                    Image(height=0, width=0, encoding='rgb8', step=0, data=b''),
-                    # a valid image, but of another camera geometry than the map's 160x120
-                    Image(height=120, width=320, encoding='mono8', step=320,
-                          data=np.full(320 * 120, 90, np.uint8).tobytes()),
-                    good):
+        yuv = [Image(height=120, width=160, encoding='yuv422', step=320,
+                     data=bytes(320 * 120)) for _ in range(8)]
+        msgs = [yuv[0],
+                Image(height=120, width=160, encoding='rgb8', step=480, data=bytes(1000)),
+                Image(height=0, width=0, encoding='rgb8', step=0, data=b''),
+                # a valid image, but of another camera geometry than the map's 160x120
+                Image(height=120, width=320, encoding='mono8', step=320,
+                      data=np.full(320 * 120, 90, np.uint8).tobytes()),
+                *yuv[1:], good]
+        # stamps 0.1 s apart with two frames missing (after 7 intervals, so the period is
+        # known): the node counts them from the stamps, rejected frames included
+        tenths = [0, 1, 2, 3, 4, 5, 6, 9, 10, 11, 12, 13]
+        for msg, k in zip(msgs, tenths):
+            msg.header.stamp.sec, msg.header.stamp.nanosec = 50 + k // 10, (k % 10) * 10 ** 8
             pub.publish(msg)
             time.sleep(0.2)
         deadline = time.monotonic() + 20
@@ -288,7 +296,8 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
         def stats():
             return {kv.key: kv.value for d in diags for s in d.status for kv in s.values}
         while time.monotonic() < deadline and not (
-                received and stats().get('frames_processed') == '1'):
+                received and stats().get('frames_processed') == '1'
+                and stats().get('frames_rejected') == '11'):
             time.sleep(0.1)
     finally:
         out = _stop(proc)
@@ -296,7 +305,8 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
         node.destroy_subscription(dsub)
         node.destroy_publisher(pub)
     assert len(received) == 1 and received[0].localized is False, out
-    assert stats()['frames_rejected'] == '4', (stats(), out)
+    assert stats()['frames_rejected'] == '11', (stats(), out)
+    assert stats()['frames_missing_by_stamp'] == '2' and stats()['stamp_gaps'] == '1', stats()
     assert "unsupported encoding 'yuv422'" in out
     assert 'frame of 320x120 (aspect 2.667) does not match the map' in out
 

@@ -38,6 +38,7 @@ from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.store import TemplateStore
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
 from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, fast_options, validate
+from mpf_ros.ros.stamp_gaps import StampGaps
 
 try:
     from mpf_ros_msgs.msg import Match
@@ -328,9 +329,11 @@ class LocalizerNode(LifecycleNode):
             self._dropped += discarded
         lost = f'{self._lost} lost' if self._lost_reported else 'lost: not reported by the rmw'
         failed = f', {self._failed} FAILED' if self._failed else ''
+        gaps = f', {self._gaps.missing} missing by the stamps in {self._gaps.gaps} gap(s)' \
+            if self._gaps.missing else ''
         self.get_logger().info(f'deactivated after {self._processed} frames '
                                f'({self._dropped} dropped, {self._rejected} rejected, {lost}'
-                               f'{failed})')
+                               f'{gaps}{failed})')
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
@@ -392,10 +395,15 @@ class LocalizerNode(LifecycleNode):
         self._stamp_latency_ms: collections.deque = collections.deque(maxlen=200)
         self._window_start = time.monotonic()
         self._window_count = 0
+        # frames missing upstream, by the images' stamps (stamp_gaps: what neither the queue
+        # nor the rmw reports, e.g. a KEEP_LAST reader whose oldest image DDS replaced)
+        self._gaps = StampGaps()
 
     def _on_image(self, msg) -> None:
         with self._cv:
             self._received += 1
+            stamp = msg.header.stamp
+            self._gaps.update(stamp.sec + stamp.nanosec * 1e-9)
             if len(self._queue) == self._queue.maxlen:
                 self._dropped += 1  # deque drops the oldest on append
             self._queue.append((msg, time.monotonic()))
@@ -583,6 +591,9 @@ class LocalizerNode(LifecycleNode):
         if self._dropped:
             st.level, st.message = DiagnosticStatus.WARN, 'dropping frames (processing slower ' \
                 'than the camera)'
+        if self._gaps.missing:
+            st.level, st.message = DiagnosticStatus.WARN, 'gaps in the image stamps (see ' \
+                'frames_missing_by_stamp)'
         if self._lost:
             st.level, st.message = DiagnosticStatus.WARN, 'images lost in transport (see ' \
                 'frames_lost)'
@@ -599,6 +610,9 @@ class LocalizerNode(LifecycleNode):
             'rejection_kinds': str(len(self._refusal_kinds)),
             'last_rejection': self._last_refusal[:200],
             'frames_lost': str(self._lost) if self._lost_reported else 'not reported',
+            'frames_missing_by_stamp': str(self._gaps.missing),
+            'stamp_gaps': str(self._gaps.gaps),
+            'stamps_backwards': str(self._gaps.backwards),
             'map_templates': str(self._store.n_templates if self._store else 0),
             'frames_accepted': str(self._accepted),
             # hindsight's share of recent matches the engine moved (Match.revision_rate)
