@@ -139,6 +139,8 @@ def _measure(args, map_path: Path, n: int) -> int:
            'latency_ms_median': float(np.median(a)), 'latency_ms_p95': float(np.percentile(a, 95)),
            'throughput_hz': len(lat) / max(sent_s, 1e-9),
            'frames_dropped': int(stats.get('frames_dropped', -1)),
+           # frames the node never saw (a KEEP_LAST reader overwritten), by the stamps
+           'frames_missing_by_stamp': int(stats.get('frames_missing_by_stamp', -1)),
            'queue_size': args.queue_size,
            'dds_profile': os.environ.get('FASTRTPS_DEFAULT_PROFILES_FILE', ''),
            'search': args.search or 'auto (the node default)',
@@ -147,7 +149,7 @@ def _measure(args, map_path: Path, n: int) -> int:
            'pipeline': bool(args.pipeline)}
     print(f'{args.frames} frames 640x480 rgb8 at {args.hz:g} Hz, map N={n}: '
           f'{len(lat)} answered ({out["frames_dropped"]} dropped by design, queue '
-          f'{args.queue_size}); stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
+          f'{args.queue_size}; {out["frames_missing_by_stamp"]} missing by the stamps); stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
           f' ms, p95 {out["latency_ms_p95"]:.1f} ms; throughput {out["throughput_hz"]:.1f} Hz; '
           f'node RSS {rss_loaded:.0f} MB with the map loaded, peak {peak:.0f} MB')
     if args.json:
