@@ -149,7 +149,8 @@ def _measure(args, map_path: Path, n: int) -> int:
            'pipeline': bool(args.pipeline)}
     print(f'{args.frames} frames 640x480 rgb8 at {args.hz:g} Hz, map N={n}: '
           f'{len(lat)} answered ({out["frames_dropped"]} dropped by design, queue '
-          f'{args.queue_size}; {out["frames_missing_by_stamp"]} missing by the stamps); stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
+          f'{args.queue_size}; {out["frames_missing_by_stamp"]} missing by the stamps); '
+          f'stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
           f' ms, p95 {out["latency_ms_p95"]:.1f} ms; throughput {out["throughput_hz"]:.1f} Hz; '
           f'node RSS {rss_loaded:.0f} MB with the map loaded, peak {peak:.0f} MB')
     if args.json:
