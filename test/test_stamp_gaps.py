@@ -27,7 +27,20 @@ def test_gaps_count_the_frames_that_did_not_arrive():
     g = StampGaps()
     got = _feed(g, 5.0 + np.array(frames) / 10.0)
     assert g.missing == 4 and g.gaps == 2
-    assert got[frames.index(21)] == 1 and got[frames.index(43)] == 3
+    # confirmed by the image after the gap's (which came on time)
+    assert got[frames.index(22)] == 1 and got[frames.index(44)] == 3
+    assert sum(got) == 4
+
+
+def test_a_late_image_that_the_stream_catches_up_on_lost_nothing():
+    # a publisher held up for 0.6 of a period, then back on its schedule; a stall of three
+    # periods whose queued images then arrive in a burst
+    base = list(np.arange(20) / 10.0)
+    late = base + [2.06, 2.1, 2.2, 2.3, 2.4]
+    burst = late + [2.7, 2.701, 2.702, 2.8, 2.9, 3.0]
+    g = StampGaps()
+    _feed(g, burst)
+    assert g.missing == 0 and g.gaps == 0
 
 
 def test_nothing_is_counted_before_the_period_is_known():
@@ -35,7 +48,7 @@ def test_nothing_is_counted_before_the_period_is_known():
     g = StampGaps(min_intervals=5)
     _feed(g, [1.0, 1.1, 1.4, 1.5, 1.6, 1.7, 1.8])
     assert g.missing == 0
-    _feed(g, [2.1])  # now 0.1 s is the period: 2 frames missing
+    _feed(g, [2.1, 2.2])  # now 0.1 s is the period: 2 frames missing, confirmed by 2.2
     assert g.missing == 2 and g.gaps == 1
 
 

@@ -329,11 +329,14 @@ class LocalizerNode(LifecycleNode):
             self._dropped += discarded
         lost = f'{self._lost} lost' if self._lost_reported else 'lost: not reported by the rmw'
         failed = f', {self._failed} FAILED' if self._failed else ''
-        gaps = f', {self._gaps.missing} missing by the stamps in {self._gaps.gaps} gap(s)' \
-            if self._gaps.missing else ''
+        # this line's form is what `soak` (and log readers) parse: the stamps' count apart
         self.get_logger().info(f'deactivated after {self._processed} frames '
                                f'({self._dropped} dropped, {self._rejected} rejected, {lost}'
-                               f'{gaps}{failed})')
+                               f'{failed})')
+        if self._gaps.missing:
+            self.get_logger().warning(
+                f'{self._gaps.missing} frame(s) missing by the image stamps, in '
+                f'{self._gaps.gaps} gap(s) (frames_missing_by_stamp: never received)')
         return super().on_deactivate(state)
 
     def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:

@@ -7,9 +7,12 @@ the oldest unread image replaced by DDS without any event, a driver skips frames
 a network link drops them. All of these show in the stamps only: the gap between two
 consecutive images is then a multiple of the camera's period. ``StampGaps`` keeps the median
 of the recent stamp intervals as the period and counts, for an interval of more than 1.5
-periods, ``round(interval / period) - 1`` frames as missing. Every interval enters the median,
-gaps too, so a camera that changes its rate for good is followed within half the window
-instead of being counted as losing frames forever; stamps of 0 (a driver that does not set
+periods, ``round(interval / period) - 1`` frames as missing once the next image comes no
+earlier than half a period after it (a late image that the stream then catches up on, by an
+early one or a burst, lost nothing; so a gap is counted one image late). Every interval
+enters the median, gaps too, so a camera that changes its rate for good is followed within
+half the window instead of being counted as losing frames forever; stamps of 0 (a driver that
+does not set
 them) and stamps that go backwards are not intervals (the latter are counted apart, and the
 next interval is measured from the image after them).
 """
@@ -21,8 +24,12 @@ import collections
 import numpy as np
 
 #: An interval counts as a gap above this many periods (a camera's own jitter stays well
-#: under half a period).
+#: under half a period) ...
 GAP_FACTOR = 1.5
+#: ... unless the next one is shorter than this many: then the image was late, not the ones
+#: before it lost (a publisher that was held up and catches up on its schedule, or sends
+#: what it queued in a burst)
+EARLY_FACTOR = 0.5
 
 
 class StampGaps:
@@ -40,6 +47,7 @@ class StampGaps:
     def reset(self) -> None:
         self._intervals.clear()
         self._last = None
+        self._pending = 0  # frames a long interval would make missing, until the next one
         self.missing = 0
         self.gaps = 0
         self.backwards = 0
@@ -52,7 +60,8 @@ class StampGaps:
         return float(np.median(self._intervals))
 
     def update(self, stamp: float) -> int:
-        """Note one image's stamp; returns how many frames are missing just before it."""
+        """Note one image's stamp; returns how many frames this image confirms as missing
+        (those of the gap before the previous image)."""
         if not stamp > 0.0 or not np.isfinite(stamp):
             return 0
         last, self._last = self._last, stamp
@@ -61,15 +70,19 @@ class StampGaps:
         dt = stamp - last
         if dt < 0.0:  # out of order, or the clock was reset (a bag replayed again):
             self.backwards += 1  # measure again from the next image on
-            self._last = None
-            return 0
-        if dt == 0.0:
+            self._last, self._pending = None, 0
             return 0
         period = self.period
-        self._intervals.append(dt)
-        if not period > 0.0 or dt <= GAP_FACTOR * period:
-            return 0
-        lost = max(1, int(round(dt / period)) - 1)
-        self.missing += lost
-        self.gaps += 1
-        return lost
+        committed = 0
+        if self._pending:  # the previous interval was long: lost frames, or a late one?
+            if not dt >= EARLY_FACTOR * period:  # early (or a burst): it caught up, late
+                self._pending = 0
+            else:
+                committed, self._pending = self._pending, 0
+                self.missing += committed
+                self.gaps += 1
+        if dt > 0.0:
+            self._intervals.append(dt)
+            if period > 0.0 and dt > GAP_FACTOR * period:
+                self._pending = max(1, int(round(dt / period)) - 1)
+        return committed
