@@ -405,8 +405,7 @@ class LocalizerNode(LifecycleNode):
     def _on_image(self, msg) -> None:
         with self._cv:
             self._received += 1
-            stamp = msg.header.stamp
-            self._gaps.update(stamp.sec + stamp.nanosec * 1e-9)
+            self._gaps.update(_stamp_seconds(msg))
             if len(self._queue) == self._queue.maxlen:
                 self._dropped += 1  # deque drops the oldest on append
             self._queue.append((msg, time.monotonic()))
@@ -574,7 +573,7 @@ class LocalizerNode(LifecycleNode):
         self._window_count += 1
         self._latency_ms.append((time.monotonic() - t_in) * 1000.0)
         now = self.get_clock().now().nanoseconds * 1e-9
-        stamp = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
+        stamp = _stamp_seconds(msg)
         if stamp > 0:
             self._stamp_latency_ms.append((now - stamp) * 1000.0)
 
@@ -628,6 +627,11 @@ class LocalizerNode(LifecycleNode):
         arr.header.stamp = self.get_clock().now().to_msg()
         arr.status = [st]
         self._diag_pub.publish(arr)
+
+
+def _stamp_seconds(msg) -> float:
+    """An image message's header stamp in seconds (0 when its driver left it unset)."""
+    return msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
 
 
 def main(args=None) -> int:

@@ -20,8 +20,8 @@ next interval is measured from the image after them).
 from __future__ import annotations
 
 import collections
-
-import numpy as np
+import math
+import statistics
 
 #: An interval counts as a gap above this many periods (a camera's own jitter stays well
 #: under half a period) ...
@@ -57,12 +57,14 @@ class StampGaps:
         """The median recent interval (seconds); NaN before ``min_intervals`` of them."""
         if len(self._intervals) < self.min_intervals:
             return float('nan')
-        return float(np.median(self._intervals))
+        # statistics' median of the deque: the same value, without an array per image
+        # (this runs in the subscription callback, under the node's queue lock)
+        return float(statistics.median(self._intervals))
 
     def update(self, stamp: float) -> int:
         """Note one image's stamp; returns how many frames this image confirms as missing
         (those of the gap before the previous image)."""
-        if not stamp > 0.0 or not np.isfinite(stamp):
+        if not stamp > 0.0 or not math.isfinite(stamp):
             return 0
         last, self._last = self._last, stamp
         if last is None:
