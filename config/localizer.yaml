@@ -34,6 +34,8 @@ mpf_localizer:
     view_evidence: ''
     # Robust preset: log cost per frame for the moving states of a template while the view changed by less than a quarter of what the map changes there (a still view at a textured place is a stop; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     move_view_cost: -1.0
+    # Robust preset: on | off (or true | false). 'on' charges a moving state against what the map changes over the state's own step into the template (a path that coasts from a textured place into a stretch where the map stood still, a station the mapping robot waited at, is charged too). '' = the preset's (robust on, paper off).
+    move_view_span: ''
     # Robust preset: log cost per frame for a stationary state that was stationary the frame before too while the view changed by more than a map step over those two frames (a half-speed robot is not held still). 0 = off; -1 = the preset's (robust 2, paper 0). Needs the sad method.
     stay_view_cost: -1.0
     # on | off (or true | false). 'on' counts the frames of a path that stands still by the evidence they held (a stopped camera adds next to none), so a stopped robot keeps the confidence it had when it stopped. '' = the preset's (robust on, paper off).

@@ -109,7 +109,9 @@ def test_the_cue_reaches_the_engine_the_same_way_on_every_path(demo_stores):
     assert [r.template for r in live] == [r.template for r in batch]
     assert np.allclose([r.confidence for r in live], [r.confidence for r in batch],
                        equal_nan=True)
-    assert dist[MAP_STEPS].shape == (ref.n_templates,)
+    # the map's changes over steps of 1 .. v_max templates, the first row its local steps
+    assert dist[MAP_STEPS].shape == (cfg.v_max, ref.n_templates)
+    np.testing.assert_array_equal(dist[MAP_STEPS][0], motion.store_local_steps(ref))
     off = run_batch(dist, cfg.replace(stop_view_cost=0.0, view_evidence=False,
                                       move_view_cost=0.0))
     assert [r.confidence for r in off] != [r.confidence for r in batch]
@@ -247,3 +249,76 @@ def test_a_still_view_in_a_tunnel_is_driven_through():
                motion.move_cost(2.0, vc, np.ones(60)))
         halted.append(int(np.argmax(f.final())))
     assert halted[34] < 25 and truth[34] == 34
+
+
+def test_span_steps_measure_the_change_over_each_step_size():
+    # neighbours differ by 2, 2, 0 (two identical templates), 4 grey levels; step 2
+    t = np.array([[0], [2], [4], [4], [8]], np.uint8)
+    far = motion.span_distances(t, 3)
+    assert far.shape == (3, 5) and np.isnan(far[:, 0]).all()
+    assert far[0, 1:].tolist() == motion.adjacent_distances(t).tolist()
+    assert far[1, 2:].tolist() == [4.0, 2.0, 4.0] and np.isnan(far[1, :2]).all()
+    assert far[2, 3:].tolist() == [4.0, 6.0]
+    # read in chunks, the same values (the rows before each chunk are read with it)
+    rng = np.random.default_rng(1)
+    big = rng.integers(0, 256, (50, 16), dtype=np.uint8)
+    np.testing.assert_array_equal(motion.span_distances(big, 5, chunk=7),
+                                  motion.span_distances(big, 5))
+    vc = motion.ViewChange(t, spans=3)
+    assert vc.spans.shape == (3, 5) and vc.map_steps is vc.spans
+    assert vc.spans[0].tolist() == vc.local.tolist() == [1.0, 1.0, 1.0, 2.0, 2.0]
+    assert vc.spans[1].tolist() == [1.0, 1.0, 2.0, 2.0, 2.0]  # max(local, |t[k] - t[k-2]| / 2)
+    assert vc.spans[2].tolist() == [1.0, 1.0, 1.0, 2.0, 3.0]
+    assert vc.ceiling == 3.0
+    assert motion.ViewChange(t).spans is None and motion.ViewChange(t).map_steps is not None
+    # the charges per step size: a still view charges every row in full, a quarter of a
+    # local step only the rows whose change is larger
+    assert motion.move_cost(2.0, 0.0, vc.spans).tolist() == [[2.0] * 5] * 3
+    cost = motion.move_cost(2.0, 0.5, vc.spans)
+    assert cost.tolist()[0] == [0.0] * 5
+    assert cost.tolist()[2] == [0.0, 0.0, 0.0, 0.0, pytest.approx(2.0 / 3.0)]
+    assert motion.move_cost(2.0, 0.1, vc.spans, np.array([4])).shape == (3, 1)
+    cfg = engine_config_from_preset('robust')
+    assert cfg.move_view_span and motion.span_count(cfg) == cfg.v_max
+    assert motion.span_count(cfg.replace(move_view_span=False)) == 0
+    with pytest.raises(ConfigError, match='move_view_span: expected true or false'):
+        engine_config_from_preset('robust', move_view_span='yes')
+
+
+def _station_map(n=70, wait=range(23, 41), seed=3):
+    """SAD descriptors of a map whose robot waited at a station: templates 22 .. 40 are
+    one view (``wait`` repeats template 22), the rest are distinct views."""
+    rng = np.random.default_rng(seed)
+    t = rng.integers(0, 256, (n, 64), dtype=np.uint8)
+    t[list(wait)] = t[22]
+    return t
+
+
+@pytest.mark.parametrize('spans', [False, True])
+def test_a_stop_before_a_station_is_not_coasted_into_it(spans):
+    """A robot at twice the mapping speed stops at template 20, two templates before the
+    stretch where the mapping robot waited. The stopped frames add no evidence (their
+    weight is 0), and inside the stretch the map does not change, so a moving state there
+    pays no still-view charge against the local steps: a path coasts on from 20 into the
+    station at the speed it had. Against what the map changes over the state's own step
+    (``move_view_span``), the step from 20 into the stretch is charged, and the path stays
+    at the stop."""
+    tmpl = _station_map()
+    vc = motion.ViewChange(tmpl, spans=5 if spans else 0)
+    f = SpeedFilter(70, (0.0, 0.5, 1.0, 1.5, 2.0, 3.0), 5, 2.0, 1.0, 0.95, 0.001, 20)
+    out = []
+    for t in range(25):
+        pos = min(2 * t, 20)
+        col = np.full(70, -3.0)
+        col[pos] = 0.0
+        col[22:41] = -3.0 if pos < 22 else 0.0
+        stopped = 2 * t > 20
+        change = 0.0 if stopped else 2.0
+        f.step(col, 0.0, motion.evidence_weight(change),
+               motion.move_cost(2.0, change, vc.map_steps, ceiling=vc.ceiling))
+        out.append(int(np.argmax(f.final())))
+    assert out[:11] == list(range(0, 21, 2))   # followed at 2x up to the stop
+    if spans:
+        assert all(abs(k - 20) <= 1 for k in out[11:]), out
+    else:
+        assert max(out[11:]) >= 23, out           # coasted into the station

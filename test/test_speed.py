@@ -327,6 +327,8 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--stop-view-cost', '-3'], 'stop_view_cost'),
     (['--preset', 'robust', '--move-view-cost', '-3'], 'move_view_cost'),
     (['--query-viewpoint-shift', '0.7'], '--query-viewpoint-shift: expected a fraction'),
+    (['--stop-noise', '-1'], '--stop-noise: expected grey levels in [0, 100]'),
+    (['--stop-noise', 'nan'], '--stop-noise: expected grey levels in [0, 100]'),
     (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
     (['--preset', 'robust', '--hindsight-frames', '20'], 'hindsight_frames'),
     (['--preset', 'robust', '--speed-free-min', '-1'], 'speed_free_min: expected 0'),
@@ -543,6 +545,12 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
     d = q2.descriptors['sad'][t].astype(int)
     assert np.abs(d - shifted.descriptors['sad'][src]).mean() < \
         0.5 * np.abs(d - plain.descriptors['sad'][src]).mean()
+    assert not np.array_equal(d, shifted.descriptors['sad'][src])  # 3 grey levels of noise
+    # --stop-noise 0: a repeat is the frame itself again
+    ns.stop_noise = 0.0
+    _, q0, _ = speed_protocol.apply(plain, shifted, gt, ns, folder,
+                                    extractor=FeatureExtractor(ecfg))
+    assert np.array_equal(q0.descriptors['sad'][t], shifted.descriptors['sad'][src])
     # ablation (and table) load the query the same way, shifted
     from mpf_ros.tools.table import load_dataset
     gt_csv = tmp_path / 'gt.csv'

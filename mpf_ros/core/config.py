@@ -240,6 +240,7 @@ class EngineConfig:
     view_evidence: bool = False
     move_view_cost: float = 0.0
     stay_view_cost: float = 0.0
+    move_view_span: bool = False
     confidence_radius: int = 1
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
@@ -288,7 +289,10 @@ class EngineConfig:
     ``move_view_cost`` > 0 charges the moving states of a template up to that log cost per
     frame while the view changed by less than a quarter of what the map changes at that
     template (a still view at a textured place is a stop; both in ``core/motion.py``, both
-    need the sad method and the 'speed' model); ``stay_view_cost`` > 0 charges a stationary
+    need the sad method and the 'speed' model), with ``move_view_span`` against what the
+    map changes over the state's own step into that template instead (``motion.span_steps``:
+    a path that coasts from a textured place into a stretch where the map stood still,
+    a station the mapping robot waited at, is charged too); ``stay_view_cost`` > 0 charges a stationary
     state that was stationary the frame before too up to that log cost while the view
     changed by more than a map step over those two frames (``stop_view_cost``'s ramp on the
     two-frame change: a half-speed robot or one in a stretch of weak evidence is not held
@@ -367,6 +371,8 @@ class EngineConfig:
              'view_evidence: expected true or false'),
             (self.move_view_cost >= 0.0, 'move_view_cost: expected >= 0'),
             (self.stay_view_cost >= 0.0, 'stay_view_cost: expected >= 0'),
+            (isinstance(self.move_view_span, bool),
+             'move_view_span: expected true or false'),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
             (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
             (self.motion_model == 'window' or self.step_penalty == 0.0,
@@ -440,6 +446,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # ... and a path that stood still over two frames pays when the view changed by a map
         # step across them (the same ramp over two frames: a half-speed robot is not stopped)
         'stay_view_cost': 2.0,
+        # ... and the moving states' still-view charge is against what the map changes over
+        # their own step (a path that coasts into a stretch where the map stood still, the
+        # mapping robot waiting at a station, crossed the change into it: core/motion.py)
+        'move_view_span': True,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README),

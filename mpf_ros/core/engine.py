@@ -129,15 +129,20 @@ class MPFEngine:
     def __init__(self, n_templates: int, config: EngineConfig,
                  map_steps: np.ndarray | None = None) -> None:
         """``map_steps``: how much the map changes at each template, in map steps ``(N,)``
-        (``motion.ViewChange.local``), used by ``move_view_cost``; without it the moving
-        states are never charged."""
+        (``motion.ViewChange.local``), or into it over steps of 1 .. S templates ``(S, N)``
+        (``motion.span_steps``, what ``move_view_span`` charges against; a configuration
+        without it uses row 0, the local steps), used by ``move_view_cost``; without it the
+        moving states are never charged."""
         if n_templates < 1:
             raise ConfigError(f'the map must hold at least one template, got {n_templates}')
         if map_steps is not None:
             map_steps = np.asarray(map_steps, np.float64)
-            if map_steps.shape != (int(n_templates),):
-                raise ValueError(f'map_steps: expected shape ({n_templates},), got '
-                                 f'{map_steps.shape}')
+            if map_steps.ndim not in (1, 2) or map_steps.shape[-1] != int(n_templates) or \
+                    map_steps.size == 0:
+                raise ValueError(f'map_steps: expected shape ({n_templates},) or '
+                                 f'(S, {n_templates}), got {map_steps.shape}')
+            if map_steps.ndim == 2 and not config.move_view_span:
+                map_steps = map_steps[0]
         self._local = map_steps
         self._ceiling = local_ceiling(map_steps)
         self.config = config

@@ -523,6 +523,7 @@ class _SparseFilter:
         self.state_speed = proto.state_speed
         self.stationary = proto.stationary
         self.moving = proto.moving
+        self.moving_steps = proto.moving_steps
         self.mu = proto.change_cost
         self.memory = proto.memory
         self.log_eps = float(np.log(config.eps / max(n, 1)))
@@ -1283,7 +1284,8 @@ class FastEngine:
         cur = self._filter.step(
             idx, emission, motion.stop_cost(cfg.stop_view_cost, view_change), weight,
             None if self._view is None else motion.move_cost(
-                cfg.move_view_cost, view_change, self._view.local, idx, self._view.ceiling),
+                cfg.move_view_cost, view_change, self._view.map_steps, idx,
+                self._view.ceiling),
             0.0 if self._view is None else motion.stop_cost(cfg.stay_view_cost,
                                                             self._view.change2))
         self._count = min(self._count + 1, cfg.s_max)

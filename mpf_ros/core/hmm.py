@@ -223,7 +223,8 @@ def add_frame(model, cur: np.ndarray, emission: np.ndarray, weight: float, stop_
     """The part of a velocity-state filter step after the transitions, in place on the
     ``(states, K)`` scores ``cur``: fade the memory by ``model.memory ** weight``, add
     ``weight`` times the emission ``(K,)``, charge ``model.stationary`` states ``stop_cost``
-    and ``model.moving`` states ``move_cost`` ``(K,)`` (``SpeedFilter.step``)."""
+    and ``model.moving`` states ``move_cost`` ``(K,)``, or ``(S, K)`` per step size: row
+    ``min(d, S) - 1`` for a state that steps ``d`` templates (``SpeedFilter.step``)."""
     if weight == 1.0:
         cur *= model.memory
         cur += emission[None, :]
@@ -232,8 +233,14 @@ def add_frame(model, cur: np.ndarray, emission: np.ndarray, weight: float, stop_
         cur += weight * emission[None, :]
     if stop_cost > 0:
         cur[model.stationary] -= stop_cost
-    if move_cost is not None:
+    if move_cost is None:
+        return
+    if move_cost.ndim == 1:
         cur[model.moving] -= move_cost[None, :]
+        return
+    last = move_cost.shape[0]
+    for i, step in model.moving_steps:
+        cur[i] -= move_cost[min(step, last) - 1]
 
 
 def shifted_max(row: np.ndarray, src: np.ndarray, step: int, jitter: tuple[int, ...],
@@ -316,6 +323,8 @@ class SpeedFilter:
         self.stationary = np.array([v == 0.0 for v in self.state_speed], bool)
         # the states that step forward at this frame (a 1/2 class's 0-step phase does not)
         self.moving = np.array([step > 0 for _, step, _ in states], bool)
+        # ... and their steps, for a still-view charge per step size (``add_frame``)
+        self.moving_steps = [(i, step) for i, (_, step, _) in enumerate(states) if step > 0]
         # steps a state may be entered with: (d, log cost)
         self.entries = [[(d, -self.jitter_cost * abs(d - step))
                          for d in (step - 1, step, step + 1) if 0 <= d <= v_max]
@@ -440,7 +449,7 @@ class SpeedFilter:
         is scaled by it and the memory fades by ``memory ** weight``,
         ``motion.evidence_weight``); ``move_cost`` ``(N,)`` a log cost for the states that
         step forward at this frame, per template (``motion.move_cost``: a still view where the
-        map changes); ``stay_cost`` >= 0 a log cost for a stationary state that was stationary
+        map changes), or ``(S, N)``, per step size (``add_frame``); ``stay_cost`` >= 0 a log cost for a stationary state that was stationary
         the frame before too (``motion.stop_cost`` of the view change over two frames: a path
         that stood still over both cannot have seen the view change by a map step)."""
         self.t += 1

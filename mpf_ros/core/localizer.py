@@ -80,7 +80,7 @@ class Localizer:
             # the exact path's motion cue (the fast path keeps its own)
             self.view = motion.for_store(store, config)
             self.engine = MPFEngine(store.n_templates, config,
-                                    None if self.view is None else self.view.local)
+                                    None if self.view is None else self.view.map_steps)
         if not isinstance(self.engine, MPFEngine):
             self.view = None
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}

@@ -40,7 +40,12 @@ Two more uses of the same cue (also beyond the paper, issue 7):
   half a local step per frame) sees about half of that, and one that stood still sees noise.
   The charge starts at half of the slowest class's change (``MOVE_FREE`` = 0.25) and is full
   at 0. Without it, evidence by view change lets a stopped robot's path coast on through the
-  stop (a frame without new evidence says nothing against driving on).
+  stop (a frame without new evidence says nothing against driving on). With
+  ``move_view_span`` (robust) a state that steps ``d`` templates into ``k`` is charged
+  against what the map changes over that step (``span_steps``: the larger of the local
+  step and the change from ``k - d`` to ``k``): where the mapping robot waited at a station,
+  the map does not change inside the stretch, and a path that coasts from a textured place
+  into it crossed the change at its entrance.
 - **A view that changed over two frames** (``ViewChange.change2``, ``stay_view_cost``): a
   stationary state that was stationary the frame before too pays ``stop_cost``'s ramp on the
   view change over those two frames. A stopped camera's view changes by noise over two
@@ -119,6 +124,44 @@ def evidence_weight(change: float | None) -> float:
     return float(min(1.0, max(0.0, change)))
 
 
+def span_distances(templates: np.ndarray, spans: int, chunk: int = 8192) -> np.ndarray:
+    """SAD distances between templates ``k - d`` and ``k`` of the map ``(N, D)`` (uint8) for
+    ``d = 1 .. spans``: ``(spans, N)``, NaN where ``k < d``; one pass over the map in chunks
+    (a memory-mapped map is read once, not once per step size)."""
+    t = np.asarray(templates)
+    n = t.shape[0]
+    out = np.full((max(int(spans), 1), n), np.nan)
+    for a in range(0, n, chunk):
+        b = min(n, a + chunk)
+        lo = max(0, a - out.shape[0])
+        rows = np.asarray(t[lo:b]).astype(np.int16)
+        for d in range(1, out.shape[0] + 1):
+            first = max(a, d)  # the first k of this chunk with a template d before it
+            if first >= b:
+                continue
+            late = rows[first - lo:b - lo]
+            early = rows[first - d - lo:b - d - lo]
+            out[d - 1, first:b] = np.abs(late - early).mean(axis=1)
+    return out
+
+
+def span_steps(far: np.ndarray, step: float, local: np.ndarray) -> np.ndarray:
+    """How much the map changes into each template over a step of ``d`` templates, in map
+    steps: ``(S, N)``, row ``d - 1`` the larger of ``local`` (``local_steps``) and the
+    SAD distance from template ``k - d`` to ``k`` (``far``, ``span_distances``) over the
+    median ``step`` (``local`` where ``k < d``). Row 0 is ``local`` itself. A moving state that stepped ``d`` templates to
+    ``k`` claims a view change of about that much (``move_view_span``): where the map stood
+    still from ``k - 1`` on (the mapping robot waited at a station) ``local`` is ~0 at
+    ``k``, but a path that came from before the wait crossed the change into it."""
+    local = np.asarray(local, np.float64)
+    out = np.empty((far.shape[0], local.shape[0]))
+    out[:] = local
+    if not np.isfinite(step) or out.shape[0] == 1:
+        return out
+    np.fmax(out[1:], far[1:] / step, out=out[1:])
+    return out
+
+
 def local_ceiling(local: np.ndarray | None) -> float:
     """The largest finite local step of a map (``local_steps``); 0 when there is none (then
     no template is ever charged)."""
@@ -133,14 +176,15 @@ def move_cost(cost: float, change: float | None, local: np.ndarray | None,
               ceiling: float | None = None) -> np.ndarray | None:
     """The log cost of the moving states of each template (``(N,)``, or of the templates
     ``idx``) for a view change ``change`` (map steps) against the map's ``local`` steps
-    (``local_steps``); None when nothing is charged. ``ceiling`` (``local_ceiling(local)``)
+    (``local_steps``; or ``(S, N)`` per step size, ``span_steps``, giving ``(S, N)`` costs:
+    row ``d - 1`` for the states that step ``d`` templates); None when nothing is charged. ``ceiling`` (``local_ceiling(local)``)
     lets a frame whose view changed by ``MOVE_FREE`` times it or more, which charges no
     template (the usual case while driving), skip the per-template pass."""
     if cost <= 0 or local is None or change is None or not np.isfinite(change):
         return None
     if ceiling is not None and change >= MOVE_FREE * ceiling:
         return None
-    loc = local if idx is None else local[idx]
+    loc = local if idx is None else local[..., idx]
     with np.errstate(divide='ignore', invalid='ignore'):
         ratio = change / loc
     # a template whose neighbours look alike (loc ~ 0) or unknown (NaN) is never charged
@@ -162,12 +206,19 @@ class ViewChange:
     frame's SAD descriptor and returns its change in map steps (NaN for the first frame of a
     traverse, or when the map gives no scale)."""
 
-    def __init__(self, templates: np.ndarray) -> None:
-        adjacent = adjacent_distances(templates)
+    def __init__(self, templates: np.ndarray, spans: int = 0) -> None:
+        far = span_distances(templates, spans) if spans > 0 else None
+        adjacent = adjacent_distances(templates) if far is None else far[0, 1:]
         self.step = _median_step(adjacent)
         #: how much the map changes at each template, in map steps (``local_steps``)
         self.local = local_steps(adjacent, self.step)
-        self.ceiling = local_ceiling(self.local)
+        #: with ``spans`` > 0, how much it changes into each template over steps of 1 ..
+        #: ``spans`` templates (``span_steps``, ``(spans, N)``), else None
+        self.spans = None if far is None else span_steps(far, self.step, self.local)
+        #: what the engine's moving states are charged against: ``spans`` when there,
+        #: else ``local``
+        self.map_steps = self.local if self.spans is None else self.spans
+        self.ceiling = local_ceiling(self.map_steps)
         self.reset()
 
     def reset(self) -> None:
@@ -244,4 +295,12 @@ def for_store(store, config) -> ViewChange | None:
     if not uses_view(config) or 'sad' not in config.methods or \
             'sad' not in store.descriptors:
         return None
-    return _from_sad(store, ViewChange)
+    spans = span_count(config)
+    return _from_sad(store, lambda t: ViewChange(t, spans))
+
+
+def span_count(config) -> int:
+    """How many step sizes ``ViewChange`` measures the map over for a configuration
+    (``span_steps``): ``v_max`` with ``move_view_span`` and a still-view charge, else 0."""
+    return int(config.v_max) if getattr(config, 'move_view_span', False) and \
+        getattr(config, 'move_view_cost', 0.0) > 0 else 0

@@ -65,6 +65,11 @@ PARAMS: tuple[Param, ...] = (
           'a template while the view changed by less than a quarter of what the map changes '
           "there (a still view at a textured place is a stop; needs the sad method). 0 = off. "
           "-1 = the preset's (robust 2, paper 0)."),
+    Param('move_view_span', '', "Robust preset: on | off (or true | false). 'on' charges a "
+          "moving state against what the map changes over the state's own step into the "
+          'template (a path that coasts from a textured place into a stretch where the map '
+          "stood still, a station the mapping robot waited at, is charged too). '' = the "
+          "preset's (robust on, paper off)."),
     Param('stay_view_cost', -1.0, 'Robust preset: log cost per frame for a stationary state '
           'that was stationary the frame before too while the view changed by more than a map '
           "step over those two frames (a half-speed robot is not held still). 0 = off; -1 = "
@@ -178,6 +183,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),
+        move_view_span=given('move_view_span', _on_off('move_view_span')),
         stay_view_cost=given('stay_view_cost', float),
         stationary_by_evidence=given('stationary_by_evidence',
                                      _on_off('stationary_by_evidence')),

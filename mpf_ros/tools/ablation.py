@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpf_ros.core.config import ALL_METHODS, engine_config_from_preset
+from mpf_ros.core.config import ALL_METHODS, EngineConfig, engine_config_from_preset
 from mpf_ros.core.engine import (MAP_STEPS, VIEW_CHANGE, VIEW_CHANGE2, engine_for,
                                  frame_inputs)
 from mpf_ros.core.motion import ViewChange
@@ -93,9 +93,11 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     out = {m: np.stack([loc.matchers[m].distances(query.descriptors[m][i])
                         for i in range(query.n_templates)]) for m in loc.methods}
     if 'sad' in loc.methods:
-        view = ViewChange(ref.descriptors['sad'])
+        # the map's changes over every step size the default band allows (a configuration
+        # without move_view_span uses the first row, the local steps)
+        view = ViewChange(ref.descriptors['sad'], spans=EngineConfig().v_max)
         out[VIEW_CHANGE], out[VIEW_CHANGE2] = view.over_both(query.descriptors['sad'])
-        out[MAP_STEPS] = view.local
+        out[MAP_STEPS] = view.map_steps
     return out
 
 

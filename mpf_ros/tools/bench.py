@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
+from mpf_ros.core.config import EngineConfig, ExtractorConfig, engine_config_from_preset
 from mpf_ros.core.engine import MPFEngine, build_matchers
 from mpf_ros.core.extractor import FeatureExtractor
 from mpf_ros.core.imageops import resize, to_grey
@@ -322,8 +322,8 @@ def child(args) -> int:
         # the one part of a frame where presets differ, timed so that host noise hits both.
         dists = [loc.distances(q) for q in queries]
         from mpf_ros.core.motion import ViewChange
-        local = ViewChange(store.descriptors['sad']).local if 'sad' in store.descriptors \
-            else None
+        local = ViewChange(store.descriptors['sad'], spans=EngineConfig().v_max).map_steps \
+            if 'sad' in store.descriptors else None
         engines = {name: MPFEngine(n, engine_config_from_preset(
             name, methods=args.methods, fusion=args.fusion), local) for name in dict.fromkeys(
                 ['paper', *args.compare.split(','), args.preset]) if name}

@@ -207,6 +207,7 @@ def main(args) -> int:
         speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
+        move_view_span=args.move_view_span,
         stay_view_cost=args.stay_view_cost,
         stationary_by_evidence=args.stationary_by_evidence,
         confidence_temperature=args.confidence_temperature,
@@ -459,6 +460,11 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--move-view-cost', type=float, help='log cost per frame of the moving '
                    'states of a template while the view changed by less than a quarter of '
                    'what the map changes there (robust 2, 0 = off; core/motion.py)')
+    p.add_argument('--move-view-span', action=argparse.BooleanOptionalAction, default=None,
+                   help="charge a moving state against what the map changes over the state's "
+                   'own step into the template, not at the template alone (a path that '
+                   'coasts into a stretch where the map stood still is charged too; robust '
+                   'on; core/motion.py)')
     p.add_argument('--stay-view-cost', type=float, help='log cost per frame of a stationary '
                    'state that was stationary the frame before too while the view changed by '
                    'more than a map step over those two frames (robust 2, 0 = off; '

@@ -19,6 +19,10 @@ from mpf_ros.core.store import TemplateStore
 log = logging.getLogger('mpf_ros')
 
 
+#: The default sensor noise of a repeated frame (``--stop-noise``), in grey levels.
+STOP_NOISE = 3.0
+
+
 def add_arguments(p) -> None:
     from mpf_ros.core.speeds import PROFILES
     p.add_argument('--query-stride', type=int, default=1, help='use every K-th query frame '
@@ -35,6 +39,12 @@ def add_arguments(p) -> None:
     p.add_argument('--speed-profile', choices=sorted(PROFILES), help='a named, deterministic '
                    'speed profile mixing strides 1-3, half speed and stops (frames repeated '
                    'with sensor noise); see mpf_ros/core/speeds.py')
+    p.add_argument('--stop-noise', type=float, default=STOP_NOISE, metavar='GREY_LEVELS',
+                   help='the sensor noise of the frames a profile repeats (a stopped camera): '
+                   'independent Gaussian pixel noise of this many grey levels at the stored '
+                   'resolution (default %(default)g; a camera whose frames were downsampled '
+                   'for storage has less per stored pixel: 0.25 is 3 grey levels at 640 x 480 '
+                   'averaged down to 64 x 32)')
     p.add_argument('--query-viewpoint-shift', type=float, metavar='FRACTION',
                    help='a synthetic viewpoint change of the query (images only): each '
                    "frame's content moved sideways by FRACTION of its width (> 0: to the left, "
@@ -48,7 +58,8 @@ def describe(args) -> dict:
             'reference_min_change': getattr(args, 'reference_min_change', None),
             'query_min_change': getattr(args, 'query_min_change', None),
             'speed_profile': getattr(args, 'speed_profile', None),
-            'query_viewpoint_shift': getattr(args, 'query_viewpoint_shift', None)}
+            'query_viewpoint_shift': getattr(args, 'query_viewpoint_shift', None),
+            'stop_noise': float(getattr(args, 'stop_noise', STOP_NOISE))}
 
 
 def query_transform(args):
@@ -85,6 +96,9 @@ def validate(args) -> None:
     if shift is not None and not (np.isfinite(shift) and -0.5 < shift < 0.5):
         raise MPFError(f'--query-viewpoint-shift: expected a fraction in (-0.5, 0.5), got '
                        f'{shift}')
+    noise = getattr(args, 'stop_noise', STOP_NOISE)
+    if noise is None or not (np.isfinite(noise) and 0.0 <= noise <= 100.0):
+        raise MPFError(f'--stop-noise: expected grey levels in [0, 100], got {noise}')
     name = getattr(args, 'speed_profile', None)
     if name:
         if name not in PROFILES:
@@ -176,10 +190,12 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
                          query_transform(args)[0])
     desc = {m: a.copy() for m, a in out.descriptors.items()}
     for t in repeats:
-        noisy = sensor_noise(frames[int(schedule.source[t])], seed=int(t))
+        noisy = sensor_noise(frames[int(schedule.source[t])], seed=int(t),
+                             sigma=float(getattr(args, 'stop_noise', STOP_NOISE)))
         d = extractor.extract(noisy)
         for m in desc:
             desc[m][t] = d[m]
-    log.info('%s: %d of %d frames are repeats, extracted again with sensor noise',
-             schedule.name, repeats.size, len(schedule))
+    log.info('%s: %d of %d frames are repeats, extracted again with sensor noise (%g grey '
+             'levels)', schedule.name, repeats.size, len(schedule),
+             float(getattr(args, 'stop_noise', STOP_NOISE)))
     return ref, dataclasses.replace(out, descriptors=desc), gt
