@@ -302,5 +302,4 @@ def for_store(store, config) -> ViewChange | None:
 def span_count(config) -> int:
     """How many step sizes ``ViewChange`` measures the map over for a configuration
     (``span_steps``): ``v_max`` with ``move_view_span`` and a still-view charge, else 0."""
-    return int(config.v_max) if getattr(config, 'move_view_span', False) and \
-        getattr(config, 'move_view_cost', 0.0) > 0 else 0
+    return int(config.v_max) if config.move_view_span and config.move_view_cost > 0 else 0
