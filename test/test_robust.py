@@ -5,6 +5,7 @@ import pytest
 
 from mpf_ros.core.config import PRESETS, EngineConfig, engine_config_from_preset
 from mpf_ros.core.engine import MPFEngine, discount_stationary, run_batch, sequence_quality
+from mpf_ros.core.errors import ConfigError
 from mpf_ros.core.fusion import distinctiveness_weights
 from mpf_ros.core.hmm import local_contrast, normalise_robust
 
@@ -181,3 +182,108 @@ def test_reference_speed_moves_the_step_penalty_centre():
         engine_config_from_preset('robust-window', reference_speed=0.0)
     with pytest.raises(ValueError, match='reference_speed'):
         engine_config_from_preset('robust-window', reference_speed=6.0)
+
+
+def _stop_between_templates(match_on, stop_change=0.01):
+    """A robot at the mapping speed along templates 0 .. 12 that moves on half a template
+    and stops there, between templates 12 and 13 (both match its view alike): the frames
+    of its stop, ``(frame, template, speed, confidence, accepted)`` each."""
+    n = 40
+    cfg = engine_config_from_preset('robust', match_on=match_on)
+    eng = MPFEngine(n, cfg, map_steps=np.ones(n))  # a textured map: one step per template
+    out = []
+    for t in range(30):
+        em = np.full(n, -2.0)
+        if t <= 12:
+            em[t], change = 0.0, 1.0
+        else:
+            em[12] = em[13] = -0.3
+            change = 0.5 if t == 13 else stop_change  # half a template, then the stop
+        r = eng.push(em, np.ones(len(cfg.methods)), change, change)
+        out.append((t, r.template, r.speed, r.confidence, r.accepted))
+    return out
+
+
+def test_a_stop_between_two_templates_reports_the_posterior_s_best_window():
+    """Stopped between templates 12 and 13, the posterior splits between them (about .53 /
+    .45) with a little mass on 14 (the path that drove on a template before it stopped).
+    The best path's end is 12, so the confidence around it (11 .. 13) leaves 14's mass out:
+    .98, not accepted for the whole stop. ``match_on='window-at-stop'`` (robust) reports
+    13, whose window 12 .. 14 holds .99+: the same place, accepted. While moving both
+    rules report the same."""
+    path = _stop_between_templates('path')
+    window = _stop_between_templates('window-at-stop')
+    stop = [i for i, r in enumerate(path) if r[0] >= 16]
+    assert all(path[i][1] == 12 and path[i][2] == 0.0 for i in stop)
+    assert all(0.97 < path[i][3] < 0.99 and not path[i][4] for i in stop)
+    assert all(window[i][1] == 13 and window[i][2] == 0.0 for i in stop)
+    assert all(window[i][3] >= 0.99 and window[i][4] for i in stop)
+    moving = [i for i, r in enumerate(path) if r[2] not in (0.0, None) and r[0] <= 14]
+    assert len(moving) >= 8
+    assert all(path[i] == window[i] for i in moving)
+    # a view that changes by more than the slowest moving class would change it (1/3 map
+    # step) may be a robot that drove on: the path's end is reported, as with 'path'
+    assert engine_config_from_preset('robust').slowest_speed() == pytest.approx(1 / 3)
+    assert _stop_between_templates('window-at-stop', 0.4) == _stop_between_templates('path', 0.4)
+
+
+def test_window_mode_is_the_best_window_of_the_posterior():
+    from mpf_ros.core.hmm import posterior_confidence, window_mode
+    final = np.log(np.array([0.01, 0.005, 0.5, 0.47, 0.017, 0.001]))
+    assert int(np.argmax(final)) == 2
+    assert window_mode(final, 1, 1.0) == 3     # 2 .. 4 holds .987, 1 .. 3 only .975
+    assert posterior_confidence(final, 3, 1, 1.0) > posterior_confidence(final, 2, 1, 1.0)
+    assert window_mode(final, 0, 1.0) == 2     # radius 0: the argmax
+    assert window_mode(np.zeros(5), 1, 1.0) == 1  # ties: the smallest index
+    rng = np.random.default_rng(5)
+    for _ in range(20):
+        f = rng.normal(0, 3, 30)
+        best = window_mode(f, 2, 0.7, 0.8)
+        conf = [posterior_confidence(f, k, 2, 0.7, 0.8) for k in range(30)]
+        assert conf[best] == pytest.approx(max(conf))
+
+
+def test_fast_path_window_mode_counts_the_templates_it_did_not_score():
+    """The fast path's window over the active templates (sorted) and, for each template
+    of the window outside them, the weight the sample's templates stand for."""
+    from types import SimpleNamespace
+
+    from mpf_ros.core.fast import FastEngine
+    from mpf_ros.core.hmm import window_mode
+    rng = np.random.default_rng(8)
+    cfg = engine_config_from_preset('robust')
+    n = 50
+    f = rng.normal(0, 2, n)
+    eng = SimpleNamespace(config=cfg, n=n)
+    eng._rest_weight = lambda z, idx, pure: FastEngine._rest_weight(eng, z, idx, pure)
+    everything = np.arange(n)
+    pos = FastEngine._window_mode(eng, f, everything, np.zeros(n, bool), 1.0)
+    assert pos == window_mode(f, cfg.confidence_radius, cfg.confidence_temperature)
+    idx = np.sort(rng.choice(n, 20, replace=False))
+    pure = np.zeros(20, bool)
+    pure[::4] = True
+    pos = FastEngine._window_mode(eng, f[idx], idx, pure, 1.0)
+    z = np.exp((f[idx] - f[idx].max()) / cfg.confidence_temperature)
+    dense = np.full(n, z[pure].mean())
+    dense[idx] = z
+    mass = [dense[max(0, k - 1):k + 2].sum() for k in idx]
+    assert pos == int(np.argmax(mass))
+
+
+def test_match_on_values_are_checked():
+    assert engine_config_from_preset('robust').match_on == 'window-at-stop'
+    assert engine_config_from_preset('paper').match_on == 'path'
+    with pytest.raises(ConfigError, match='match_on: expected one of'):
+        engine_config_from_preset('robust', match_on='middle')
+    with pytest.raises(ConfigError, match="match_on: 'window' needs motion_model 'speed'"):
+        engine_config_from_preset('paper', match_on='window')
+    # the preset's default does nothing under the window model (it has no stationary path)
+    cfg = engine_config_from_preset('robust', motion_model='window')
+    assert cfg.match_on == 'window-at-stop' and not cfg.match_by_window(0.0, 0.0)
+    from mpf_ros.ros.params import PARAMS, engine_config
+    values = {p.name: p.default for p in PARAMS}
+    values.update(preset='robust', match_on='path')
+    assert engine_config(values).match_on == 'path'
+    values.update(match_on='centre')
+    with pytest.raises(ConfigError, match='match_on'):
+        engine_config(values)

@@ -30,6 +30,9 @@ NORMALISATIONS = ('minmax', 'robust')
 QUALITY_MEASURES = ('path', 'sequence')
 MOTION_MODELS = ('window', 'speed')
 ACCEPT_RULES = ('quality', 'confidence')
+#: what ``match`` reports (``match_on``): the best path's end, the template whose
+#: +-confidence_radius window holds the most posterior mass, or that only while stopped
+MATCH_RULES = ('path', 'window', 'window-at-stop')
 
 
 def parse_speeds(text: str) -> tuple[float, ...]:
@@ -244,6 +247,7 @@ class EngineConfig:
     confidence_radius: int = 1
     confidence_temperature: float = 0.30
     accept_on: str = 'quality'
+    match_on: str = 'path'
     accept_confidence: float = 0.99
     accept_min_evidence: float = 0.0
     accept_continuity: bool = False
@@ -309,6 +313,13 @@ class EngineConfig:
     continues the previous frame's match at the newest state's speed, to within one template
     (``engine.continues``): a frame at which the estimate jumped (a revision of where the
     robot is, or a speed change the path has just taken) is published but not yet accepted.
+    ``match_on`` says which template is reported: ``'path'`` the best path's end (the
+    paper's), ``'window'`` the template whose +-``confidence_radius`` window holds the most
+    posterior mass (the report most likely to be within the radius, so the one whose
+    confidence is highest), ``'window-at-stop'`` (robust) that only while the best path's
+    newest state stands still and the view changed by less than the slowest moving class
+    would change it (``match_by_window``, ``hmm.window_mode``; 'window' needs the 'speed'
+    model, 'window-at-stop' does nothing without it).
     With ``hindsight_frames = k`` > 0 every match is checked again k frames later against
     the best path then (``engine.Hindsight``): the share of the recent matches (an
     exponential average over about ``hindsight_horizon`` of them) that hindsight moved by more
@@ -373,6 +384,10 @@ class EngineConfig:
             (self.stay_view_cost >= 0.0, 'stay_view_cost: expected >= 0'),
             (isinstance(self.move_view_span, bool),
              'move_view_span: expected true or false'),
+            (self.match_on in MATCH_RULES, f'match_on: expected one of {MATCH_RULES}'),
+            (self.match_on != 'window' or self.motion_model == 'speed',
+             "match_on: 'window' needs motion_model 'speed' (the window model's path ends "
+             "where its best score is; give 'path')"),
             (self.confidence_temperature > 0.0, 'confidence_temperature: expected > 0'),
             (0 <= self.confidence_radius <= 10000, 'confidence_radius: expected 0 .. 10000'),
             (self.motion_model == 'window' or self.step_penalty == 0.0,
@@ -399,6 +414,24 @@ class EngineConfig:
         (``accept_min_evidence``): the acceptance rule's gate, and which matches the hindsight
         share and the temperature fit are over."""
         return evidence_seen >= self.accept_min_evidence
+
+    def match_by_window(self, speed: float, view_change: float | None = None) -> bool:
+        """Whether the match is the posterior's best window (``match_on``) at a frame whose
+        best path's newest state moves at ``speed`` templates per frame and whose view changed
+        by ``view_change`` map steps (None: not known). ``'window-at-stop'``: while the path
+        stands still and the view changed by less than the slowest moving class would change
+        it (1/3 of a map step in the robust preset): a view that changed by more may be a
+        robot that drove on, matched as standing by a path that has not seen it yet."""
+        if self.match_on == 'window':
+            return True
+        if self.match_on != 'window-at-stop' or speed != 0.0 or self.motion_model != 'speed':
+            return False
+        return view_change is None or not view_change > self.slowest_speed()
+
+    def slowest_speed(self) -> float:
+        """The slowest moving speed class, in templates per frame (inf: none)."""
+        return min((v * self.reference_speed for v in self.speed_classes if v > 0),
+                   default=float('inf'))
 
     def acceptance_rule(self) -> str:
         """What ``accepted`` means under this configuration, for logs and summaries."""
@@ -451,6 +484,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         # mapping robot waiting at a station, crossed the change into it: core/motion.py)
         'move_view_span': True,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
+        # while the robot stands still the match is the template whose +-1 window holds the
+        # most posterior mass: a stop between two map frames splits the posterior between
+        # them, and the best path's end is whichever scores a little higher (README)
+        'match_on': 'window-at-stop',
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README),
         # with the hindsight discount below

@@ -17,7 +17,7 @@ from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.fusion import RULES
 from mpf_ros.core.hmm import (SpeedFilter, column_quality, local_contrast, max_outside,
                               normalise_observation, normalise_robust, posterior_confidence,
-                              ratio_at, viterbi)
+                              ratio_at, viterbi, window_mode)
 from mpf_ros.core.methods.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.methods.hog import HOGMatcher
 from mpf_ros.core.methods.sad import SADMatcher
@@ -279,6 +279,14 @@ class MPFEngine:
             final = self._filter.final()
             path, speeds = self._filter.backtrack(int(np.argmax(final)), self._count)
             speed = float(speeds[-1])
+            if cfg.match_by_window(speed, view_change):
+                # the posterior's best window, scored at the best path's own discount
+                _, evidence = discounted(cfg, path, 1.0, self._weights[order], speed)
+                best = window_mode(final, cfg.confidence_radius,
+                                   cfg.confidence_temperature, evidence)
+                if best != int(path[-1]):
+                    path, speeds = self._filter.backtrack(best, self._count)
+                    speed = float(speeds[-1])
         else:
             start = self.sequence_start(self._col_quality[order])
             em = self._emissions[order[start:]]

@@ -1296,10 +1296,16 @@ class FastEngine:
             return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
+        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        if cfg.match_by_window(float(speeds[-1]), view_change):
+            _, evidence = discounted(cfg, path, 1.0, self._weights[order], float(speeds[-1]))
+            best = self._window_mode(final, idx, pure, evidence)
+            if best != pos:
+                pos = best
+                path, speeds = self._filter.backtrack(pos, self._count)
         match = int(idx[pos])
         outside = max_outside_among(final, idx, match, cfg.r_window)
         quality = 1.0 if not np.isfinite(outside) else float(np.exp(-(final[pos] - outside)))
-        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         quality, evidence = discounted(cfg, path, quality, self._weights[order],
                                        float(speeds[-1]))
         conf_evidence, rate = hindsight_evidence(
@@ -1313,6 +1319,28 @@ class FastEngine:
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
                                 revision_rate=rate)
 
+    def _rest_weight(self, z: np.ndarray, idx: np.ndarray, pure: np.ndarray) -> float:
+        """The posterior weight of each template outside the active set: the mean of the
+        sample's templates outside the candidates and beam (0 when every template is
+        active)."""
+        if self.n > idx.shape[0] and pure.any():
+            return float(z[pure].mean())
+        return 0.0
+
+    def _window_mode(self, final, idx, pure, evidence) -> int:
+        """``hmm.window_mode`` over all N, among the active templates (sorted ``idx``): the
+        position in ``idx`` of the template whose +-R window holds the most mass, the
+        templates outside the active set at ``_rest_weight`` each."""
+        cfg = self.config
+        r = cfg.confidence_radius
+        z = np.exp((final - final.max()) * (evidence / cfg.confidence_temperature))
+        cum = np.concatenate(([0.0], np.cumsum(z)))
+        lo = np.maximum(0, idx - r)
+        hi = np.minimum(self.n, idx + r + 1)
+        a, b = np.searchsorted(idx, lo), np.searchsorted(idx, hi)
+        mass = cum[b] - cum[a] + self._rest_weight(z, idx, pure) * ((hi - lo) - (b - a))
+        return int(np.argmax(mass))
+
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the
         others as the sample's templates outside the candidates and beam stand for them."""
@@ -1321,10 +1349,7 @@ class FastEngine:
         match = int(idx[pos])
         r = cfg.confidence_radius
         near = (idx >= match - r) & (idx <= match + r)
-        total = float(z.sum())
-        rest = self.n - idx.shape[0]
-        if rest > 0 and pure.any():
-            total += rest * float(z[pure].mean())
+        total = float(z.sum()) + (self.n - idx.shape[0]) * self._rest_weight(z, idx, pure)
         if not np.isfinite(total) or total <= 0.0:
             return 0.0
         return float(min(1.0, z[near].sum() / total))

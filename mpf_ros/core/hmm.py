@@ -513,6 +513,19 @@ class SpeedFilter:
         self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])
 
+def window_mode(final: np.ndarray, r_window: int, temperature: float,
+                evidence: float = 1.0) -> int:
+    """The template whose ``[k - R, k + R]`` window holds the most posterior mass
+    (``posterior_confidence``'s posterior): the report most likely to be within R templates
+    of the robot, so the one of highest confidence. Ties go to the smallest index."""
+    z = np.exp((final - final.max()) * (evidence / temperature))
+    cum = np.concatenate(([0.0], np.cumsum(z)))
+    n = final.shape[0]
+    k = np.arange(n)
+    mass = cum[np.minimum(n, k + r_window + 1)] - cum[np.maximum(0, k - r_window)]
+    return int(np.argmax(mass))
+
+
 def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
                          evidence: float = 1.0) -> float:
     """Posterior probability that the robot is within +-R templates of ``match``.

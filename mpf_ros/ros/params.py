@@ -88,6 +88,13 @@ PARAMS: tuple[Param, ...] = (
           'change) with view_evidence): over its first few frames a wrong place can match them '
           "all. 0 = from the first match. -1 = the preset's (robust 10, paper 0).",
           runtime=True),
+    Param('match_on', '', "path | window | window-at-stop: which template is reported. "
+          "'path' the best path's end (the paper's); 'window' the template whose "
+          '+-confidence radius window holds the most posterior mass (the report most likely '
+          "to be within it); 'window-at-stop' that only while the path stands still and the "
+          'view changed by less than the slowest moving class would change it (a stop '
+          "between two map frames splits the posterior between them). '' = the preset's "
+          "(robust window-at-stop, paper path)."),
     Param('accept_continuity', '', "on | off (or true | false). 'on' accepts only a match "
           "that continues the previous frame's match at the path's speed, to within one "
           'template: a frame at which the estimate jumped is published, not yet accepted. '
@@ -191,6 +198,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         accept_confidence=given('accept_confidence', float),
         accept_min_evidence=given('accept_min_evidence', float),
         accept_continuity=given('accept_continuity', _on_off('accept_continuity')),
+        match_on=given('match_on', str),
         hindsight_frames=given('hindsight_frames', int))
 
 

@@ -212,6 +212,7 @@ def main(args) -> int:
         stationary_by_evidence=args.stationary_by_evidence,
         confidence_temperature=args.confidence_temperature,
         confidence_radius=args.confidence_radius, accept_on=args.accept_on,
+        match_on=args.match_on,
         accept_confidence=args.accept_confidence,
         accept_min_evidence=args.accept_min_evidence,
         accept_continuity=args.accept_continuity, hindsight_frames=args.hindsight_frames,
@@ -477,6 +478,11 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--accept-on', choices=['quality', 'confidence'], help='what accepted '
                    'means: quality <= --accept-threshold (paper) or confidence >= '
                    '--accept-confidence (robust)')
+    p.add_argument('--match-on', choices=['path', 'window', 'window-at-stop'],
+                   help="which template is reported: the best path's end (path, paper), the "
+                   'template whose +-confidence-radius window holds the most posterior mass '
+                   '(window), or that only while the path stands still and the view barely changed '
+                   '(window-at-stop, robust); window modes need --motion-model speed')
     p.add_argument('--accept-confidence', type=float, help='confidence a match needs to be '
                    'accepted, 0..1 (with --accept-on confidence)')
     p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
