@@ -46,7 +46,7 @@ mpf_localizer:
     accept_confidence: -1.0
     # A match is accepted only once the traverse (since the start or a reset) holds this many frames of evidence (a frame counts min(1, view change) with view_evidence): over its first few frames a wrong place can match them all. 0 = from the first match. -1 = the preset's (robust 10, paper 0). (changeable at run time)
     accept_min_evidence: -1.0
-    # path | window | window-at-stop: which template is reported. 'path' the best path's end (the paper's); 'window' the template whose +-confidence radius window holds the most posterior mass (the report most likely to be within it); 'window-at-stop' that only while the path stands still and the view changed by less than the slowest moving class would change it (a stop between two map frames splits the posterior between them). '' = the preset's (robust window-at-stop, paper path).
+    # path | window | window-at-stop: which template is reported. 'path' the best path's end (the paper's); 'window' the template whose +-confidence radius window holds the most posterior mass (the report most likely to be within it); 'window-at-stop' that only while the path stands still and the view changed by less than the slowest moving class would change it (a stop between two map frames splits the posterior between them). '' = the preset's (path in both).
     match_on: ''
     # on | off (or true | false). 'on' accepts only a match that continues the previous frame's match at the path's speed, to within one template: a frame at which the estimate jumped is published, not yet accepted. '' = the preset's (robust on, paper off). (changeable at run time)
     accept_continuity: ''

@@ -208,7 +208,7 @@ def test_a_stop_between_two_templates_reports_the_posterior_s_best_window():
     """Stopped between templates 12 and 13, the posterior splits between them (about .53 /
     .45) with a little mass on 14 (the path that drove on a template before it stopped).
     The best path's end is 12, so the confidence around it (11 .. 13) leaves 14's mass out:
-    .98, not accepted for the whole stop. ``match_on='window-at-stop'`` (robust) reports
+    .98, not accepted for the whole stop. ``match_on='window-at-stop'`` reports
     13, whose window 12 .. 14 holds .99+: the same place, accepted. While moving both
     rules report the same."""
     path = _stop_between_templates('path')
@@ -271,14 +271,14 @@ def test_fast_path_window_mode_counts_the_templates_it_did_not_score():
 
 
 def test_match_on_values_are_checked():
-    assert engine_config_from_preset('robust').match_on == 'window-at-stop'
+    assert engine_config_from_preset('robust').match_on == 'path'
     assert engine_config_from_preset('paper').match_on == 'path'
     with pytest.raises(ConfigError, match='match_on: expected one of'):
         engine_config_from_preset('robust', match_on='middle')
     with pytest.raises(ConfigError, match="match_on: 'window' needs motion_model 'speed'"):
         engine_config_from_preset('paper', match_on='window')
-    # the preset's default does nothing under the window model (it has no stationary path)
-    cfg = engine_config_from_preset('robust', motion_model='window')
+    # nothing happens under the window model (it has no stationary path)
+    cfg = engine_config_from_preset('robust', motion_model='window', match_on='window-at-stop')
     assert cfg.match_on == 'window-at-stop' and not cfg.match_by_window(0.0, 0.0)
     from mpf_ros.ros.params import PARAMS, engine_config
     values = {p.name: p.default for p in PARAMS}

@@ -807,8 +807,7 @@ def test_a_path_that_stood_still_over_two_frames_pays_for_a_changing_view():
         eng = MPFEngine(n, engine_config_from_preset('robust', stay_view_cost=stay))
         res = [eng.step(d, 0.8 if i else None, vc2 if i > 1 else None)
                for i, d in enumerate(frames)]
-        # on the hub or next to it (the window reported while stopped, match_on)
-        return sum(abs(r.template - 100) <= 1 and r.speed == 0.0 for r in res[30:60])
+        return sum(r.template == 100 and r.speed == 0.0 for r in res[30:60])
     assert parked(0.0) >= 5
     assert parked(2.0) == 0
     assert parked(2.0, vc2=None) == parked(0.0)  # no two-frame change known: no charge

@@ -316,7 +316,7 @@ class EngineConfig:
     ``match_on`` says which template is reported: ``'path'`` the best path's end (the
     paper's), ``'window'`` the template whose +-``confidence_radius`` window holds the most
     posterior mass (the report most likely to be within the radius, so the one whose
-    confidence is highest), ``'window-at-stop'`` (robust) that only while the best path's
+    confidence is highest), ``'window-at-stop'`` that only while the best path's
     newest state stands still and the view changed by less than the slowest moving class
     would change it (``match_by_window``, ``hmm.window_mode``; 'window' needs the 'speed'
     model, 'window-at-stop' does nothing without it).
@@ -484,10 +484,11 @@ PRESETS: dict[str, dict[str, Any]] = {
         # mapping robot waiting at a station, crossed the change into it: core/motion.py)
         'move_view_span': True,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
-        # while the robot stands still the match is the template whose +-1 window holds the
-        # most posterior mass: a stop between two map frames splits the posterior between
-        # them, and the best path's end is whichever scores a little higher (README)
-        'match_on': 'window-at-stop',
+        # the match is the best path's end; 'window-at-stop' (the posterior's best window
+        # while stopped) raises the recall of accepted at stops on the development data but
+        # accepted more wrong matches under a viewpoint change than the threshold allows
+        # (README: the match while stopped), so it is an option, not the default
+        'match_on': 'path',
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `sweep --calibrate`, README),
         # with the hindsight discount below

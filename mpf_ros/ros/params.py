@@ -94,7 +94,7 @@ PARAMS: tuple[Param, ...] = (
           "to be within it); 'window-at-stop' that only while the path stands still and the "
           'view changed by less than the slowest moving class would change it (a stop '
           "between two map frames splits the posterior between them). '' = the preset's "
-          "(robust window-at-stop, paper path)."),
+          "(path in both)."),
     Param('accept_continuity', '', "on | off (or true | false). 'on' accepts only a match "
           "that continues the previous frame's match at the path's speed, to within one "
           'template: a frame at which the estimate jumped is published, not yet accepted. '

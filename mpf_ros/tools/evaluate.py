@@ -482,7 +482,7 @@ def add_engine_arguments(p) -> None:
                    help="which template is reported: the best path's end (path, paper), the "
                    'template whose +-confidence-radius window holds the most posterior mass '
                    '(window), or that only while the path stands still and the view barely changed '
-                   '(window-at-stop, robust); window modes need --motion-model speed')
+                   '(window-at-stop); window needs --motion-model speed (default: path)')
     p.add_argument('--accept-confidence', type=float, help='confidence a match needs to be '
                    'accepted, 0..1 (with --accept-on confidence)')
     p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
