@@ -255,7 +255,7 @@ def test_fast_path_window_mode_counts_the_templates_it_did_not_score():
     n = 50
     f = rng.normal(0, 2, n)
     eng = SimpleNamespace(config=cfg, n=n)
-    eng._rest_weight = lambda z, idx, pure: FastEngine._rest_weight(eng, z, idx, pure)
+    eng._rest_weight = lambda z, n_active: FastEngine._rest_weight(eng, z, n_active)
     everything = np.arange(n)
     pos = FastEngine._window_mode(eng, f, everything, np.zeros(n, bool), 1.0)
     assert pos == window_mode(f, cfg.confidence_radius, cfg.confidence_temperature)

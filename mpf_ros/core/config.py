@@ -296,8 +296,8 @@ class EngineConfig:
     need the sad method and the 'speed' model), with ``move_view_span`` against what the
     map changes over the state's own step into that template instead (``motion.span_steps``:
     a path that coasts from a textured place into a stretch where the map stood still,
-    a station the mapping robot waited at, is charged too); ``stay_view_cost`` > 0 charges a stationary
-    state that was stationary the frame before too up to that log cost while the view
+    a station the mapping robot waited at, is charged too); ``stay_view_cost`` > 0 charges
+    a stationary state that was stationary the frame before too up to that log cost while the view
     changed by more than a map step over those two frames (``stop_view_cost``'s ramp on the
     two-frame change: a half-speed robot or one in a stretch of weak evidence is not held
     on one template); the sequence is the filter's fading memory

@@ -70,7 +70,8 @@ from mpf_ros.core.engine import (NOT_LOCALIZED, MatchResult, MPFEngine, discount
                                  hindsight_evidence, localized_result, new_hindsight)
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core import motion
-from mpf_ros.core.hmm import SpeedFilter, add_frame, local_contrast, max_outside_among
+from mpf_ros.core.hmm import (SpeedFilter, add_frame, local_contrast, max_outside_among,
+                              window_mode)
 from mpf_ros.core.methods.cnn import _standardise, _unit_rows
 from mpf_ros.core.fusion import RULES
 
@@ -1319,12 +1320,12 @@ class FastEngine:
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
                                 revision_rate=rate)
 
-    def _rest_weight(self, z: np.ndarray, idx: np.ndarray, pure: np.ndarray) -> float:
-        """The posterior weight of each template outside the active set: the mean of the
-        sample's templates outside the candidates and beam (0 when every template is
-        active)."""
-        if self.n > idx.shape[0] and pure.any():
-            return float(z[pure].mean())
+    def _rest_weight(self, z_pure: np.ndarray, n_active: int) -> float:
+        """The posterior weight of each template outside the active set (of ``n_active``):
+        the mean of the sample's templates outside the candidates and beam, ``z_pure`` (0
+        when every template is active)."""
+        if self.n > n_active and z_pure.size:
+            return float(z_pure.mean())
         return 0.0
 
     def _window_mode(self, final, idx, pure, evidence) -> int:
@@ -1332,14 +1333,10 @@ class FastEngine:
         position in ``idx`` of the template whose +-R window holds the most mass, the
         templates outside the active set at ``_rest_weight`` each."""
         cfg = self.config
-        r = cfg.confidence_radius
-        z = np.exp((final - final.max()) * (evidence / cfg.confidence_temperature))
-        cum = np.concatenate(([0.0], np.cumsum(z)))
-        lo = np.maximum(0, idx - r)
-        hi = np.minimum(self.n, idx + r + 1)
-        a, b = np.searchsorted(idx, lo), np.searchsorted(idx, hi)
-        mass = cum[b] - cum[a] + self._rest_weight(z, idx, pure) * ((hi - lo) - (b - a))
-        return int(np.argmax(mass))
+        scale = evidence / cfg.confidence_temperature
+        rest = self._rest_weight(np.exp((final[pure] - final.max()) * scale), idx.shape[0])
+        return window_mode(final, cfg.confidence_radius, cfg.confidence_temperature,
+                           evidence, idx, self.n, rest)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         """``hmm.posterior_confidence`` over all N: the active templates exactly, the
@@ -1349,7 +1346,8 @@ class FastEngine:
         match = int(idx[pos])
         r = cfg.confidence_radius
         near = (idx >= match - r) & (idx <= match + r)
-        total = float(z.sum()) + (self.n - idx.shape[0]) * self._rest_weight(z, idx, pure)
+        rest = self._rest_weight(z[pure], idx.shape[0])
+        total = float(z.sum()) + (self.n - idx.shape[0]) * rest
         if not np.isfinite(total) or total <= 0.0:
             return 0.0
         return float(min(1.0, z[near].sum() / total))

@@ -449,8 +449,8 @@ class SpeedFilter:
         is scaled by it and the memory fades by ``memory ** weight``,
         ``motion.evidence_weight``); ``move_cost`` ``(N,)`` a log cost for the states that
         step forward at this frame, per template (``motion.move_cost``: a still view where the
-        map changes), or ``(S, N)``, per step size (``add_frame``); ``stay_cost`` >= 0 a log cost for a stationary state that was stationary
-        the frame before too (``motion.stop_cost`` of the view change over two frames: a path
+        map changes), or ``(S, N)``, per step size (``add_frame``); ``stay_cost`` >= 0 a log
+        cost for a stationary state that was stationary the frame before too (``motion.stop_cost`` of the view change over two frames: a path
         that stood still over both cannot have seen the view change by a map step)."""
         self.t += 1
         h = self.history
@@ -514,15 +514,22 @@ class SpeedFilter:
         return path, np.array([self.state_speed[s] for s in state])
 
 def window_mode(final: np.ndarray, r_window: int, temperature: float,
-                evidence: float = 1.0) -> int:
+                evidence: float = 1.0, idx: np.ndarray | None = None, n: int | None = None,
+                rest: float = 0.0) -> int:
     """The template whose ``[k - R, k + R]`` window holds the most posterior mass
     (``posterior_confidence``'s posterior): the report most likely to be within R templates
-    of the robot, so the one of highest confidence. Ties go to the smallest index."""
+    of the robot, so the one of highest confidence. Ties go to the smallest index.
+
+    ``idx``: the sorted templates ``final`` scores, of ``n`` (the fast path's active set;
+    None: all of them), the others in a window counted at ``rest`` times the best's
+    weight each; returns the position in ``idx``."""
     z = np.exp((final - final.max()) * (evidence / temperature))
     cum = np.concatenate(([0.0], np.cumsum(z)))
-    n = final.shape[0]
-    k = np.arange(n)
-    mass = cum[np.minimum(n, k + r_window + 1)] - cum[np.maximum(0, k - r_window)]
+    if idx is None:
+        idx, n = np.arange(final.shape[0]), final.shape[0]
+    lo, hi = np.maximum(0, idx - r_window), np.minimum(n, idx + r_window + 1)
+    a, b = np.searchsorted(idx, lo), np.searchsorted(idx, hi)
+    mass = cum[b] - cum[a] + rest * ((hi - lo) - (b - a))
     return int(np.argmax(mass))
 
 
