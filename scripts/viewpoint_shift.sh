@@ -4,7 +4,8 @@
 # view shifted sideways by +-0.15 of its width, at stride 1, query stride 2 and the mixed
 # profile (SPEEDS="s1 q2 mixed" by default; also q3, r2 = reference stride 2, ramp, stopgo).
 # SHIFTS="0.3 -0.3" (default "0.15 -0.15") and DATASETS="gardens_point corridor" (default all
-# three) choose other runs (README: a larger shift).
+# three) choose other runs (README: a larger shift); EXTRA="--match-on window-at-stop" adds
+# evaluate flags to every run.
 # Usage: [SPEEDS="..."] [SHIFTS="..."] [DATASETS="..."] bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
 # one evaluate JSON per run, then the README table and SUMMARY (default OUT_DIR/summary.json;
 # docs/viewpoint_shift.json is one); about 25 minutes on 2 cores, the first time extracting the
@@ -15,6 +16,7 @@ OUT=${1:-/tmp/mpf_viewpoint_shift}
 S=../shared/data
 PY=${PYTHON:-.venv/bin/python}
 mkdir -p "$OUT"
+read -r -a extra <<< "${EXTRA:-}"
 for ds in ${DATASETS:-gardens_point corridor nordland_64x32}; do
   case $ds in
     gardens_point) A=$S/gardens_point/day_right; B=$S/gardens_point/night_right;;
@@ -36,7 +38,7 @@ for ds in ${DATASETS:-gardens_point corridor nordland_64x32}; do
         out=$OUT/${ds}_${dir}_${sh}_${sp}.json
         echo -n "$ds $dir $sh $sp: "
         "$PY" -m mpf_ros evaluate --reference "$R" --query "$Q" --gt "$GT" --preset robust \
-          --cache .mpf_cache --query-viewpoint-shift $sh "${s[@]}" --json "$out" 2>/dev/null \
+          --cache .mpf_cache --query-viewpoint-shift $sh "${s[@]}" "${extra[@]}" --json "$out" 2>/dev/null \
           | tail -1
       done
     done

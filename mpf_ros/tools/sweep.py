@@ -117,18 +117,18 @@ def cell_case(spec, data: Path, cache: Path, details: bool = False):
 
 def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
              speed_classes: tuple[float, ...] | None = None,
-             speed_free_min: float | None = None) -> list:
+             speed_free_min: float | None = None, match_on: str | None = None) -> list:
     """One cell for every preset: ``[(row, (finals, correct, n_pos, continues) or None),
-    ...]`` (``continues``: each final's ``MatchResult.continues``). ``speed_classes``
-    and ``speed_free_min`` replace those of the presets with the velocity-state model
-    (``--speed-classes``, ``--speed-free-min``).
+    ...]`` (``continues``: each final's ``MatchResult.continues``). ``speed_classes``,
+    ``speed_free_min`` and ``match_on`` replace those of the presets with the velocity-state
+    model (``--speed-classes``, ``--speed-free-min``, ``--match-on``).
     Runs in this process or on a cluster worker."""
     name, direction, speed = spec
     dist, gt, frame_speed, featureless = cell_case(spec, Path(data), Path(cache),
                                                    details=True)
     out = []
     for preset in presets:
-        cfg = preset_config(preset, speed_classes, speed_free_min)
+        cfg = preset_config(preset, speed_classes, speed_free_min, match_on)
         keep = calibrate and preset == 'robust'
         results, finals, ms = run_engine(dist, cfg, keep)
         s = report(results, gt, 'standard', pr_score(cfg))
@@ -147,9 +147,10 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
 
 
 def preset_config(preset: str, speed_classes: tuple[float, ...] | None = None,
-                  speed_free_min: float | None = None):
-    """The engine configuration of ``preset``, with ``speed_classes`` and ``speed_free_min``
-    where the preset has the velocity-state model (the others have no classes)."""
+                  speed_free_min: float | None = None, match_on: str | None = None):
+    """The engine configuration of ``preset``, with ``speed_classes``, ``speed_free_min``
+    and ``match_on`` where the preset has the velocity-state model (the others have no
+    classes, and their path ends where its best score is)."""
     cfg = engine_config_from_preset(preset)
     if cfg.motion_model == 'speed':
         over = {}
@@ -157,6 +158,8 @@ def preset_config(preset: str, speed_classes: tuple[float, ...] | None = None,
             over['speed_classes'] = tuple(speed_classes)
         if speed_free_min is not None:
             over['speed_free_min'] = float(speed_free_min)
+        if match_on is not None:
+            over['match_on'] = match_on
         if over:
             cfg = engine_config_from_preset(preset, **over)
     return cfg
@@ -269,14 +272,15 @@ def main(args) -> int:
             raise MPFError(f'{kind}: unknown {bad}; expected a subset of {list(known)}')
     presets = args.presets.split(',')
     for p in presets:  # refuse an unknown preset or bad classes before any work
-        preset_config(p, args.speed_classes, args.speed_free_min)
+        preset_config(p, args.speed_classes, args.speed_free_min, args.match_on)
     rows, collected = [], {}
     print('| dataset | direction | speed | preset | R@1 | R@100%P | P accepted | R accepted | '
           'accepted (wrong) | engine ms |')
     print('|---|---|---|---|---|---|---|---|---|---|')
     specs = cell_specs(args)
     common = (str(args.data), str(args.cache), presets, bool(args.calibrate),
-              tuple(args.speed_classes) if args.speed_classes else None, args.speed_free_min)
+              tuple(args.speed_classes) if args.speed_classes else None, args.speed_free_min,
+              args.match_on)
 
     def show(cell) -> None:
         for row, extra in cell:
@@ -376,6 +380,9 @@ def add_arguments(p) -> None:
     p.add_argument('--speed-free-min', type=float, metavar='V',
                    help='robust preset: moving classes slower than V are entered only from '
                    'their neighbouring classes (default: the preset\'s)')
+    p.add_argument('--match-on', choices=['path', 'window', 'window-at-stop'],
+                   help="robust preset: which template is reported (evaluate --match-on; "
+                   "default: the preset's, path)")
     p.add_argument('--cache', default='.mpf_cache', help='descriptor cache folder')
     p.add_argument('--cluster', metavar='ADDRESS|local:N',
                    help='run the cells on a Dask cluster (a scheduler address or local:N); '
