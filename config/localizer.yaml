@@ -24,10 +24,12 @@ mpf_localizer:
     v_max: -1
     # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 5x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,1/3,0.5,1,1.5,2,3,4,5).
+    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,1/3,1/2,2/3,1,4/3,3/2,2,3,4,5).
     speed_classes: ''
     # Robust preset: moving speed classes slower than this are entered only from their neighbouring classes (a robot slows to a crawl through half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5).
     speed_free_min: -1.0
+    # Robust preset: speed classes of more phases than this (the thirds 1/3, 2/3, 4/3: a speed between two coarser classes) are entered only from their neighbouring classes. 0 = any. -1 = the preset's (2).
+    speed_free_phases: -1
     # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0
     # Robust preset: on | off (or true | false). 'on' counts each frame as min(1, view change) frames of evidence and fades the memory by as much (a stop or a tunnel adds no new view; needs the sad method). '' = the preset's (robust on, paper off).

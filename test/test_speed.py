@@ -1,6 +1,7 @@
 """Issue 7: the velocity-state model, the calibrated confidence, the speed and stop protocol."""
 
 import argparse
+from fractions import Fraction
 import subprocess
 import sys
 from pathlib import Path
@@ -38,7 +39,7 @@ def run(cfg, frames, n):
     return [eng.step(d) for d in frames]
 
 
-@pytest.mark.parametrize('speed', [0.0, 1 / 3, 0.5, 1.0, 2.0, 3.0])
+@pytest.mark.parametrize('speed', [0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 2.0, 3.0])
 def test_robust_preset_tracks_every_speed_without_being_told(speed):
     n = 400
     start = 20.0
@@ -173,6 +174,7 @@ def test_paper_preset_keeps_quality_acceptance_and_adds_a_confidence():
     {'motion_model': 'speed', 'step_penalty': 0.5},
     {'stop_view_cost': -1.0}, {'stop_view_cost': float('nan')},
     {'move_view_cost': -1.0}, {'move_view_cost': float('nan')}, {'view_evidence': 'on'},
+    {'speed_free_phases': -1}, {'speed_free_phases': 7}, {'speed_free_phases': 2.5},
 ])
 def test_bad_engine_values_are_refused_with_the_reason(bad):
     name = next(iter(bad))
@@ -223,8 +225,8 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     values['accept_continuity'] = 'off'
     assert engine_config(values).accept_continuity is False
     # the speed classes: '' = the preset's; a list of numbers; anything else refused
-    assert engine_config(values).speed_classes == (0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0,
-                                                   5.0)
+    assert engine_config(values).speed_classes == (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5,
+                                                   2.0, 3.0, 4.0, 5.0)
     values['speed_classes'] = '0,0.5,1,1.5,2,3'
     assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     values['speed_classes'] = '0,1/3,1,2'                # fractions are read as such
@@ -236,6 +238,13 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
         validate(values)
     values['speed_free_min'] = -1.0                      # the preset's
     assert engine_config(values).speed_free_min == 0.5
+    values['speed_free_phases'] = 9
+    with pytest.raises(ConfigError, match='speed_free_phases: expected an integer 0 .. 6'):
+        validate(values)
+    values['speed_free_phases'] = 0                      # the thirds entered from anywhere
+    assert engine_config(values).speed_free_phases == 0
+    values['speed_free_phases'] = -1                     # the preset's
+    assert engine_config(values).speed_free_phases == 2
     values['speed_classes'] = '0,1,fast'
     with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
         validate(values)
@@ -286,6 +295,30 @@ def test_the_fast_classes_are_entered_only_from_their_neighbours():
     assert cur[:, 15].max() < cur[:, 13].max() - 1.0
 
 
+def test_the_thirds_are_entered_only_from_the_classes_beside_them():
+    """2/3 only from 1/2 and 1, 4/3 only from 1 and 3/2 (and the crawl 1/3 from standing
+    still and half speed): a speed between two coarser classes is reached through one of
+    them, so a path that lags or leads the robot cannot take one up from anywhere at once;
+    with ``free_phases`` 0 every class up to ``free_max`` is entered from every other."""
+    classes = (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 3.0)
+    for free_phases, expect in ((2, {1 / 3: {0, 1 / 3, .5}, 2 / 3: {.5, 2 / 3, 1},
+                                     4 / 3: {1, 4 / 3, 1.5}}),
+                                (0, {1 / 3: {0, 1 / 3, .5}})):
+        f = SpeedFilter(50, classes, 5, 2.0, 1.0, 0.95, 0.001, 20, 3.0, 0.5, free_phases)
+        sp = f.state_speed
+        free = {v for v in classes if v not in expect}
+        for s2 in range(f.n_states):
+            came = {sp[s1] for s1 in range(f.n_states) if f.source_states[s2, s1]}
+            v = sp[s2]
+            # a free class: every free class and the restricted classes beside it
+            want = expect.get(v, free | {classes[i] for i in (classes.index(v) - 1,
+                                                               classes.index(v) + 1)
+                                         if 0 <= i < len(classes) and classes[i] in expect})
+            assert {round(x, 6) for x in came} == {round(x, 6) for x in want}, (v, came)
+        # a restricted class has paid a change at the start of a traverse
+        assert all((c > 0) == (v in expect) for c, v in zip(f.start_cost, sp))
+
+
 def test_profiles_are_deterministic_and_mix_speeds():
     for name in PROFILES:
         a, b = profile(name, 500), profile(name, 500)
@@ -332,6 +365,7 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
     (['--preset', 'robust', '--hindsight-frames', '20'], 'hindsight_frames'),
     (['--preset', 'robust', '--speed-free-min', '-1'], 'speed_free_min: expected 0'),
+    (['--preset', 'robust', '--speed-free-phases', '9'], 'speed_free_phases: expected an'),
     (['--preset', 'robust', '--speed-classes', '0,1/0'], '--speed-classes: expected'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
@@ -368,12 +402,21 @@ def test_protocol_on_stored_descriptors(demo_stores, demo_route):
             query_stride=2, reference_stride=1, speed_profile='mixed'), None)
 
 
-def _allowed_change(speeds, free_max, free_min, c1, c2):
+def _restricted(v, free_max, free_min, free_phases=0):
+    """Is a class of speed v entered only from its neighbours? Faster than free_max, moving
+    slower than free_min, or (free_phases > 0) a step pattern of more than free_phases
+    frames: the thirds."""
+    phases = Fraction(v).limit_denominator(6).denominator
+    return v > free_max + 1e-9 or 0 < v < free_min - 1e-9 or 0 < free_phases < phases
+
+
+def _allowed_change(speeds, free_max, free_min, c1, c2, free_phases=0):
     """May class c2 be entered from class c1 by a change (the model's rule, written out)?
-    Free classes (standing still, and free_min .. free_max) from each other; the others
-    (crawls below free_min, the fast classes above free_max) only from a neighbour, and a
-    free class from a restricted neighbour too."""
-    free = [c for c, v in enumerate(speeds) if v <= free_max and (v == 0 or v >= free_min)]
+    Free classes (standing still, and free_min .. free_max, of at most free_phases phases)
+    from each other; the others (crawls below free_min, the fast classes above free_max,
+    the thirds) only from a neighbour, and a free class from a restricted neighbour too."""
+    free = [c for c, v in enumerate(speeds) if not _restricted(v, free_max, free_min,
+                                                                 free_phases)]
     if c1 in free and c2 in free:
         return True
     return abs(c1 - c2) <= 1
@@ -382,15 +425,18 @@ def _allowed_change(speeds, free_max, free_min, c1, c2):
 # free_max inf: every class from every class; 1.0: the 2x and 3x classes only from their
 # neighbours (the default's 4x and 5x, scaled down to a small map); free_min 0.5: the 1/3
 # class only from standing still and half speed (and they from it)
-@pytest.mark.parametrize('speeds, free_max, free_min', [
-    ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0),
-    ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0),
-    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5),
+@pytest.mark.parametrize('speeds, free_max, free_min, free_phases', [
+    ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0, 0),
+    ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0, 0),
+    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5, 0),
     # restricted at both ends and three multi-phase classes (1/3, 1/2, 3/2): the shared
     # maximum over the free classes and the per-class maxima over phases
-    ((0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0), 2.0, 0.5)])
+    ((0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0), 2.0, 0.5, 0),
+    # the thirds between the coarser classes, entered only from their neighbours
+    ((0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0), 3.0, 0.5, 2)])
 @pytest.mark.parametrize('with_stay', [False, True])
-def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, with_stay):
+def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, free_phases,
+                                                 with_stay):
     """The filter's O(N x states) step against the explicit (state, template) x (state,
     template) transition matrix: the same scores, and the backtracked path scores what the
     best final state scores (also with a stay cost on the stationary state's own carry that
@@ -398,7 +444,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, wit
     rng = np.random.default_rng(8)
     stays = rng.uniform(0.0, 3.0, 12) if with_stay else np.zeros(12)
     n, mu, jit, mem = 14, 2.0, 1.0, 0.95
-    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max, free_min)
+    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max, free_min, free_phases)
     s_n = f.n_states
     t = np.full((s_n, n, s_n, n), f.log_eps)
     for s2, entries in enumerate(f.entries):
@@ -409,7 +455,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, wit
                     if s1 == prev_phase:
                         v = cost
                     elif _allowed_change(speeds, free_max, free_min, f.states[s1][0],
-                                         f.states[s2][0]):
+                                         f.states[s2][0], free_phases):
                         v = cost - mu
                     else:
                         continue
@@ -427,9 +473,9 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, wit
                     ti[stop, j, stop, j + d] = max(t[stop, j, stop, j + d] - min(stays[i], mu),
                                                    f.log_eps)
         return ti
-    # the first frame: a restricted class (faster than free_max, or moving slower than
-    # free_min) has paid the change that enters it
-    start = np.array([mu if v > free_max + 1e-9 or 0 < v < free_min - 1e-9 else 0.0
+    # the first frame: a restricted class (faster than free_max, moving slower than
+    # free_min, or a third) has paid the change that enters it
+    start = np.array([mu if _restricted(v, free_max, free_min, free_phases) else 0.0
                       for v in f.state_speed])
     dense = emissions[0][None, :] - start[:, None]
     history = [dense]

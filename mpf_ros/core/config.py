@@ -228,9 +228,11 @@ class EngineConfig:
     stationary_by_evidence: bool = False
     motion_model: str = 'window'
     # every whole step the transition band allows (up to v_max = 5), the half steps 0.5 and
-    # 1.5 and a crawl at a third of the mapping speed; the classes above speed_free_max and
-    # below speed_free_min are entered only from their neighbours
-    speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 5.0)
+    # 1.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between 1/2,
+    # 1 and 3/2; the classes above speed_free_max, below speed_free_min and of more than
+    # speed_free_phases phases (the thirds) are entered only from their neighbours
+    speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 2.0 / 3.0, 1.0, 4.0 / 3.0, 1.5,
+                                        2.0, 3.0, 4.0, 5.0)
     speed_change_cost: float = 2.0
     #: classes up to this speed may change to any other at once; faster ones only to and
     #: from their neighbours (``hmm.SpeedFilter``)
@@ -238,6 +240,9 @@ class EngineConfig:
     #: moving classes slower than this (the crawl at 1/3) are entered only from their
     #: neighbours too, standing still and half speed (0: none)
     speed_free_min: float = 0.5
+    #: classes of more phases than this (the thirds: 1/3, 2/3, 4/3) are entered only from
+    #: their neighbours too (0: any number of phases is free)
+    speed_free_phases: int = 2
     speed_jitter_cost: float = 1.0
     stop_view_cost: float = 0.0
     view_evidence: bool = False
@@ -281,8 +286,10 @@ class EngineConfig:
     a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame;
     likewise a moving class slower than ``speed_free_min``, the crawl at 1/3, only from
     standing still and half speed, so a path that falls behind the robot does not take up
-    a crawl at once; a state of such a restricted class starts a traverse at
-    ``speed_change_cost``, the change every other path into it pays)
+    a crawl at once; and a class of more than ``speed_free_phases`` phases, a speed between
+    two coarser classes such as 2/3 or 4/3, only from those two; a state of such a
+    restricted class starts a traverse at ``speed_change_cost``, the change every other path
+    into it pays)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
@@ -374,6 +381,9 @@ class EngineConfig:
             (self.speed_free_max >= 0.0, 'speed_free_max: expected >= 0'),
             (0.0 <= self.speed_free_min <= self.speed_free_max,
              'speed_free_min: expected 0 .. speed_free_max'),
+            (isinstance(self.speed_free_phases, int) and not isinstance(
+                self.speed_free_phases, bool) and 0 <= self.speed_free_phases <= 6,
+             'speed_free_phases: expected an integer 0 .. 6'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
             (isinstance(self.stationary_by_evidence, bool),

@@ -164,7 +164,8 @@ class MPFEngine:
                 config.v_max, config.speed_change_cost, config.speed_jitter_cost,
                 1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                 config.speed_free_max * config.reference_speed,
-                config.speed_free_min * config.reference_speed)
+                config.speed_free_min * config.reference_speed,
+                config.speed_free_phases)
         self.reset()
 
     def reset(self) -> None:

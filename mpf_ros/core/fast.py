@@ -518,7 +518,8 @@ class _SparseFilter:
                             config.v_max, config.speed_change_cost, config.speed_jitter_cost,
                             1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                             config.speed_free_max * config.reference_speed,
-                            config.speed_free_min * config.reference_speed)
+                            config.speed_free_min * config.reference_speed,
+                            config.speed_free_phases)
         self._proto = proto
         self.states, self.entries = proto.states, proto.entries
         self.state_speed = proto.state_speed

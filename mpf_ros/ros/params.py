@@ -49,10 +49,14 @@ PARAMS: tuple[Param, ...] = (
     Param('speed_classes', '', "Robust preset: the velocity-state model's speed classes, "
           "comma-separated templates per frame in units of reference_speed, e.g. "
           "'0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their "
-          "neighbours; README: Faster than 3x). '' = the preset's (0,1/3,0.5,1,1.5,2,3,4,5)."),
+          "neighbours; README: Faster than 3x). '' = the preset's "
+          '(0,1/3,1/2,2/3,1,4/3,3/2,2,3,4,5).'),
     Param('speed_free_min', -1.0, 'Robust preset: moving speed classes slower than this are '
           'entered only from their neighbouring classes (a robot slows to a crawl through '
           "half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5)."),
+    Param('speed_free_phases', -1, 'Robust preset: speed classes of more phases than this '
+          '(the thirds 1/3, 2/3, 4/3: a speed between two coarser classes) are entered only '
+          "from their neighbouring classes. 0 = any. -1 = the preset's (2)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
@@ -187,6 +191,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         reference_speed=given('reference_speed', float),
         speed_classes=given('speed_classes', _speed_classes),
         speed_free_min=given('speed_free_min', float),
+        speed_free_phases=given('speed_free_phases', int),
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),

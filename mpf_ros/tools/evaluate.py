@@ -204,6 +204,7 @@ def main(args) -> int:
         reference_speed=args.reference_speed,
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
         speed_classes=args.speed_classes, speed_free_min=args.speed_free_min,
+        speed_free_phases=args.speed_free_phases,
         speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
@@ -448,6 +449,10 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--speed-free-min', type=float, help='moving speed classes slower than '
                    'this are entered only from their neighbouring classes (a robot slows to a '
                    'crawl through half speed); 0: none')
+    p.add_argument('--speed-free-phases', type=int, metavar='Q', help='speed classes of more '
+                   'phases than Q (the thirds 1/3, 2/3, 4/3: a speed between two coarser '
+                   "classes) are entered only from their neighbouring classes; 0: any "
+                   "(default: the preset's, 2)")
     p.add_argument('--speed-change-cost', type=float, help='log cost of a change of speed '
                    'class')
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '

@@ -48,6 +48,9 @@ SPEEDS = {
     'query stride 5': (5, 1, None),
     # slower than the protocol's half speed: a robot at a third of the mapping speed
     'reference stride 3': (1, 3, None),
+    # between two speed classes: 2/3 and 4/3 of the mapping speed
+    'speed 2/3': (2, 3, None),
+    'speed 4/3': (4, 3, None),
 }
 #: the speeds a sweep runs unless --speeds names others (the 42 runs of the README's table)
 DEFAULT_SPEEDS = ('stride 1', 'query stride 2', 'query stride 3', 'reference stride 2',
@@ -116,19 +119,17 @@ def cell_case(spec, data: Path, cache: Path, details: bool = False):
 
 
 def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
-             speed_classes: tuple[float, ...] | None = None,
-             speed_free_min: float | None = None, match_on: str | None = None) -> list:
+             model: dict | None = None) -> list:
     """One cell for every preset: ``[(row, (finals, correct, n_pos, continues) or None),
-    ...]`` (``continues``: each final's ``MatchResult.continues``). ``speed_classes``,
-    ``speed_free_min`` and ``match_on`` replace those of the presets with the velocity-state
-    model (``--speed-classes``, ``--speed-free-min``, ``--match-on``).
+    ...]`` (``continues``: each final's ``MatchResult.continues``). ``model`` replaces
+    options of the presets with the velocity-state model (``preset_config``).
     Runs in this process or on a cluster worker."""
     name, direction, speed = spec
     dist, gt, frame_speed, featureless = cell_case(spec, Path(data), Path(cache),
                                                    details=True)
     out = []
     for preset in presets:
-        cfg = preset_config(preset, speed_classes, speed_free_min, match_on)
+        cfg = preset_config(preset, **(model or {}))
         keep = calibrate and preset == 'robust'
         results, finals, ms = run_engine(dist, cfg, keep)
         s = report(results, gt, 'standard', pr_score(cfg))
@@ -146,22 +147,33 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
     return out
 
 
-def preset_config(preset: str, speed_classes: tuple[float, ...] | None = None,
-                  speed_free_min: float | None = None, match_on: str | None = None):
-    """The engine configuration of ``preset``, with ``speed_classes``, ``speed_free_min``
-    and ``match_on`` where the preset has the velocity-state model (the others have no
-    classes, and their path ends where its best score is)."""
+#: the velocity-state model's options a sweep may replace: (EngineConfig field, sweep flag)
+MODEL_OPTIONS = (('speed_classes', '--speed-classes'), ('speed_free_min', '--speed-free-min'),
+                 ('speed_free_phases', '--speed-free-phases'), ('match_on', '--match-on'))
+
+
+def model_options(args) -> dict:
+    """The ``MODEL_OPTIONS`` given on the command line (``None`` and empty left out)."""
+    out = {}
+    for field, flag in MODEL_OPTIONS:
+        v = getattr(args, flag[2:].replace('-', '_'), None)
+        if v is not None and not (isinstance(v, (list, tuple)) and not v):
+            out[field] = tuple(v) if isinstance(v, list) else v
+    return out
+
+
+def preset_config(preset: str, **model):
+    """The engine configuration of ``preset``, with the velocity-state model's options
+    ``model`` (``MODEL_OPTIONS``: ``speed_classes=...``, ``match_on=...``) where the preset
+    has that model (the others have no classes, and their path ends where its best score
+    is)."""
     cfg = engine_config_from_preset(preset)
-    if cfg.motion_model == 'speed':
-        over = {}
-        if speed_classes:
-            over['speed_classes'] = tuple(speed_classes)
-        if speed_free_min is not None:
-            over['speed_free_min'] = float(speed_free_min)
-        if match_on is not None:
-            over['match_on'] = match_on
-        if over:
-            cfg = engine_config_from_preset(preset, **over)
+    over = {k: v for k, v in model.items() if v is not None}
+    unknown = set(over) - {f for f, _ in MODEL_OPTIONS}
+    if unknown:
+        raise TypeError(f'preset_config: unknown model options {sorted(unknown)}')
+    if cfg.motion_model == 'speed' and over:
+        cfg = engine_config_from_preset(preset, **over)
     return cfg
 
 
@@ -272,15 +284,14 @@ def main(args) -> int:
             raise MPFError(f'{kind}: unknown {bad}; expected a subset of {list(known)}')
     presets = args.presets.split(',')
     for p in presets:  # refuse an unknown preset or bad classes before any work
-        preset_config(p, args.speed_classes, args.speed_free_min, args.match_on)
+        preset_config(p, **model_options(args))
     rows, collected = [], {}
     print('| dataset | direction | speed | preset | R@1 | R@100%P | P accepted | R accepted | '
           'accepted (wrong) | engine ms |')
     print('|---|---|---|---|---|---|---|---|---|---|')
     specs = cell_specs(args)
     common = (str(args.data), str(args.cache), presets, bool(args.calibrate),
-              tuple(args.speed_classes) if args.speed_classes else None, args.speed_free_min,
-              args.match_on)
+              model_options(args))
 
     def show(cell) -> None:
         for row, extra in cell:
@@ -380,6 +391,9 @@ def add_arguments(p) -> None:
     p.add_argument('--speed-free-min', type=float, metavar='V',
                    help='robust preset: moving classes slower than V are entered only from '
                    'their neighbouring classes (default: the preset\'s)')
+    p.add_argument('--speed-free-phases', type=int, metavar='Q',
+                   help='robust preset: classes of more phases than Q (the thirds) are '
+                   'entered only from their neighbouring classes (default: the preset\'s)')
     p.add_argument('--match-on', choices=['path', 'window', 'window-at-stop'],
                    help="robust preset: which template is reported (evaluate --match-on; "
                    "default: the preset's, path)")
