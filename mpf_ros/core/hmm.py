@@ -278,8 +278,9 @@ class SpeedFilter:
     and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
     ``jitter_cost``; going to any other class (any phase) costs ``change_cost``, except that a
     class faster than ``free_max``, or slower than ``free_min`` but moving, or of more than
-    ``free_phases`` phases (when > 0), is entered only from its neighbouring classes (and a class that is not restricted so also from a
-    restricted neighbour: 3x from 4x, half speed from a crawl). So a path
+    ``free_phases`` phases (when > 0: the thirds 2/3 and 4/3), is entered only from its
+    neighbouring classes (and a class that is not restricted so also from a restricted
+    neighbour: 3x from 4x, half speed from a crawl, 1x from 2/3). So a path
     pays for *changes* of speed and for jitter, never for the speed itself: a robot that
     drives at 0.5x, 1x, 2x, 3x, 4x or 5x the mapping speed, or stands still, is followed by a
     straight path of its own class. The paper's jump from the best state to anywhere is kept

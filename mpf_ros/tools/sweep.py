@@ -48,9 +48,11 @@ SPEEDS = {
     'query stride 5': (5, 1, None),
     # slower than the protocol's half speed: a robot at a third of the mapping speed
     'reference stride 3': (1, 3, None),
-    # between two speed classes: 2/3 and 4/3 of the mapping speed
+    # between two speed classes of the classes before 2026-12-21: 2/3 and 4/3 of the mapping
+    # speed (classes since), and 5/2 (between 2 and 3: not a class)
     'speed 2/3': (2, 3, None),
     'speed 4/3': (4, 3, None),
+    'speed 5/2': (5, 2, None),
 }
 #: the speeds a sweep runs unless --speeds names others (the 42 runs of the README's table)
 DEFAULT_SPEEDS = ('stride 1', 'query stride 2', 'query stride 3', 'reference stride 2',
