@@ -28,8 +28,8 @@ mpf_localizer:
     speed_classes: ''
     # Robust preset: moving speed classes slower than this are entered only from their neighbouring classes (a robot slows to a crawl through half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5).
     speed_free_min: -1.0
-    # Robust preset: speed classes of more phases than this (the thirds 1/3, 2/3, 4/3: a speed between two coarser classes) are entered only from their neighbouring classes. 0 = any. -1 = the preset's (2).
-    speed_free_phases: -1
+    # Robust preset: the speed classes a path may change to from any class at once, comma-separated like speed_classes; every other class (the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 4x and 5x) is entered only from the classes beside it. 'all' = every class up to 3x. '' = the preset's (0,1/2,1,3/2,2,3).
+    speed_free_classes: ''
     # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0
     # Robust preset: on | off (or true | false). 'on' counts each frame as min(1, view change) frames of evidence and fades the memory by as much (a stop or a tunnel adds no new view; needs the sad method). '' = the preset's (robust on, paper off).

@@ -1,7 +1,6 @@
 """Issue 7: the velocity-state model, the calibrated confidence, the speed and stop protocol."""
 
 import argparse
-from fractions import Fraction
 import subprocess
 import sys
 from pathlib import Path
@@ -174,7 +173,8 @@ def test_paper_preset_keeps_quality_acceptance_and_adds_a_confidence():
     {'motion_model': 'speed', 'step_penalty': 0.5},
     {'stop_view_cost': -1.0}, {'stop_view_cost': float('nan')},
     {'move_view_cost': -1.0}, {'move_view_cost': float('nan')}, {'view_evidence': 'on'},
-    {'speed_free_phases': -1}, {'speed_free_phases': 7}, {'speed_free_phases': 2.5},
+    {'speed_free_classes': (1.0, 0.5)}, {'speed_free_classes': (-1.0,)},
+    {'speed_free_classes': ('fast',)},
 ])
 def test_bad_engine_values_are_refused_with_the_reason(bad):
     name = next(iter(bad))
@@ -238,13 +238,16 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
         validate(values)
     values['speed_free_min'] = -1.0                      # the preset's
     assert engine_config(values).speed_free_min == 0.5
-    values['speed_free_phases'] = 9
-    with pytest.raises(ConfigError, match='speed_free_phases: expected an integer 0 .. 6'):
+    values['speed_free_classes'] = '0,1,fast'
+    with pytest.raises(ConfigError, match="speed_free_classes: expected 'all' or comma"):
         validate(values)
-    values['speed_free_phases'] = 0                      # the thirds entered from anywhere
-    assert engine_config(values).speed_free_phases == 0
-    values['speed_free_phases'] = -1                     # the preset's
-    assert engine_config(values).speed_free_phases == 2
+    values['speed_free_classes'] = 'all'                 # every class up to 3x is free
+    assert engine_config(values).speed_free_classes == ()
+    assert engine_config(values).free_speeds() is None
+    values['speed_free_classes'] = '0,1/2,1,2'
+    assert engine_config(values).speed_free_classes == (0.0, 0.5, 1.0, 2.0)
+    values['speed_free_classes'] = ''                    # the preset's
+    assert engine_config(values).speed_free_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     values['speed_classes'] = '0,1,fast'
     with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
         validate(values)
@@ -295,16 +298,33 @@ def test_the_fast_classes_are_entered_only_from_their_neighbours():
     assert cur[:, 15].max() < cur[:, 13].max() - 1.0
 
 
-def test_the_thirds_are_entered_only_from_the_classes_beside_them():
-    """2/3 only from 1/2 and 1, 4/3 only from 1 and 3/2 (and the crawl 1/3 from standing
-    still and half speed): a speed between two coarser classes is reached through one of
-    them, so a path that lags or leads the robot cannot take one up from anywhere at once;
-    with ``free_phases`` 0 every class up to ``free_max`` is entered from every other."""
-    classes = (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 3.0)
-    for free_phases, expect in ((2, {1 / 3: {0, 1 / 3, .5}, 2 / 3: {.5, 2 / 3, 1},
-                                     4 / 3: {1, 4 / 3, 1.5}}),
-                                (0, {1 / 3: {0, 1 / 3, .5}})):
-        f = SpeedFilter(50, classes, 5, 2.0, 1.0, 0.95, 0.001, 20, 3.0, 0.5, free_phases)
+def test_a_robot_between_2x_and_3x_is_followed_with_a_class_of_its_own():
+    """5/2 is not a default class (README: Classes at 2/3 and 4/3); given, it is entered
+    from 2x and 3x only, and a robot at 2.5x is followed at its own speed."""
+    n = 400
+    pos = 20.0 + 2.5 * np.arange(60)
+    frames = route_distances(pos, n, seed=1)
+    classes = (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 2.5, 3.0, 4.0, 5.0)
+    res = run(engine_config_from_preset('robust', speed_classes=classes), frames, n)
+    late = range(30, 60)
+    assert all(abs(res[i].template - np.floor(pos[i] + 0.5)) <= 1 for i in late)
+    assert all(res[i].speed == pytest.approx(2.5) for i in late[-10:])
+    default = run(engine_config_from_preset('robust'), frames, n)
+    assert not any(default[i].speed == pytest.approx(2.5) for i in late)
+
+
+def test_the_classes_between_are_entered_only_from_the_classes_beside_them():
+    """2/3 only from 1/2 and 1, 4/3 only from 1 and 3/2, 5/2 only from 2 and 3 (and the
+    crawl 1/3 from standing still and half speed): a speed between two coarser classes is
+    reached through one of them, so a path that lags or leads the robot cannot take one up
+    from anywhere at once; with no free set every class up to ``free_max`` is entered from
+    every other."""
+    classes = (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 2.5, 3.0)
+    for free_speeds, expect in (((0.0, 0.5, 1.0, 1.5, 2.0, 3.0),
+                                 {1 / 3: {0, 1 / 3, .5}, 2 / 3: {.5, 2 / 3, 1},
+                                  4 / 3: {1, 4 / 3, 1.5}, 2.5: {2, 2.5, 3}}),
+                                (None, {1 / 3: {0, 1 / 3, .5}})):
+        f = SpeedFilter(50, classes, 5, 2.0, 1.0, 0.95, 0.001, 20, 3.0, 0.5, free_speeds)
         sp = f.state_speed
         free = {v for v in classes if v not in expect}
         for s2 in range(f.n_states):
@@ -365,7 +385,8 @@ def test_ground_truth_follows_the_protocol():
     (['--preset', 'robust', '--accept-min-evidence', '-3'], 'accept_min_evidence'),
     (['--preset', 'robust', '--hindsight-frames', '20'], 'hindsight_frames'),
     (['--preset', 'robust', '--speed-free-min', '-1'], 'speed_free_min: expected 0'),
-    (['--preset', 'robust', '--speed-free-phases', '9'], 'speed_free_phases: expected an'),
+    (['--preset', 'robust', '--speed-free-classes', '2,1'], 'speed_free_classes: expected'),
+    (['--preset', 'robust', '--speed-free-classes', 'most'], '--speed-free-classes: expected'),
     (['--preset', 'robust', '--speed-classes', '0,1/0'], '--speed-classes: expected'),
 ])
 def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
@@ -402,21 +423,20 @@ def test_protocol_on_stored_descriptors(demo_stores, demo_route):
             query_stride=2, reference_stride=1, speed_profile='mixed'), None)
 
 
-def _restricted(v, free_max, free_min, free_phases=0):
+def _restricted(v, free_max, free_min, free_speeds=None):
     """Is a class of speed v entered only from its neighbours? Faster than free_max, moving
-    slower than free_min, or (free_phases > 0) a step pattern of more than free_phases
-    frames: the thirds."""
-    phases = Fraction(v).limit_denominator(6).denominator
-    return v > free_max + 1e-9 or 0 < v < free_min - 1e-9 or 0 < free_phases < phases
+    slower than free_min, or (free_speeds given) not one of free_speeds: the thirds, 5/2."""
+    return v > free_max + 1e-9 or 0 < v < free_min - 1e-9 or (
+        free_speeds is not None and not any(abs(v - u) < 1e-9 for u in free_speeds))
 
 
-def _allowed_change(speeds, free_max, free_min, c1, c2, free_phases=0):
+def _allowed_change(speeds, free_max, free_min, c1, c2, free_speeds=None):
     """May class c2 be entered from class c1 by a change (the model's rule, written out)?
-    Free classes (standing still, and free_min .. free_max, of at most free_phases phases)
-    from each other; the others (crawls below free_min, the fast classes above free_max,
-    the thirds) only from a neighbour, and a free class from a restricted neighbour too."""
+    Free classes (standing still, and free_min .. free_max, among free_speeds) from each
+    other; the others (crawls below free_min, the fast classes above free_max, the classes
+    between) only from a neighbour, and a free class from a restricted neighbour too."""
     free = [c for c, v in enumerate(speeds) if not _restricted(v, free_max, free_min,
-                                                                 free_phases)]
+                                                                 free_speeds)]
     if c1 in free and c2 in free:
         return True
     return abs(c1 - c2) <= 1
@@ -425,17 +445,18 @@ def _allowed_change(speeds, free_max, free_min, c1, c2, free_phases=0):
 # free_max inf: every class from every class; 1.0: the 2x and 3x classes only from their
 # neighbours (the default's 4x and 5x, scaled down to a small map); free_min 0.5: the 1/3
 # class only from standing still and half speed (and they from it)
-@pytest.mark.parametrize('speeds, free_max, free_min, free_phases', [
-    ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0, 0),
-    ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0, 0),
-    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5, 0),
+@pytest.mark.parametrize('speeds, free_max, free_min, free_speeds', [
+    ((0.0, 0.5, 1.0, 2.0), float('inf'), 0.0, None),
+    ((0.0, 0.5, 1.0, 2.0, 3.0), 1.0, 0.0, None),
+    ((0.0, 1 / 3, 0.5, 1.0, 2.0), 1.0, 0.5, None),
     # restricted at both ends and three multi-phase classes (1/3, 1/2, 3/2): the shared
     # maximum over the free classes and the per-class maxima over phases
-    ((0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0), 2.0, 0.5, 0),
-    # the thirds between the coarser classes, entered only from their neighbours
-    ((0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0), 3.0, 0.5, 2)])
+    ((0.0, 1 / 3, 0.5, 1.0, 1.5, 2.0, 3.0), 2.0, 0.5, None),
+    # the thirds and 5/2 between the coarser classes, entered only from their neighbours
+    ((0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 2.5, 3.0), 3.0, 0.5,
+     (0.0, 0.5, 1.0, 1.5, 2.0, 3.0))])
 @pytest.mark.parametrize('with_stay', [False, True])
-def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, free_phases,
+def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, free_speeds,
                                                  with_stay):
     """The filter's O(N x states) step against the explicit (state, template) x (state,
     template) transition matrix: the same scores, and the backtracked path scores what the
@@ -444,7 +465,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, fre
     rng = np.random.default_rng(8)
     stays = rng.uniform(0.0, 3.0, 12) if with_stay else np.zeros(12)
     n, mu, jit, mem = 14, 2.0, 1.0, 0.95
-    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max, free_min, free_phases)
+    f = SpeedFilter(n, speeds, 3, mu, jit, mem, 0.001, 20, free_max, free_min, free_speeds)
     s_n = f.n_states
     t = np.full((s_n, n, s_n, n), f.log_eps)
     for s2, entries in enumerate(f.entries):
@@ -455,7 +476,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, fre
                     if s1 == prev_phase:
                         v = cost
                     elif _allowed_change(speeds, free_max, free_min, f.states[s1][0],
-                                         f.states[s2][0], free_phases):
+                                         f.states[s2][0], free_speeds):
                         v = cost - mu
                     else:
                         continue
@@ -475,7 +496,7 @@ def test_speed_filter_equals_the_dense_recursion(speeds, free_max, free_min, fre
         return ti
     # the first frame: a restricted class (faster than free_max, moving slower than
     # free_min, or a third) has paid the change that enters it
-    start = np.array([mu if _restricted(v, free_max, free_min, free_phases) else 0.0
+    start = np.array([mu if _restricted(v, free_max, free_min, free_speeds) else 0.0
                       for v in f.state_speed])
     dense = emissions[0][None, :] - start[:, None]
     history = [dense]

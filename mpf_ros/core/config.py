@@ -8,6 +8,7 @@ two differ the default follows the paper and the code's behaviour is an option.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass, field
 from fractions import Fraction
 from typing import Any, Mapping
@@ -228,9 +229,10 @@ class EngineConfig:
     stationary_by_evidence: bool = False
     motion_model: str = 'window'
     # every whole step the transition band allows (up to v_max = 5), the half steps 0.5 and
-    # 1.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between 1/2,
-    # 1 and 3/2; the classes above speed_free_max, below speed_free_min and of more than
-    # speed_free_phases phases (the thirds) are entered only from their neighbours
+    # 1.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between 1/2, 1
+    # and 3/2; the classes above speed_free_max, below speed_free_min or not in
+    # speed_free_classes are entered only from their neighbours (5/2, between 2 and 3, is
+    # not a class by default: README, Classes at 2/3 and 4/3)
     speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 2.0 / 3.0, 1.0, 4.0 / 3.0, 1.5,
                                         2.0, 3.0, 4.0, 5.0)
     speed_change_cost: float = 2.0
@@ -240,9 +242,10 @@ class EngineConfig:
     #: moving classes slower than this (the crawl at 1/3) are entered only from their
     #: neighbours too, standing still and half speed (0: none)
     speed_free_min: float = 0.5
-    #: classes of more phases than this (the thirds: 1/3, 2/3, 4/3) are entered only from
-    #: their neighbours too (0: any number of phases is free)
-    speed_free_phases: int = 2
+    #: the classes a path may change to from any class at once (standing still, the
+    #: protocol's speeds and 3/2); every other class only from its neighbours (empty: all
+    #: classes up to speed_free_max)
+    speed_free_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     speed_jitter_cost: float = 1.0
     stop_view_cost: float = 0.0
     view_evidence: bool = False
@@ -286,10 +289,10 @@ class EngineConfig:
     a robot reaches 5x through 4x, and no path leaps far ahead of the robot in one frame;
     likewise a moving class slower than ``speed_free_min``, the crawl at 1/3, only from
     standing still and half speed, so a path that falls behind the robot does not take up
-    a crawl at once; and a class of more than ``speed_free_phases`` phases, a speed between
-    two coarser classes such as 2/3 or 4/3, only from those two; a state of such a
-    restricted class starts a traverse at ``speed_change_cost``, the change every other path
-    into it pays)
+    a crawl at once; and a class that ``speed_free_classes`` does not name, a speed
+    between two coarser classes such as 2/3, 4/3 or 5/2, only from those two; a state of
+    such a restricted class starts a traverse at ``speed_change_cost``, the change every
+    other path into it pays)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
     by more than a map step since the last frame (``core/motion.py``: a changing view
@@ -345,6 +348,12 @@ class EngineConfig:
         except (TypeError, ValueError) as err:
             raise ConfigError(f'speed_classes: expected numbers, got {self.speed_classes!r}'
                               ) from err
+        try:
+            object.__setattr__(self, 'speed_free_classes',
+                               tuple(float(v) for v in self.speed_free_classes))
+        except (TypeError, ValueError) as err:
+            raise ConfigError(f'speed_free_classes: expected numbers, got '
+                              f'{self.speed_free_classes!r}') from err
         checks = [
             (0 <= self.contrast_window <= 10000, 'contrast_window: expected 0 (off) .. 10000'),
             (self.normalisation in NORMALISATIONS,
@@ -381,9 +390,9 @@ class EngineConfig:
             (self.speed_free_max >= 0.0, 'speed_free_max: expected >= 0'),
             (0.0 <= self.speed_free_min <= self.speed_free_max,
              'speed_free_min: expected 0 .. speed_free_max'),
-            (isinstance(self.speed_free_phases, int) and not isinstance(
-                self.speed_free_phases, bool) and 0 <= self.speed_free_phases <= 6,
-             'speed_free_phases: expected an integer 0 .. 6'),
+            (all(v >= 0.0 and math.isfinite(v) for v in self.speed_free_classes)
+             and list(self.speed_free_classes) == sorted(set(self.speed_free_classes)),
+             'speed_free_classes: expected distinct, increasing speeds >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
             (isinstance(self.stationary_by_evidence, bool),
@@ -437,6 +446,13 @@ class EngineConfig:
         if self.match_on != 'window-at-stop' or speed != 0.0 or self.motion_model != 'speed':
             return False
         return view_change is None or not view_change > self.slowest_speed()
+
+    def free_speeds(self) -> tuple[float, ...] | None:
+        """``speed_free_classes`` in templates per frame (None when empty: every class up to
+        ``speed_free_max`` is free), what ``hmm.SpeedFilter`` takes."""
+        if not self.speed_free_classes:
+            return None
+        return tuple(v * self.reference_speed for v in self.speed_free_classes)
 
     def slowest_speed(self) -> float:
         """The slowest moving speed class, in templates per frame (inf: none)."""

@@ -165,7 +165,7 @@ class MPFEngine:
                 1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                 config.speed_free_max * config.reference_speed,
                 config.speed_free_min * config.reference_speed,
-                config.speed_free_phases)
+                config.free_speeds())
         self.reset()
 
     def reset(self) -> None:

@@ -519,7 +519,7 @@ class _SparseFilter:
                             1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                             config.speed_free_max * config.reference_speed,
                             config.speed_free_min * config.reference_speed,
-                            config.speed_free_phases)
+                            config.free_speeds())
         self._proto = proto
         self.states, self.entries = proto.states, proto.entries
         self.state_speed = proto.state_speed

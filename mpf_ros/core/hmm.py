@@ -277,10 +277,10 @@ class SpeedFilter:
     phase ``f`` steps ``floor((f + 1) v) - floor(f v)`` templates, so 1/2 alternates 0 and 1
     and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
     ``jitter_cost``; going to any other class (any phase) costs ``change_cost``, except that a
-    class faster than ``free_max``, or slower than ``free_min`` but moving, or of more than
-    ``free_phases`` phases (when > 0: the thirds 2/3 and 4/3), is entered only from its
-    neighbouring classes (and a class that is not restricted so also from a restricted
-    neighbour: 3x from 4x, half speed from a crawl, 1x from 2/3). So a path
+    class faster than ``free_max``, or slower than ``free_min`` but moving, or not one of
+    ``free_speeds`` (when given: the thirds and 5/2 between the coarser classes), is entered
+    only from its neighbouring classes (and a class that is not restricted so also from a
+    restricted neighbour: 3x from 4x, half speed from a crawl, 1x from 2/3). So a path
     pays for *changes* of speed and for jitter, never for the speed itself: a robot that
     drives at 0.5x, 1x, 2x, 3x, 4x or 5x the mapping speed, or stands still, is followed by a
     straight path of its own class. The paper's jump from the best state to anywhere is kept
@@ -300,7 +300,7 @@ class SpeedFilter:
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
                  jitter_cost: float, memory: float, eps: float, history: int,
                  free_max: float = math.inf, free_min: float = 0.0,
-                 free_phases: int = 0) -> None:
+                 free_speeds: tuple[float, ...] | None = None) -> None:
         self.n = int(n)
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
@@ -342,12 +342,11 @@ class SpeedFilter:
         # slows to a crawl through half speed or starts from a stop, so a path that falls
         # behind the robot does not take up a crawl at once)
         n_cls = len(self.speeds)
-        # (and a class of more than free_phases phases, a third's 1/3, 2/3 and 4/3: a speed
-        # between two of the coarser classes, reached through one of them)
-        phases = [Fraction(v).limit_denominator(6).denominator for v in self.speeds]
+        # (and a class that free_speeds does not name, a speed between two of the coarser
+        # classes such as 2/3, 4/3 or 5/2, reached through one of them)
         free = {c for c, v in enumerate(self.speeds)
                 if v <= free_max + 1e-9 and (v == 0.0 or v >= free_min - 1e-9)
-                and (free_phases <= 0 or phases[c] <= free_phases)}
+                and (free_speeds is None or any(abs(v - u) < 1e-6 for u in free_speeds))}
         sources = []
         for c in range(n_cls):
             near = {x for x in (c - 1, c, c + 1) if 0 <= x < n_cls}

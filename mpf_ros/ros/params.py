@@ -54,9 +54,10 @@ PARAMS: tuple[Param, ...] = (
     Param('speed_free_min', -1.0, 'Robust preset: moving speed classes slower than this are '
           'entered only from their neighbouring classes (a robot slows to a crawl through '
           "half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5)."),
-    Param('speed_free_phases', -1, 'Robust preset: speed classes of more phases than this '
-          '(the thirds 1/3, 2/3, 4/3: a speed between two coarser classes) are entered only '
-          "from their neighbouring classes. 0 = any. -1 = the preset's (2)."),
+    Param('speed_free_classes', '', "Robust preset: the speed classes a path may change to "
+          'from any class at once, comma-separated like speed_classes; every other class '
+          '(the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 4x and 5x) is entered '
+          "only from the classes beside it. 'all' = every class up to 3x. '' = the preset's (0,1/2,1,3/2,2,3)."),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
@@ -178,6 +179,16 @@ def _speed_classes(v) -> tuple[float, ...]:
                           f"as '0,1/3,0.5,1,1.5,2,3', got {v!r}") from None
 
 
+def _free_classes(v) -> tuple[float, ...]:
+    if str(v).strip().lower() == 'all':
+        return ()
+    try:
+        return parse_speeds(v)
+    except (ValueError, ZeroDivisionError):
+        raise ConfigError(f"speed_free_classes: expected 'all' or comma-separated numbers or "
+                          f"fractions such as '0,1/2,1,3/2,2,3', got {v!r}") from None
+
+
 def engine_config(values: Mapping[str, Any]) -> EngineConfig:
     """Parameter values -> the core's ``EngineConfig`` (raises ``ConfigError`` with the reason).
     """
@@ -191,7 +202,7 @@ def engine_config(values: Mapping[str, Any]) -> EngineConfig:
         reference_speed=given('reference_speed', float),
         speed_classes=given('speed_classes', _speed_classes),
         speed_free_min=given('speed_free_min', float),
-        speed_free_phases=given('speed_free_phases', int),
+        speed_free_classes=given('speed_free_classes', _free_classes),
         stop_view_cost=given('stop_view_cost', float),
         view_evidence=given('view_evidence', _on_off('view_evidence')),
         move_view_cost=given('move_view_cost', float),

@@ -204,7 +204,7 @@ def main(args) -> int:
         reference_speed=args.reference_speed,
         stationary_discount=args.stationary_discount, motion_model=args.motion_model,
         speed_classes=args.speed_classes, speed_free_min=args.speed_free_min,
-        speed_free_phases=args.speed_free_phases,
+        speed_free_classes=args.speed_free_classes,
         speed_change_cost=args.speed_change_cost,
         speed_jitter_cost=args.speed_jitter_cost, stop_view_cost=args.stop_view_cost,
         view_evidence=args.view_evidence, move_view_cost=args.move_view_cost,
@@ -429,6 +429,11 @@ def add_arguments(p) -> None:
     add_engine_arguments(p)
 
 
+def free_list(text: str) -> tuple[float, ...]:
+    """``speed_list``, or ``all`` (every class free: the empty tuple)."""
+    return () if text.strip().lower() == 'all' else speed_list(text)
+
+
 def speed_list(text: str) -> tuple[float, ...]:
     """Comma-separated speeds, each a number or a fraction (``0,1/3,0.5,1``)."""
     try:
@@ -449,10 +454,11 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--speed-free-min', type=float, help='moving speed classes slower than '
                    'this are entered only from their neighbouring classes (a robot slows to a '
                    'crawl through half speed); 0: none')
-    p.add_argument('--speed-free-phases', type=int, metavar='Q', help='speed classes of more '
-                   'phases than Q (the thirds 1/3, 2/3, 4/3: a speed between two coarser '
-                   "classes) are entered only from their neighbouring classes; 0: any "
-                   "(default: the preset's, 2)")
+    p.add_argument('--speed-free-classes', type=free_list, metavar='V,V,...|all',
+                   help='the speed classes a path may change to from any class at once; every '
+                   'other class (the crawl, the thirds, 5/2, 4x and 5x) only from the classes '
+                   "beside it; 'all': every class up to 3x (default: the preset's, "
+                   '0,1/2,1,3/2,2,3)')
     p.add_argument('--speed-change-cost', type=float, help='log cost of a change of speed '
                    'class')
     p.add_argument('--speed-jitter-cost', type=float, help='log cost of a step one template '

@@ -22,8 +22,8 @@ from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
 from mpf_ros.tools.ablation import query_distances
-from mpf_ros.tools.evaluate import (map_featureless, pr_score, report, results_breakdown,
-                                    speed_list)
+from mpf_ros.tools.evaluate import (free_list, map_featureless, pr_score, report,
+                                    results_breakdown, speed_list)
 
 #: name -> (reference folder, query folder, ground truth), relative to --data
 DATASETS = {
@@ -151,7 +151,7 @@ def run_cell(spec, data: str, cache: str, presets: list[str], calibrate: bool,
 
 #: the velocity-state model's options a sweep may replace: (EngineConfig field, sweep flag)
 MODEL_OPTIONS = (('speed_classes', '--speed-classes'), ('speed_free_min', '--speed-free-min'),
-                 ('speed_free_phases', '--speed-free-phases'), ('match_on', '--match-on'))
+                 ('speed_free_classes', '--speed-free-classes'), ('match_on', '--match-on'))
 
 
 def model_options(args) -> dict:
@@ -159,7 +159,8 @@ def model_options(args) -> dict:
     out = {}
     for field, flag in MODEL_OPTIONS:
         v = getattr(args, flag[2:].replace('-', '_'), None)
-        if v is not None and not (isinstance(v, (list, tuple)) and not v):
+        if v is not None and (field == 'speed_free_classes' or not (
+                isinstance(v, (list, tuple)) and not v)):
             out[field] = tuple(v) if isinstance(v, list) else v
     return out
 
@@ -393,9 +394,10 @@ def add_arguments(p) -> None:
     p.add_argument('--speed-free-min', type=float, metavar='V',
                    help='robust preset: moving classes slower than V are entered only from '
                    'their neighbouring classes (default: the preset\'s)')
-    p.add_argument('--speed-free-phases', type=int, metavar='Q',
-                   help='robust preset: classes of more phases than Q (the thirds) are '
-                   'entered only from their neighbouring classes (default: the preset\'s)')
+    p.add_argument('--speed-free-classes', type=free_list, metavar='V,V,...|all',
+                   help='robust preset: the classes entered from any class at once; the others '
+                   "only from their neighbours; 'all': every class up to 3x (default: the "
+                   "preset's)")
     p.add_argument('--match-on', choices=['path', 'window', 'window-at-stop'],
                    help="robust preset: which template is reported (evaluate --match-on; "
                    "default: the preset's, path)")
