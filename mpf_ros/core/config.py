@@ -42,6 +42,13 @@ def parse_speeds(text: str) -> tuple[float, ...]:
     return tuple(float(Fraction(v.strip())) for v in str(text).split(',') if v.strip())
 
 
+def parse_free_speeds(text: str) -> tuple[float, ...]:
+    """``speed_free_classes`` as written: ``'all'`` (every class free: the empty tuple) or
+    what ``parse_speeds`` reads; ``ValueError`` (or ``ZeroDivisionError``) for anything
+    else."""
+    return () if str(text).strip().lower() == 'all' else parse_speeds(text)
+
+
 def parse_methods(text: str | tuple[str, ...] | list[str]) -> tuple[str, ...]:
     """Turn ``'sad,hog'`` (or a sequence) into a validated tuple in canonical order."""
     items = text.split(',') if isinstance(text, str) else list(text)

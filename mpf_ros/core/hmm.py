@@ -455,8 +455,9 @@ class SpeedFilter:
         ``motion.evidence_weight``); ``move_cost`` ``(N,)`` a log cost for the states that
         step forward at this frame, per template (``motion.move_cost``: a still view where the
         map changes), or ``(S, N)``, per step size (``add_frame``); ``stay_cost`` >= 0 a log
-        cost for a stationary state that was stationary the frame before too (``motion.stop_cost`` of the view change over two frames: a path
-        that stood still over both cannot have seen the view change by a map step)."""
+        cost for a stationary state that was stationary the frame before too
+        (``motion.stop_cost`` of the view change over two frames: a path that stood still
+        over both cannot have seen the view change by a map step)."""
         self.t += 1
         h = self.history
         self._stay[self.t % h] = stay_cost
@@ -517,6 +518,7 @@ class SpeedFilter:
             path[i - 1], state[i - 1] = best
         self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])
+
 
 def window_mode(final: np.ndarray, r_window: int, temperature: float,
                 evidence: float = 1.0, idx: np.ndarray | None = None, n: int | None = None,

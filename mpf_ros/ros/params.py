@@ -6,7 +6,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from mpf_ros.core.config import EngineConfig, engine_config_from_preset, parse_speeds
+from mpf_ros.core.config import (EngineConfig, engine_config_from_preset, parse_free_speeds,
+                                 parse_speeds)
 from mpf_ros.core.errors import ConfigError
 
 
@@ -57,7 +58,8 @@ PARAMS: tuple[Param, ...] = (
     Param('speed_free_classes', '', "Robust preset: the speed classes a path may change to "
           'from any class at once, comma-separated like speed_classes; every other class '
           '(the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 4x and 5x) is entered '
-          "only from the classes beside it. 'all' = every class up to 3x. '' = the preset's (0,1/2,1,3/2,2,3)."),
+          "only from the classes beside it. 'all' = every class up to 3x. '' = the preset's "
+          '(0,1/2,1,3/2,2,3).'),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '
           "model's stationary states while the camera's view changes by more than a map step "
           '(a change that large cannot come from a camera that stood still; needs the sad '
@@ -180,10 +182,8 @@ def _speed_classes(v) -> tuple[float, ...]:
 
 
 def _free_classes(v) -> tuple[float, ...]:
-    if str(v).strip().lower() == 'all':
-        return ()
     try:
-        return parse_speeds(v)
+        return parse_free_speeds(v)
     except (ValueError, ZeroDivisionError):
         raise ConfigError(f"speed_free_classes: expected 'all' or comma-separated numbers or "
                           f"fractions such as '0,1/2,1,3/2,2,3', got {v!r}") from None

@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mpf_ros.core.config import EngineConfig, parse_speeds
+from mpf_ros.core.config import EngineConfig, parse_free_speeds, parse_speeds
 from mpf_ros.core.engine import MatchResult
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
@@ -431,7 +431,11 @@ def add_arguments(p) -> None:
 
 def free_list(text: str) -> tuple[float, ...]:
     """``speed_list``, or ``all`` (every class free: the empty tuple)."""
-    return () if text.strip().lower() == 'all' else speed_list(text)
+    try:
+        return parse_free_speeds(text)
+    except (ValueError, ZeroDivisionError) as err:
+        raise argparse.ArgumentTypeError(f"expected 'all' or comma-separated numbers or "
+                                         f'fractions such as 0,1/2,1, got {text!r}') from err
 
 
 def speed_list(text: str) -> tuple[float, ...]:
@@ -492,8 +496,8 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--match-on', choices=['path', 'window', 'window-at-stop'],
                    help="which template is reported: the best path's end (path, paper), the "
                    'template whose +-confidence-radius window holds the most posterior mass '
-                   '(window), or that only while the path stands still and the view barely changed '
-                   '(window-at-stop); window needs --motion-model speed (default: path)')
+                   '(window), or that only while the path stands still and the view barely '
+                   'changed (window-at-stop); window needs --motion-model speed (default: path)')
     p.add_argument('--accept-confidence', type=float, help='confidence a match needs to be '
                    'accepted, 0..1 (with --accept-on confidence)')
     p.add_argument('--accept-min-evidence', type=float, metavar='FRAMES', help='accept only '
