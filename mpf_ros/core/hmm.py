@@ -247,25 +247,37 @@ def shifted_max(row: np.ndarray, src: np.ndarray, step: int, jitter: tuple[int, 
                 cost: float, tmp: np.ndarray) -> None:
     """``row[k] = max(src[k - step], max(src[k - d] for d in jitter) + cost)`` over the
     templates (``-inf`` where no source lies inside the map): a speed state's best entry at
-    its own step and, at ``cost``, one template off it (``SpeedFilter.step``). The jitter
-    steps are maximised before their common cost is added (the same values: adding a
-    constant keeps the order), in place, with ``tmp`` (``(N,)``) as scratch."""
+    its own step and, at ``cost``, one template off it (``SpeedFilter.step``), ``jitter`` a
+    subset of ``(step - 1, step + 1)``. The jitter steps are maximised before their common
+    cost is added (the same values: adding a constant keeps the order), into ``tmp``
+    (``(N,)``, scratch) indexed by the source of the on-step entry, so each state costs
+    three passes over the map instead of six (this runs for every state at every frame)."""
     n = row.shape[0]
-    if step < n:
-        row[:step] = -np.inf
-        row[step:] = src[:n - step]
-    else:
+    lo, hi = step - 1 in jitter, step + 1 in jitter
+    if n <= step + 1:  # a map shorter than the steps: the plain definition
         row.fill(-np.inf)
-    jitter = [d for d in jitter if d < n]
-    if not jitter:
+        for d, c in ((step, 0.0), *((d, cost) for d in jitter)):
+            if 0 <= d < n:
+                np.maximum(row[d:], src[:n - d] + c, out=row[d:])
         return
-    lo = min(jitter)
-    part = tmp[lo:]
-    part[:] = -np.inf
-    for d in jitter:
-        np.maximum(tmp[d:], src[:n - d], out=tmp[d:])
-    part += cost
-    np.maximum(row[lo:], part, out=row[lo:])
+    row[:step] = -np.inf
+    if not (lo or hi):
+        row[step:] = src[:n - step]
+        return
+    # tmp[j]: the best jitter source of the entry whose on-step source is j (j + 1 one
+    # template short of the step, j - 1 one beyond it), its cost added
+    if lo and hi:
+        np.maximum(src[2:], src[:-2], out=tmp[1:n - 1])
+        tmp[0], tmp[n - 1] = src[1], src[n - 2]
+        tmp += cost
+    elif lo:
+        np.add(src[1:], cost, out=tmp[:n - 1])
+    else:
+        np.add(src[:-1], cost, out=tmp[1:])
+        tmp[0] = -np.inf
+    np.maximum(src[:n - step], tmp[:n - step], out=row[step:])
+    if lo and step >= 1:  # one template short of the step reaches row step - 1 from src[0]
+        row[step - 1] = src[0] + cost
 
 
 class SpeedFilter:
@@ -367,6 +379,8 @@ class SpeedFilter:
         self._free = sorted(free)
         self._group_rest = [sorted(set(g) - free) if free <= set(g) else None
                             for g in self._groups]
+        # the restricted classes some group adds to the free classes' maximum
+        self._rest_classes = sorted({c for r in self._group_rest if r for c in r})
         # per state, the states it may be entered from by a change (backtracking)
         self.source_states = np.array([[cls_of[j] in sources[cls_of[s]]
                                         for j in range(len(states))]
@@ -387,26 +401,44 @@ class SpeedFilter:
         be entered from) at ``change_cost``."""
         if out is None:
             out = np.empty_like(prev)
+        mu = self.change_cost
         if len(self._groups) == 1:  # every class from every class: the best of all states
-            grp = [prev.max(axis=0)]
+            best = prev.max(axis=0)
+            best -= mu
+            grp = [best]
         else:  # row by row: a reduction over a fancy-indexed stack costs 10x more here
+            # (the change cost is taken off each maximum once, before the groups share it:
+            # the same values, max(a, b) - mu == max(a - mu, b - mu) in floating point)
             cls_max = self._class_max(prev)
+            bufs = self._buffers('group', len(self._groups) + 1, prev)
             free = None
             if len(self._free) > 1 and any(r is not None for r in self._group_rest):
-                free = cls_max[self._free[0]].copy()
-                for c in self._free[1:]:
+                free = bufs[-1]
+                np.maximum(cls_max[self._free[0]], cls_max[self._free[1]], out=free)
+                for c in self._free[2:]:
                     np.maximum(free, cls_max[c], out=free)
+                free -= mu
+                rest_less = {}  # a restricted neighbour's maximum less mu, once a frame
+                spare = iter(self._buffers('rest', len(self._rest_classes), prev))
+                for c in self._rest_classes:
+                    rest_less[c] = np.subtract(cls_max[c], mu, out=next(spare))
             grp = []
-            for g, rest in zip(self._groups, self._group_rest):
+            for buf, g, rest in zip(bufs, self._groups, self._group_rest):
                 if free is not None and rest is not None:
-                    best, g = free.copy(), rest
+                    if not rest:
+                        grp.append(free)
+                        continue
+                    np.maximum(free, rest_less[rest[0]], out=buf)
+                    for c in rest[1:]:
+                        np.maximum(buf, rest_less[c], out=buf)
+                elif len(g) == 1:
+                    np.subtract(cls_max[g[0]], mu, out=buf)
                 else:
-                    best, g = cls_max[g[0]].copy(), g[1:]
-                for c in g:
-                    np.maximum(best, cls_max[c], out=best)
-                grp.append(best)
-        for best in grp:
-            best -= self.change_cost
+                    np.maximum(cls_max[g[0]], cls_max[g[1]], out=buf)
+                    for c in g[2:]:
+                        np.maximum(buf, cls_max[c], out=buf)
+                    buf -= mu
+                grp.append(buf)
         for i, (_, _, p) in enumerate(self.states):
             own = prev[p] - stay_cost if stay_cost > 0 and self.stationary[i] else prev[p]
             np.maximum(own, grp[self._state_group[i]], out=out[i])
@@ -431,6 +463,16 @@ class SpeedFilter:
             out.append(m)
         return out
 
+    def _buffers(self, name: str, count: int, prev: np.ndarray) -> list[np.ndarray]:
+        """``count`` scratch rows shaped like one row of ``prev``, kept between frames (new
+        ones when the width changes: the fast path's sparse columns)."""
+        bufs = self._scratch.get(name)
+        if bufs is None or len(bufs) != count or bufs[0].shape != prev.shape[1:] or \
+                bufs[0].dtype != prev.dtype:
+            bufs = self._scratch[name] = [np.empty(prev.shape[1:], prev.dtype)
+                                          for _ in range(count)]
+        return bufs
+
     @property
     def n_states(self) -> int:
         return len(self.states)
@@ -444,6 +486,7 @@ class SpeedFilter:
         self._kept = np.empty((s, self.n))
         self._tmp = np.empty(self.n)
         self._class_buf: dict = {}  # a multi-phase class's maximum (``_class_max``)
+        self._scratch: dict = {}  # ``entered``'s group maxima (``_buffers``)
 
     def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
              move_cost: np.ndarray | None = None, stay_cost: float = 0.0) -> np.ndarray:
