@@ -24,11 +24,11 @@ mpf_localizer:
     v_max: -1
     # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 5x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,1/3,1/2,2/3,1,4/3,3/2,2,3,4,5).
+    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,1/3,1/2,2/3,1,4/3,3/2,2,3,7/2,4,5).
     speed_classes: ''
     # Robust preset: moving speed classes slower than this are entered only from their neighbouring classes (a robot slows to a crawl through half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5).
     speed_free_min: -1.0
-    # Robust preset: the speed classes a path may change to from any class at once, comma-separated like speed_classes; every other class (the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 4x and 5x) is entered only from the classes beside it. 'all' = every class up to 3x. '' = the preset's (0,1/2,1,3/2,2,3).
+    # Robust preset: the speed classes a path may change to from any class at once, comma-separated like speed_classes; every other class (the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 7/2, 4x and 5x) is entered only from the classes beside it. 'all' = every class up to 3x. '' = the preset's (0,1/2,1,3/2,2,3).
     speed_free_classes: ''
     # Robust preset: log cost per frame for the velocity-state model's stationary states while the camera's view changes by more than a map step (a change that large cannot come from a camera that stood still; needs the sad method). 0 = off. -1 = the preset's (robust 2, paper 0).
     stop_view_cost: -1.0

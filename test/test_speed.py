@@ -226,7 +226,7 @@ def test_node_parameters_refuse_a_threshold_outside_0_1():
     assert engine_config(values).accept_continuity is False
     # the speed classes: '' = the preset's; a list of numbers; anything else refused
     assert engine_config(values).speed_classes == (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5,
-                                                   2.0, 3.0, 4.0, 5.0)
+                                                   2.0, 3.0, 3.5, 4.0, 5.0)
     values['speed_classes'] = '0,0.5,1,1.5,2,3'
     assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     values['speed_classes'] = '0,1/3,1,2'                # fractions are read as such
@@ -311,6 +311,33 @@ def test_a_robot_between_2x_and_3x_is_followed_with_a_class_of_its_own():
     assert all(res[i].speed == pytest.approx(2.5) for i in late[-10:])
     default = run(engine_config_from_preset('robust'), frames, n)
     assert not any(default[i].speed == pytest.approx(2.5) for i in late)
+
+
+def test_a_robot_between_3x_and_4x_is_followed_by_the_default_classes():
+    """7/2 is a default class (README: Classes at 2/3 and 4/3), entered from 3x and 4x only
+    (4x now from 7/2 and 5x): a 3.5x robot is followed on its place at its own speed and
+    accepted; the classes before (3x, then 4x) follow it a jitter step off every other frame
+    and are never sure of it."""
+    n = 400
+    pos = 20.0 + 3.5 * np.arange(60)
+    frames = route_distances(pos, n, seed=1)
+    late = range(30, 60)
+    res = run(engine_config_from_preset('robust'), frames, n)
+    assert all(res[i].template == np.floor(pos[i] + 0.5) for i in late)
+    assert all(res[i].speed == pytest.approx(3.5) for i in late)
+    assert all(res[i].accepted for i in late)
+    before = run(engine_config_from_preset(
+        'robust', speed_classes=(0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5, 2.0, 3.0, 4.0, 5.0)),
+        frames, n)
+    assert max(abs(before[i].template - np.floor(pos[i] + 0.5)) for i in late) >= 2
+    assert not any(before[i].accepted for i in late)
+    f = SpeedFilter(50, EngineConfig().speed_classes, 5, 2.0, 1.0, 0.95, 0.001, 20, 3.0, 0.5,
+                    EngineConfig().speed_free_classes)
+    sp = f.state_speed
+    came = {v: {sp[s1] for s1 in range(f.n_states) if f.source_states[s2, s1]}
+            for s2, v in enumerate(sp)}
+    assert came[3.5] == {3.0, 3.5, 4.0} and came[4.0] == {3.5, 4.0, 5.0}
+    assert came[5.0] == {4.0, 5.0} and 3.5 in came[3.0] and 3.5 not in came[1.0]
 
 
 def test_the_classes_between_are_entered_only_from_the_classes_beside_them():

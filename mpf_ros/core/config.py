@@ -235,13 +235,13 @@ class EngineConfig:
     stationary_discount: float = 0.0
     stationary_by_evidence: bool = False
     motion_model: str = 'window'
-    # every whole step the transition band allows (up to v_max = 5), the half steps 0.5 and
-    # 1.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between 1/2, 1
-    # and 3/2; the classes above speed_free_max, below speed_free_min or not in
+    # every whole step the transition band allows (up to v_max = 5), the half steps 0.5,
+    # 1.5 and 3.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between
+    # 1/2, 1 and 3/2; the classes above speed_free_max, below speed_free_min or not in
     # speed_free_classes are entered only from their neighbours (5/2, between 2 and 3, is
     # not a class by default: README, Classes at 2/3 and 4/3)
     speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 2.0 / 3.0, 1.0, 4.0 / 3.0, 1.5,
-                                        2.0, 3.0, 4.0, 5.0)
+                                        2.0, 3.0, 3.5, 4.0, 5.0)
     speed_change_cost: float = 2.0
     #: classes up to this speed may change to any other at once; faster ones only to and
     #: from their neighbours (``hmm.SpeedFilter``)

@@ -285,21 +285,21 @@ class SpeedFilter:
     paper), streaming in O(N * states) per frame.
 
     Speed classes ``v`` (templates per frame) are rationals ``p / q`` with a small ``q``
-    (0, 1/2, 1, 3/2, 2, 3, 4, 5 by default). A class of ``q`` phases moves along a straight line:
-    phase ``f`` steps ``floor((f + 1) v) - floor(f v)`` templates, so 1/2 alternates 0 and 1
-    and 3/2 alternates 1 and 2, at no cost; a step one template off that costs
-    ``jitter_cost``; going to any other class (any phase) costs ``change_cost``, except that a
-    class faster than ``free_max``, or slower than ``free_min`` but moving, or not one of
-    ``free_speeds`` (when given: the thirds and 5/2 between the coarser classes), is entered
-    only from its neighbouring classes (and a class that is not restricted so also from a
-    restricted neighbour: 3x from 4x, half speed from a crawl, 1x from 2/3). So a path
-    pays for *changes* of speed and for jitter, never for the speed itself: a robot that
-    drives at 0.5x, 1x, 2x, 3x, 4x or 5x the mapping speed, or stands still, is followed by a
-    straight path of its own class. The paper's jump from the best state to anywhere is kept
-    for relocalisation, as a proper probability: ``eps`` in all, ``eps / N`` to each
-    template (the paper's ``log eps`` to each of N templates would give a kidnapping more
-    mass than driving on as soon as N > 1 / eps, and puts a floor of ``N * eps`` under
-    every rival in the posterior).
+    (0, 1/3, 1/2, 2/3, 1, 4/3, 3/2, 2, 3, 7/2, 4, 5 by default). A class of ``q`` phases
+    moves along a straight line: phase ``f`` steps ``floor((f + 1) v) - floor(f v)``
+    templates, so 1/2 alternates 0 and 1, 3/2 alternates 1 and 2 and 7/2 3 and 4, at no
+    cost; a step one template off that costs ``jitter_cost``; going to any other class (any
+    phase) costs ``change_cost``, except that a class faster than ``free_max``, or slower
+    than ``free_min`` but moving, or not one of ``free_speeds`` (when given: the thirds and
+    5/2 between the coarser classes), is entered only from its neighbouring classes (and a
+    class that is not restricted so also from a restricted neighbour: 3x from 7/2, half
+    speed from a crawl, 1x from 2/3). So a path pays for *changes* of speed and for jitter,
+    never for the speed itself: a robot that drives at 0.5x, 1x, 2x, 3x, 4x or 5x the
+    mapping speed, or stands still, is followed by a straight path of its own class. The
+    paper's jump from the best state to anywhere is kept for relocalisation, as a proper
+    probability: ``eps`` in all, ``eps / N`` to each template (the paper's ``log eps`` to
+    each of N templates would give a kidnapping more mass than driving on as soon as N > 1 /
+    eps, and puts a floor of ``N * eps`` under every rival in the posterior).
 
     Instead of re-running max-plus Viterbi over the last ``S_max`` frames at every frame (the
     paper's sequence, O(S_max * N * states) per frame), the filter keeps one score per state

@@ -51,13 +51,13 @@ PARAMS: tuple[Param, ...] = (
           "comma-separated templates per frame in units of reference_speed, e.g. "
           "'0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their "
           "neighbours; README: Faster than 3x). '' = the preset's "
-          '(0,1/3,1/2,2/3,1,4/3,3/2,2,3,4,5).'),
+          '(0,1/3,1/2,2/3,1,4/3,3/2,2,3,7/2,4,5).'),
     Param('speed_free_min', -1.0, 'Robust preset: moving speed classes slower than this are '
           'entered only from their neighbouring classes (a robot slows to a crawl through '
           "half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5)."),
     Param('speed_free_classes', '', "Robust preset: the speed classes a path may change to "
           'from any class at once, comma-separated like speed_classes; every other class '
-          '(the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 4x and 5x) is entered '
+          '(the crawl 1/3, the thirds 2/3 and 4/3, 5/2 when given, 7/2, 4x and 5x) is entered '
           "only from the classes beside it. 'all' = every class up to 3x. '' = the preset's "
           '(0,1/2,1,3/2,2,3).'),
     Param('stop_view_cost', -1.0, 'Robust preset: log cost per frame for the velocity-state '

@@ -49,7 +49,8 @@ SPEEDS = {
     # slower than the protocol's half speed: a robot at a third of the mapping speed
     'reference stride 3': (1, 3, None),
     # between two speed classes of the classes before 2026-12-21: 2/3 and 4/3 of the mapping
-    # speed (classes since), and 5/2 and 7/2 (between 2 and 3, 3 and 4: not classes)
+    # speed (classes since), 5/2 (between 2 and 3: not a class) and 7/2 (between 3 and 4: a
+    # class since 2026-12-21)
     'speed 2/3': (2, 3, None),
     'speed 4/3': (4, 3, None),
     'speed 5/2': (5, 2, None),
