@@ -5,8 +5,8 @@ import pytest
 
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.engine import MPFEngine
-from mpf_ros.core.hmm import (column_quality, normalise_observation, ratio_at, viterbi,
-                              viterbi_step, viterbi_step_dense)
+from mpf_ros.core.hmm import (column_quality, normalise_observation, ratio_at, shifted_max,
+                              viterbi, viterbi_step, viterbi_step_dense)
 
 
 def test_normalisation_matches_equation_2():
@@ -107,3 +107,26 @@ def test_viterbi_fast_backtrack_equals_dense_with_ties(n):
         p2, s2 = viterbi(e, 5, 0.001, dense=True)
         np.testing.assert_array_equal(p1, p2)
         np.testing.assert_array_equal(s1, s2)
+
+
+def test_shifted_max_is_its_definition_on_every_map_length():
+    """A speed state's entry (``hmm.shifted_max``, the velocity filter's inner step) equals
+    ``max(src[k - step], max(src[k - d] for d in jitter) + cost)`` element by element, also on
+    maps shorter than the step and with sources at -inf; the scratch row's content does not
+    matter."""
+    rng = np.random.default_rng(3)
+    for n in range(1, 9):
+        for step in range(6):
+            for jitter in ((), (step - 1,), (step + 1,), (step - 1, step + 1)):
+                jitter = tuple(d for d in jitter if 0 <= d <= 5)
+                src = rng.normal(size=n)
+                src[rng.random(n) < 0.25] = -np.inf
+                want = np.full(n, -np.inf)
+                for k in range(n):
+                    cands = [src[k - step]] if k - step >= 0 else []
+                    cands += [src[k - d] - 1.0 for d in jitter if 0 <= k - d < n]
+                    if cands:
+                        want[k] = max(cands)
+                row, tmp = np.full(n, 7.0), np.full(n, 5.0)
+                shifted_max(row, src, step, jitter, -1.0, tmp)
+                np.testing.assert_array_equal(row, want, err_msg=f'{n} {step} {jitter}')
