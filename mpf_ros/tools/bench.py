@@ -147,9 +147,12 @@ def main(args) -> int:
                          f'{res["active_templates_lost"]:.0f})'
                          if res.get('active_templates') else ''), flush=True)
                 if res.get('engine_ms_by_preset'):
-                    print('          engine alone (best of 5 interleaved rounds): ' + ', '.join(
-                        f'{k} {v:.2f} ms' for k, v in res['engine_ms_by_preset'].items()),
-                        flush=True)
+                    print(f'          engine alone (best of {res.get("engine_rounds", 5)} '
+                          'interleaved rounds): ' + ', '.join(
+                              f'{k} {v:.2f} ms' for k, v in res['engine_ms_by_preset'].items())
+                          + ''.join(f'; {args.preset} / {k} {v:.2f}x (median of the rounds)'
+                                    for k, v in res.get('engine_ratio_median_by_preset',
+                                                        {}).items()), flush=True)
             chosen = out['by_search'].get(_default_mode(args, n, cfg, modes), {}).get(str(n))
             if chosen:
                 out['search_used'][str(n)] = chosen['search']
@@ -327,8 +330,8 @@ def child(args) -> int:
         engines = {name: MPFEngine(n, engine_config_from_preset(
             name, methods=args.methods, fusion=args.fusion), local) for name in dict.fromkeys(
                 ['paper', *args.compare.split(','), args.preset]) if name}
-        best = {name: float('inf') for name in engines}
-        for _ in range(5):
+        rounds = {name: [] for name in engines}
+        for r in range(ENGINE_ROUNDS):
             for name, eng in engines.items():
                 def engine_only(i=[0], eng=eng):
                     # view changes of 1.2 and 0.2 map steps in turn, so that every part of
@@ -337,13 +340,23 @@ def child(args) -> int:
                     # view (no-ops in the presets that do not use the cue)
                     eng.step(dists[i[0] % 4], (1.2, 0.2)[i[0] % 2])
                     i[0] += 1
-                best[name] = min(best[name], _time(engine_only, reps, warmup=cfg.s_max))
+                rounds[name].append(_time(engine_only, reps, warmup=cfg.s_max if r == 0 else 2))
+        best = {name: min(v) for name, v in rounds.items()}
         res['engine_ms'] = best[args.preset]
         res['engine_ms_by_preset'] = best
+        res['engine_rounds'] = ENGINE_ROUNDS
+        # the preset against each other one, round by round (both timed within seconds of
+        # each other, so a burst of host noise lands on both sides of most ratios)
+        res['engine_ratio_median_by_preset'] = {
+            name: float(np.median(np.array(rounds[args.preset]) / np.array(v)))
+            for name, v in rounds.items() if name != args.preset}
     res['peak_rss_mb'] = _peak_rss_mb()
     Path(args.child_json).write_text(json.dumps(res))
     return 0
 
+
+#: Interleaved rounds of the engine-alone timing (each preset once a round).
+ENGINE_ROUNDS = 15
 
 #: The engine alone is timed per preset up to this map size (it needs every distance).
 ENGINE_TIMING_UP_TO = 100000
