@@ -467,8 +467,8 @@ class SpeedFilter:
         """``count`` scratch rows shaped like one row of ``prev``, kept between frames (new
         ones when the width changes: the fast path's sparse columns)."""
         bufs = self._scratch.get(name)
-        if bufs is None or len(bufs) != count or bufs[0].shape != prev.shape[1:] or \
-                bufs[0].dtype != prev.dtype:
+        if bufs is None or len(bufs) != count or (count and (
+                bufs[0].shape != prev.shape[1:] or bufs[0].dtype != prev.dtype)):
             bufs = self._scratch[name] = [np.empty(prev.shape[1:], prev.dtype)
                                           for _ in range(count)]
         return bufs

@@ -460,8 +460,8 @@ def add_engine_arguments(p) -> None:
                    'crawl through half speed); 0: none')
     p.add_argument('--speed-free-classes', type=free_list, metavar='V,V,...|all',
                    help='the speed classes a path may change to from any class at once; every '
-                   'other class (the crawl, the thirds, 5/2, 4x and 5x) only from the classes '
-                   "beside it; 'all': every class up to 3x (default: the preset's, "
+                   'other class (the crawl, the thirds, 5/2, 7/2, 4x and 5x) only from the '
+                   "classes beside it; 'all': every class up to 3x (default: the preset's, "
                    '0,1/2,1,3/2,2,3)')
     p.add_argument('--speed-change-cost', type=float, help='log cost of a change of speed '
                    'class')
