@@ -239,6 +239,8 @@ def test_bad_fast_path_sizes_are_refused(demo_stores):
         FastEngine(ref, engine_config_from_preset('robust'), candidates=0)
     with pytest.raises(ConfigError, match='contrast_window'):
         FastEngine(ref, engine_config_from_preset('paper', contrast_window=10))
+    with pytest.raises(ConfigError, match='one_product'):
+        FastEngine(ref, engine_config_from_preset('robust'), one_product='yes')
 
 
 def test_node_parameters_reach_the_fast_path(demo_stores):
@@ -500,3 +502,40 @@ def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monke
     monkeypatch.setattr(fast._Rows, '_INT_MM', {})
     rows._int8_dot(codes, q)
     assert fast._Rows._INT_MM.get(560) in (True, False)  # timed once, remembered
+
+
+def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
+    """``Ranking`` multiplies every coarse index's int8 rows in one product against a
+    block-diagonal query: each index's scores are its own product's (``CoarseIndex.scores``)
+    to within the query's quantisation step, so its nearest templates are the same ones, and
+    an index without a feature this frame (no HOG) gives None and leaves the others alone."""
+    from mpf_ros.core.fast import CoarseIndex, Ranking, _top
+    ref, query = demo_stores
+    eng = FastEngine(ref, engine_config_from_preset('robust'))
+    methods = [c.method for c in eng._ranking.indices]
+    assert methods == ['cnn', 'hog', 'sad', 'cnnd']
+
+    def indices():
+        return [CoarseIndex(ref, eng.rows, m) for m in methods]
+    alone, fused = Ranking(indices(), one_product=False).indices, Ranking(indices())
+    assert all(c.codes8 is None for c in fused.indices)  # handed over, not kept twice
+    with pytest.raises(RuntimeError, match='Ranking'):
+        fused.indices[0].scores(np.ones(fused.indices[0].axes.shape[1], np.float32))
+    for i in (0, 40, 120):
+        desc = {m: query.descriptors[m][i] for m in eng.methods}
+        q = eng.rows.prepare(desc)
+        feats = [c.query_feature(q, desc) for c in alone]
+        got = fused.scores(feats)
+        for c, f, x in zip(alone, feats, got):
+            want = c.scores(f).numpy()
+            x = x.numpy()
+            spread = float(want.max() - want.min())
+            assert np.abs(x - want).max() <= 0.03 * spread, c.method
+            overlap = np.intersect1d(_top(x, 16), _top(want, 16)).shape[0]
+            assert overlap >= 14, (c.method, overlap)
+        none_hog = fused.scores([f if m != 'hog' else None for m, f in zip(methods, feats)])
+        assert none_hog[1] is None
+        for r in (0, 2, 3):  # the other indices' scores as with HOG's row in the product
+            want = alone[r].scores(feats[r]).numpy()
+            spread = float(want.max() - want.min())
+            assert np.abs(none_hog[r].numpy() - want).max() <= 0.03 * spread
