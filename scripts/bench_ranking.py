@@ -6,7 +6,8 @@ an extraction of a real image (the CNN's forward pass flushes the caches, as in 
     .venv/bin/python scripts/bench_ranking.py --n 100000 --preset paper --threads 1
 
 Prints the median over the rounds of each variant's median matching time and the median of
-the per-round ratios (a burst of host noise lands on both variants of a round). The map is
+the per-round ratios (a burst of host noise lands on both variants of a round), and the
+coarse ranking alone (median of calls, each after a pass over 64 MB). The map is
 written as ``bench`` writes one (compact) to ``--workdir`` and reused when it is there.
 """
 
@@ -78,12 +79,30 @@ def main() -> int:
                 extract.append(t1 - t0)
                 k += 1
             times[name].append(float(np.median(per)) * 1e3)
+    # the ranking alone, its inputs fixed, the caches flushed before each call (by a pass over
+    # 64 MB, as the CNN's forward pass flushes them between frames)
+    flush = np.ones(2 ** 23)
+    desc = route[0]
+    alone = {}
+    for name, loc in variants.items():
+        eng = loc.fast
+        q = eng.rows.prepare(desc)
+        feats = [c.query_feature(q, desc) for c in eng._ranking.indices]
+        per = []
+        for _ in range(args.rounds * 2):
+            flush.sum()
+            t0 = time.perf_counter()
+            eng._ranking.scores(feats)
+            per.append(time.perf_counter() - t0)
+        alone[name] = float(np.median(per)) * 1e3
     a, b = (np.array(times[n]) for n in names)
     print(f'{args.preset} preset, N = {args.n}, torch threads {torch.get_num_threads()}, '
           f'{args.rounds} rounds of {args.frames} frames: matching right after an extraction '
           f'{np.median(a):.2f} ms with {names[0]}, {np.median(b):.2f} ms with {names[1]}; '
           f'per-round ratio median {np.median(a / b):.3f} (range {np.min(a / b):.3f} .. '
-          f'{np.max(a / b):.3f}); extraction {np.median(extract) * 1e3:.1f} ms')
+          f'{np.max(a / b):.3f}); extraction {np.median(extract) * 1e3:.1f} ms; the coarse '
+          f'ranking alone, caches flushed: {alone[names[0]]:.2f} ms with {names[0]}, '
+          f'{alone[names[1]]:.2f} ms with {names[1]}')
     return 0
 
 

@@ -530,11 +530,12 @@ class Ranking:
     sum of dims)``, against a block-diagonal query (each index's feature in its own row and
     columns), so that the map's int8 codes are read in one pass instead of one per index.
     Measured on a 2-core AVX2 VM at N = 100 000 with four 64-component indices, the caches
-    flushed between frames as the CNN's forward pass flushes them: 8.5 against 4.0 ms on one
-    thread, 4.8 against 2.7 ms on two (FBGEMM's product of one row is slower per byte than
-    of four). The rows keep their own scales (applied after the product, a template and
-    index at a time); each index's feature is scaled to a largest value of 1 first, since
-    the product quantises its whole input with one scale, and the scale is applied back.
+    flushed before each call as the CNN's forward pass flushes them: 6.3 against 9.6 ms on
+    one thread, 5.0 against 6.8 ms on two (``scripts/bench_ranking.py``; FBGEMM's product of
+    one row is slower per byte than of four). The rows keep their own scales (applied
+    after the product, a template and index at a time); each index's feature is scaled to a
+    largest value of 1 first, since the product quantises its whole input with one scale,
+    and the scale is applied back.
     The scores are those of ``CoarseIndex.scores`` up to the query's 7-bit quantisation step
     (at most twice as coarse for an index whose feature does not reach the shared range's
     two ends), so a ranking differs at most where two templates' scores differ by less."""
