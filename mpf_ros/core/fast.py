@@ -515,11 +515,14 @@ class CoarseIndex:
             return None
         if self._packed is None:
             self._pack()
-        scores = self._torch.ops.quantized.linear_dynamic(
-            self._torch.from_numpy(f)[None], self._packed, True)[0]
+        return self.finish(self._torch.ops.quantized.linear_dynamic(
+            self._torch.from_numpy(f)[None], self._packed, True)[0])
+
+    def finish(self, products):
+        """The similarities from the rows' products with the query feature, in place."""
         if self.euclid:  # -|c - q|^2 / 2 up to the query's own norm
-            scores.sub_(self._half_sq)
-        return scores
+            products.sub_(self._half_sq)
+        return products
 
     def top(self, f: np.ndarray | None, k: int) -> np.ndarray:
         return _top(self.scores(f), k)
@@ -595,17 +598,8 @@ class Ranking:
                 q[r, a:b] = 0.0
         out = torch.ops.quantized.linear_dynamic(q, self._packed, True)
         out.mul_(self._scale)
-        result = []
-        for r, (c, f) in enumerate(zip(self.indices, features)):
-            if f is None:
-                result.append(None)
-                continue
-            x = out[r]
-            x.mul_(float(peaks[r]))
-            if c.euclid:  # -|c - q|^2 / 2 up to the query's own norm
-                x.sub_(c._half_sq)
-            result.append(x)
-        return result
+        return [None if f is None else c.finish(out[r].mul_(float(peaks[r])))
+                for r, (c, f) in enumerate(zip(self.indices, features))]
 
 
 class _SparseFilter:
