@@ -12,14 +12,18 @@ from mpf_ros.core.errors import MPFError
 
 def _build_map(args) -> int:
     from mpf_ros.tools.traverse import build_from_source, extractor_config
+    import dataclasses
+    from mpf_ros.core.verify import MAP_DIMS
     ecfg = extractor_config(args.methods, layer=args.layer, device=args.device,
                             resize=args.resize, crop_bottom=args.crop_bottom)
+    if args.no_verification:
+        ecfg = dataclasses.replace(ecfg, verify_block=-1)
     store = build_from_source(Path(args.source), ecfg, metadata=args.metadata, topic=args.topic,
                               label='build-map', pose_topic=args.pose_topic,
                               max_pose_gap=args.max_pose_gap, min_spacing=args.min_spacing,
                               min_change=args.min_change, stamp_source=args.stamp_source,
                               thumbnails=args.thumbnails and not args.no_thumbnails,
-                              cluster=args.cluster)
+                              cluster=args.cluster, verify_dims=MAP_DIMS)
     store.save(Path(args.output), codec=args.map_codec)
     kf = store.stats.get('keyframes', {})
     why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
@@ -28,8 +32,11 @@ def _build_map(args) -> int:
     poses = 'x, y, yaw' if store.yaw is not None else {'xy': 'x, y', 'latlon': 'lat, lon'}.get(
         store.position_kind, 'none')
     logging.getLogger('mpf_ros').info(
-        'wrote %s: %d templates, methods %s, %.0f bytes/template, network %s, poses %s%s',
+        'wrote %s: %d templates, methods %s, %.0f bytes/template, verification %s, '
+        'network %s, poses %s%s',
         args.output, store.n_templates, ','.join(store.methods), store.bytes_per_template(),
+        'none' if store.verification is None else
+        f'{store.verification.nbytes_per_image:.0f} bytes/template',
         store.network.get('identity', '-'), poses,
         f' in frame {store.frame_ids[0]!r}' if store.frame_ids else '')
     return 0
@@ -93,6 +100,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "node's debug image")
     p.add_argument('--no-thumbnails', action='store_true',
                    help='no thumbnails (the default; kept for older scripts)')
+    p.add_argument('--no-verification', action='store_true',
+                   help='leave out the verification cells (core/verify.py, about 12.5 KB a '
+                   'template): the robust preset then matches the map unverified')
     p.set_defaults(func=_build_map)
 
     from mpf_ros.tools.evaluate import add_arguments

@@ -152,9 +152,21 @@ class ExtractorConfig:
     cnn: CNNConfig = field(default_factory=CNNConfig)
     resize: str = 'pil-lanczos'
     crop_bottom: int = 0
+    #: the block of the bundled network whose output is kept as the verification cells
+    #: (``core/verify.py``), from the CNN methods' own forward pass; -1: none. Only the
+    #: bundled network at a block after it has them: another backbone, or no CNN method,
+    #: gives -1.
+    verify_block: int = 9
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
+        vb = self.verify_block
+        if not isinstance(vb, int) or isinstance(vb, bool) or not -1 <= vb <= 15:
+            raise ConfigError(f'verify_block: expected a block 0..15 of the bundled network '
+                              f'or -1 (none), got {vb!r}')
+        if not self.uses_cnn or self.cnn.backbone != 'efficientnet-lite0' or \
+                vb > self.cnn.layer:
+            object.__setattr__(self, 'verify_block', -1)
         if self.resize not in RESIZE_FILTERS:
             raise ConfigError(f'resize: expected one of {RESIZE_FILTERS}, got {self.resize!r}')
         if self.crop_bottom < 0:
@@ -178,6 +190,8 @@ class ExtractorConfig:
                              for k, v in d.get('cnn', {}).items()}),
             resize=d.get('resize', 'pil-lanczos'),
             crop_bottom=int(d.get('crop_bottom', 0)),
+            # maps written before verification have no cells
+            verify_block=int(d.get('verify_block', -1)),
         )
 
     def descriptor_dict(self) -> dict[str, Any]:
@@ -268,6 +282,7 @@ class EngineConfig:
     accept_continuity: bool = False
     hindsight_frames: int = 0
     hindsight_horizon: float = 100.0
+    verify: bool = False
     """Beyond-the-paper options (all off in the ``paper`` preset): ``contrast_window`` > 0
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
@@ -345,7 +360,16 @@ class EngineConfig:
     is not trusted at face value (robust: k = 10, half the memory's ``s_max``). Once matches
     made past ``accept_min_evidence`` have been checked, the share is over those matches
     only, once there are as many of them as the start's (the start of a traverse is revised
-    as a matter of course)."""
+    as a matter of course).
+
+    With ``verify`` the engine's path is checked against the map's verification cells
+    (``core/verify.py``: dense CNN cells matched by mutual nearest neighbour, counted by the
+    one similarity transform that explains most of them, summed over the path's last frames
+    and shifted by a few templates): a match whose inlier sum is twice the best of the
+    decoys seen on this traverse (the same path moved far along the map) and stands out
+    from the shifts beside it is ``verified``, accepted whatever its confidence, and reported
+    at its best shift. A map without cells (built before them, or with another network) runs
+    unverified, and says so."""
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'methods', parse_methods(self.methods))
@@ -430,6 +454,7 @@ class EngineConfig:
              'hindsight_frames: expected a whole number of frames 0 (off) .. s_max - 1 (the '
              'path it is checked against covers s_max frames)'),
             (1.0 <= self.hindsight_horizon <= 1e6, 'hindsight_horizon: expected 1 .. 1e6'),
+            (isinstance(self.verify, bool), 'verify: expected true or false'),
         ]
         for ok, msg in checks:
             if not ok:
@@ -477,6 +502,8 @@ class EngineConfig:
         if self.hindsight_frames and self.accept_on == 'confidence':
             rule += f' (the confidence discounted by the share of matches revised ' \
                     f'{self.hindsight_frames} frames later)'
+        if self.verify:
+            rule += '; or geometrically verified (twice the best decoy on the route)'
         return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':
@@ -535,6 +562,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         # ... and only a match that continues the previous frame's at the path's speed (+-1
         # template): a frame at which the estimate jumped is a revision not yet confirmed
         'accept_continuity': True,
+        # a match the geometry of dense CNN cells confirms is accepted whatever its
+        # confidence, and reported where the geometry puts it (core/verify.py, README)
+        'verify': True,
     },
     # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
     # penalty around reference_speed, accepted on the quality (kept for comparison)

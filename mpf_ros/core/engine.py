@@ -60,6 +60,10 @@ class MatchResult:
     revision_rate : with ``hindsight_frames`` > 0, the share of the recent matches that
         hindsight revised (``Hindsight``), by which the confidence was discounted; NaN when
         off.
+    verified : geometric verification (``core/verify.py``, ``verify``) confirmed the match:
+        it is then accepted, and reported at the verified shift of the engine's path.
+    verify_ratio : the path's inlier sum over the best decoy sum so far on this traverse
+        (``Verdict.ratio``; verified from ``verify.MARGIN`` on); NaN when not verified at all.
     """
 
     frame: int
@@ -74,6 +78,8 @@ class MatchResult:
     speed: float = float('nan')
     continues: bool = False
     revision_rate: float = float('nan')
+    verified: bool = False
+    verify_ratio: float = float('nan')
 
     @property
     def localized(self) -> bool:

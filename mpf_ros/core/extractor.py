@@ -12,6 +12,7 @@ from mpf_ros.core.imageops import check_rgb, resize, to_grey
 from mpf_ros.core.methods.cnn import argmax_coordinates, pooled_max
 from mpf_ros.core.methods.hog import hog_descriptor
 from mpf_ros.core.methods.sad import sad_descriptor
+from mpf_ros.core.verify import unit_cells
 
 Descriptors = dict[str, np.ndarray]
 
@@ -27,7 +28,10 @@ class FeatureExtractor:
         self.config = config
         self.backbone = backbone
         if config.uses_cnn and self.backbone is None:
-            self.backbone = load_backbone(config.cnn)
+            self.backbone = load_backbone(config.cnn, config.verify_block)
+        #: whether ``extract`` gives the verification cells (``'cells'``, unit rows)
+        self.cells = config.verify_block >= 0 and \
+            getattr(self.backbone, 'cells_block', -1) == config.verify_block
 
     def network_identity(self) -> dict[str, Any]:
         if self.backbone is None:
@@ -36,6 +40,10 @@ class FeatureExtractor:
                 'weights_sha256': self.backbone.weights_sha256,
                 'channels': self.backbone.channels,
                 'grid': list(self.backbone.grid)}
+
+    @property
+    def cells_grid(self) -> tuple[int, int] | None:
+        return tuple(self.backbone.cells_grid) if self.cells else None
 
     def extract(self, rgb: np.ndarray) -> Descriptors:
         """``rgb``: ``(H, W, 3)`` uint8 -> ``{method: descriptor}`` for the configured methods."""
@@ -56,7 +64,11 @@ class FeatureExtractor:
                 mid = resize(grey, cfg.hog.width, cfg.hog.height, cfg.resize)
                 out['hog'] = hog_descriptor(mid, cfg.hog)
         if cfg.uses_cnn:
-            fmap = self.backbone.feature_map(rgb)
+            if self.cells:
+                fmap, tap = self.backbone.feature_maps(rgb)
+                out['cells'] = unit_cells(tap)
+            else:
+                fmap = self.backbone.feature_map(rgb)
             if 'cnn' in cfg.methods:
                 out['cnn'] = pooled_max(fmap)
             if 'cnnd' in cfg.methods:

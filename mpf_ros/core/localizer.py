@@ -6,6 +6,8 @@ This is what the ROS node wraps; it is also what ``evaluate`` runs, so the two a
 from __future__ import annotations
 
 import dataclasses
+import logging
+import math
 import time
 from typing import Mapping
 
@@ -19,6 +21,9 @@ from mpf_ros.core.extractor import Descriptors, FeatureExtractor
 from mpf_ros.core.fast import FastEngine, resolve_search
 from mpf_ros.core.seqslam import SeqSLAMConfig, SeqSLAMEngine
 from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.verify import Verifier
+
+log = logging.getLogger('mpf_ros')
 
 
 class Localizer:
@@ -83,7 +88,21 @@ class Localizer:
                                     None if self.view is None else self.view.map_steps)
         if not isinstance(self.engine, MPFEngine):
             self.view = None
-        self.timing = {'extract_ms': 0.0, 'match_ms': 0.0}
+        self.verifier = None
+        #: why the map's matches are not verified ('' when they are, or not asked for)
+        self.unverified_reason = ''
+        if config.verify and not baseline:
+            cells = store.verification
+            if cells is None:
+                self.unverified_reason = (
+                    'the map holds no verification cells (built before them, or with another '
+                    'network than the bundled one): rebuild it with build-map to verify '
+                    'matches, or set verify false; running unverified')
+            else:  # a descriptor file's cells, in all channels, are projected as build-map does
+                self.verifier = Verifier(cells.projected())
+            if self.unverified_reason:
+                log.warning('%s', self.unverified_reason)
+        self.timing = {'extract_ms': 0.0, 'match_ms': 0.0, 'verify_ms': 0.0}
 
     def view_cue(self) -> str:
         """What the view-change motion cue (``core/motion.py``) does on this map, for logs:
@@ -122,9 +141,20 @@ class Localizer:
         self.extractor = extractor
         return extractor
 
+    def verification(self) -> str:
+        """What verification does on this map, for logs."""
+        if self.verifier is not None:
+            c = self.verifier.cells
+            return (f'on (block {c.block} cells, {c.grid[0]} x {c.grid[1]}, '
+                    f'{c.codes.shape[2]} dimensions, {c.nbytes_per_image / 1024:.1f} KB a '
+                    'template)')
+        return f'off ({self.unverified_reason})' if self.unverified_reason else 'off'
+
     def reset(self) -> None:
         """Start a new traverse: empty the sequence buffer and the CNN running statistics."""
         self.engine.reset()
+        if self.verifier is not None:
+            self.verifier.reset()
         for m in self.matchers.values():
             m.reset()
         if self.view is not None:
@@ -143,7 +173,30 @@ class Localizer:
         else:
             result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
+        if self.verifier is not None:
+            #: the engine's own result of the frame just processed, before verification
+            self.last_unverified = result
+            result = self.verify(result, desc.get('cells'))
         return result
+
+    def verify(self, result: MatchResult, cells) -> MatchResult:
+        """The engine's result checked by the verifier (``core/verify.py``): a verified match
+        is accepted and moved to its verified shift (the path with it)."""
+        t0 = time.perf_counter()
+        path = result.path if result.localized else ()
+        verdict = self.verifier.step(cells, path)
+        self.timing['verify_ms'] = (time.perf_counter() - t0) * 1000.0
+        if verdict is None:
+            return result
+        ratio = verdict.ratio if math.isfinite(verdict.decoy) else float('nan')
+        if not verdict.verified:
+            return dataclasses.replace(result, verify_ratio=ratio)
+        n = self.store.n_templates
+        s = verdict.shift
+        return dataclasses.replace(
+            result, template=int(min(max(result.template + s, 0), n - 1)),
+            path=tuple(int(min(max(k + s, 0), n - 1)) for k in result.path),
+            accepted=True, verified=True, verify_ratio=ratio)
 
     def describe(self, rgb: np.ndarray) -> Descriptors:
         """One RGB frame ``(H, W, 3)`` uint8 -> its descriptors (the frame checked against the

@@ -1,6 +1,7 @@
 """The template store: a reference map on disk.
 
-File format (``FORMAT_VERSION`` 2; version 1 maps still load): an uncompressed NumPy ``.npz``
+File format (``FORMAT_VERSION`` 3, which added the verification cells; version 1 and 2 maps
+still load, without them): an uncompressed NumPy ``.npz``
 (a zip archive of ``.npy`` members, each starting on a 64-byte boundary so that it can be
 memory-mapped) written with ``allow_pickle=False`` and read the same way. Members:
 
@@ -20,6 +21,10 @@ memory-mapped) written with ``allow_pickle=False`` and read the same way. Member
   pose frame of each template).
 * ``thumbs_jpeg`` (all thumbnails' JPEG bytes, concatenated) and ``thumbs_offsets`` ``(N + 1,)``
   int64 (optional): a small picture of each template for the debug image.
+* ``verify_codes`` ``(N, h * w, D)`` int8 and ``verify_basis`` ``(C, D)`` float32 (optional;
+  the header's ``verification`` gives ``block`` and ``grid``): the dense cells that geometric
+  verification matches (``core/verify.py``), projected onto the map's own leading directions.
+  A query traverse's descriptor file holds them in all ``C`` channels, without a basis.
 
 Writes go to a temporary file in the same folder, are fsynced, then renamed over the target, so
 a crash never leaves a partial file under the map's name.
@@ -47,11 +52,13 @@ import numpy as np
 from mpf_ros.core.codec import CODECS, ENCODINGS, StoredDescriptors, can_encode, encode
 from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
 from mpf_ros.core.errors import ImageError, MapCompatibilityError, MapFormatError
+from mpf_ros.core.verify import MAP_DIMS, Cells
 
 FORMAT_NAME = 'mpf_ros.template_store'
-FORMAT_VERSION = 2
-#: Versions this release reads (1: every descriptor raw, no ``codec`` in the header).
-READABLE_VERSIONS = (1, 2)
+FORMAT_VERSION = 3
+#: Versions this release reads (1: every descriptor raw, no ``codec`` in the header; 2: no
+#: verification cells).
+READABLE_VERSIONS = (1, 2, 3)
 #: Maps of this many bytes or more are memory-mapped by default (``TemplateStore.load``).
 MMAP_FROM = 256 * 2 ** 20
 #: Members start on multiples of this many bytes (memory-mapped arrays are then aligned).
@@ -221,6 +228,7 @@ class TemplateStore:
     frame_ids: list[str] | None = None          # pose frame of each template
     thumbnails: tuple[np.ndarray, np.ndarray] | None = None  # (jpeg bytes, offsets (N + 1,))
     codec: str = 'lossless'                     # how ``save`` stores the descriptors
+    verification: Cells | None = None           # the cells geometric verification matches
     path: Path | None = None                    # the file it was loaded from, if any
     # SHA-256 over the checksums of the members of the file it was loaded from ('' for a map
     # built in memory); not an init field, so a store derived by dataclasses.replace (a
@@ -280,7 +288,8 @@ class TemplateStore:
             positions=None if self.positions is None else np.asarray(self.positions)[index],
             yaw=None if self.yaw is None else np.asarray(self.yaw)[index],
             frame_ids=None if self.frame_ids is None else [self.frame_ids[int(i)] for i in rows],
-            thumbnails=thumbs)
+            thumbnails=thumbs,
+            verification=None if self.verification is None else self.verification.subset(rows))
 
     def thumbnail_bytes(self, index: int) -> bytes:
         """The JPEG bytes of template ``index``'s thumbnail (b'' when the map has none)."""
@@ -329,6 +338,11 @@ class TemplateStore:
             raise MapFormatError(f'yaw: expected shape ({n},), found {np.shape(self.yaw)}')
         if self.frame_ids is not None and len(self.frame_ids) != n:
             raise MapFormatError(f'frame_ids: expected {n}, found {len(self.frame_ids)}')
+        if self.verification is not None:
+            try:
+                self.verification.check(n)
+            except ValueError as err:
+                raise MapFormatError(str(err)) from err
         if self.thumbnails is not None:
             data, offsets = self.thumbnails
             if offsets.shape != (n + 1,) or offsets[0] != 0 or offsets[-1] != data.size or \
@@ -399,6 +413,11 @@ class TemplateStore:
         if self.thumbnails is not None:
             arrays['thumbs_jpeg'] = np.asarray(self.thumbnails[0], dtype=np.uint8)
             arrays['thumbs_offsets'] = np.asarray(self.thumbnails[1], dtype=np.int64)
+        cells = self.verification
+        if cells is not None:
+            arrays['verify_codes'] = np.ascontiguousarray(cells.codes)
+            if cells.basis is not None:
+                arrays['verify_basis'] = np.ascontiguousarray(cells.basis)
         header = {
             'format': FORMAT_NAME, 'format_version': FORMAT_VERSION,
             'n_templates': self.n_templates, 'methods': list(self.methods),
@@ -407,6 +426,8 @@ class TemplateStore:
             'source': self.source, 'created': self.created, 'stats': dict(self.stats),
             'frame_size': list(self.frame_size) if self.frame_size else None,
             'frame_ids': list(self.frame_ids) if self.frame_ids is not None else None,
+            'verification': None if cells is None else
+            {'block': cells.block, 'grid': list(cells.grid)},
             'codec': encodings,
             'descriptor_shapes': {m: list(self.stored(m).shape) for m in self.descriptors},
             'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
@@ -489,6 +510,11 @@ class TemplateStore:
         try:
             codec = header.get('codec') or {k[5:]: 'raw' for k in arrays
                                             if k.startswith('desc_')}
+            verification = None
+            if 'verify_codes' in arrays:
+                info = header.get('verification') or {}
+                verification = Cells(arrays['verify_codes'], tuple(info['grid']),
+                                     int(info['block']), arrays.get('verify_basis'))
             shapes = header.get('descriptor_shapes') or {}
             stored = {}
             for m, enc in codec.items():
@@ -521,7 +547,7 @@ class TemplateStore:
                 if header.get('frame_ids') is not None else None,
                 thumbnails=(arrays['thumbs_jpeg'], arrays['thumbs_offsets'])
                 if 'thumbs_jpeg' in arrays and 'thumbs_offsets' in arrays else None,
-                codec=kind, path=path)
+                codec=kind, path=path, verification=verification)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         store.content_id = hashlib.sha256(json.dumps(
@@ -614,15 +640,20 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
                 timestamps: np.ndarray | None = None, positions: np.ndarray | None = None,
                 position_kind: str = '', source: str = '', progress=None,
                 yaw: np.ndarray | None = None, frame_ids: Sequence[str] | None = None,
-                thumbnails: bool = False) -> TemplateStore:
+                thumbnails: bool = False, verify_dims: int | None = MAP_DIMS) -> TemplateStore:
     """Extract every frame of a reference traverse into a ``TemplateStore`` (with
     ``thumbnails``, a small JPEG of each frame too, for the node's debug image).
 
     ``names`` may be a list that the ``frames`` iterator fills while it runs (a keyframe
     filter decides which frames become templates only as it reads them); it is read after
-    the last frame."""
+    the last frame.
+
+    When the extractor gives verification cells, they are kept: projected onto the map's
+    own ``verify_dims`` leading directions (a map), or with ``verify_dims=None`` in all the
+    network's channels (a query traverse, matched against another map's directions)."""
     per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
     thumbs: list[bytes] = []
+    cells: list[np.ndarray] = []
     frame_size = None
     t0 = time.perf_counter()
     # extractors with an ``extract_stream`` (the cluster one) extract many frames at a time,
@@ -640,6 +671,8 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
                 f'{frame_size[0]}x{frame_size[1]} frames: one map needs one camera geometry')
         for m in per_method:
             per_method[m].append(desc[m])
+        if 'cells' in desc:
+            cells.append(desc['cells'])
         if thumbnails:
             thumbs.append(make_thumbnail(np.asarray(rgb)))
         if progress is not None:
@@ -658,9 +691,25 @@ def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
         {'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size,
         yaw=None if yaw is None else np.asarray(yaw, float),
         frame_ids=None if frame_ids is None else [str(f) for f in frame_ids],
-        thumbnails=pack_thumbnails(thumbs) if thumbnails else None)
+        thumbnails=pack_thumbnails(thumbs) if thumbnails else None,
+        verification=_cells_of(cells, extractor, n, verify_dims))
     store.validate()
     return store
+
+
+def _cells_of(cells: list[np.ndarray], extractor, n: int, dims: int | None) -> Cells | None:
+    """The verification data of a traverse from each frame's unit cells (None when the
+    extractor gave none, or not for every frame)."""
+    if n == 0 or len(cells) != n:
+        return None
+    from mpf_ros.core.verify import quantise_rows
+    rows = np.stack(cells)
+    grid = getattr(extractor, 'cells_grid', None)
+    if grid is None:
+        side = int(round(np.sqrt(rows.shape[1])))
+        grid = (side, rows.shape[1] // side)
+    raw = Cells(quantise_rows(rows), grid, extractor.config.verify_block)
+    return raw if dims is None else raw.projected(dims)
 
 
 def header_of(path: Path) -> dict[str, Any]:

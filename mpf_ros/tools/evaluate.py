@@ -30,6 +30,8 @@ class RunOutput:
     match_ms: float
     extract_ms: float
     active: float | None = None  # fast path: mean templates scored a frame
+    unverified: list | None = None  # the engine's own results, before verification
+    verify_ms: float | None = None  # verification's mean milliseconds a frame
 
 
 def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineConfig,
@@ -42,14 +44,26 @@ def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineC
                          query.frame_size)
     results = []
     active = []
+    cells = query.verification if loc.verifier is not None else None
+    if loc.verifier is not None and cells is None:
+        log.warning('the query holds no verification cells: its matches are not verified')
+    unverified, verify_ms = [], []
     t0 = time.perf_counter()
     for i in range(query.n_templates):
-        results.append(loc.process_descriptors({m: query.descriptors[m][i] for m in loc.methods}))
+        desc = {m: query.descriptors[m][i] for m in loc.methods}
+        if cells is not None:
+            desc['cells'] = cells.channel_rows(i)
+        results.append(loc.process_descriptors(desc))
+        if cells is not None:
+            unverified.append(loc.last_unverified)
+            verify_ms.append(loc.timing['verify_ms'])
         if loc.fast is not None:
             active.append(loc.fast.last_active)
     match_ms = (time.perf_counter() - t0) * 1000.0 / max(query.n_templates, 1)
     return RunOutput(results, match_ms, float(query.stats.get('extract_ms_mean', float('nan'))),
-                     float(np.mean(active)) if active else None)
+                     float(np.mean(active)) if active else None,
+                     unverified if cells is not None else None,
+                     float(np.mean(verify_ms)) if verify_ms else None)
 
 
 def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundTruth:
@@ -217,7 +231,7 @@ def main(args) -> int:
         accept_confidence=args.accept_confidence,
         accept_min_evidence=args.accept_min_evidence,
         accept_continuity=args.accept_continuity, hindsight_frames=args.hindsight_frames,
-        hindsight_horizon=args.hindsight_horizon)
+        hindsight_horizon=args.hindsight_horizon, verify=args.verify)
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
                             crop_bottom=args.crop_bottom)
@@ -240,6 +254,13 @@ def main(args) -> int:
     label = 'seqslam' if args.baseline else \
         f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'
     summary['breakdown'] = frame_breakdown(out.results, gt, ref, schedule, args)
+    if out.unverified is not None:
+        plain = report(out.unverified, gt, args.recall, score)
+        summary['unverified'] = {k: plain[k] for k in (
+            'recall_at_1', 'recall_at_100p', 'auc', 'max_f1', 'precision_at_threshold',
+            'recall_at_threshold', 'n_accepted', 'n_accepted_wrong')}
+        summary['n_verified'] = sum(r.verified for r in out.results)
+        summary['verify_ms_per_frame'] = out.verify_ms
     summary.update({
         'label': label, 'reference': str(args.reference), 'query': str(args.query),
         'methods': list(cfg.methods) if not args.baseline else ['sad'],
@@ -257,7 +278,9 @@ def main(args) -> int:
                      'speed': _finite(r.speed) if r.localized else None,
                      'revision_rate': _finite(r.revision_rate) if r.localized else None,
                      'accepted': r.accepted, 'sequence_length': r.sequence_length,
-                     'status': r.status}
+                     'status': r.status, 'verified': r.verified,
+                     'verify_ratio': _finite(r.verify_ratio),
+                     'path': [int(k) for k in r.path]}
                     for r in out.results],
     })
     print(f'{label}: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  '
@@ -266,6 +289,12 @@ def main(args) -> int:
           f'{summary["recall_at_threshold"]:.3f} ({summary["n_accepted"]} accepted, '
           f'{summary["n_accepted_wrong"]} wrong)  '
           f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
+    if out.unverified is not None:
+        u = summary['unverified']
+        print(f'  verified {summary["n_verified"]} frames ({out.verify_ms:.1f} ms/frame); '
+              f'unverified: R@1 {u["recall_at_1"]:.3f}  accepted: P '
+              f'{u["precision_at_threshold"]:.3f} R {u["recall_at_threshold"]:.3f} '
+              f'({u["n_accepted"]} accepted, {u["n_accepted_wrong"]} wrong)')
     if args.breakdown:
         print(breakdown_table(summary['breakdown']))
     if args.json:
@@ -512,6 +541,10 @@ def add_engine_arguments(p) -> None:
     p.add_argument('--hindsight-frames', type=int, metavar='K', help='check every match again '
                    'K frames later against the best path then, and discount the confidence by '
                    'the share of matches it revised (robust 10, 0 = off; engine.Hindsight)')
+    p.add_argument('--verify', action=argparse.BooleanOptionalAction, default=None,
+                   help='verify the matches geometrically against the map\'s dense CNN cells '
+                   '(core/verify.py; robust on, paper off). The JSON holds the same run\'s '
+                   'figures without it under "unverified"')
     p.add_argument('--hindsight-horizon', type=float, metavar='MATCHES', help='how many recent '
                    'matches that share is averaged over (exponentially; default 100)')
     p.add_argument('--pr-score', choices=['quality', 'confidence'], help='what the '

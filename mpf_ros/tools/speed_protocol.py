@@ -189,12 +189,18 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
     frames = load_frames(Path(query_source), schedule.source[repeats], topic,
                          query_transform(args)[0])
     desc = {m: a.copy() for m, a in out.descriptors.items()}
+    cells = {}
     for t in repeats:
         noisy = sensor_noise(frames[int(schedule.source[t])], seed=int(t),
                              sigma=float(getattr(args, 'stop_noise', STOP_NOISE)))
         d = extractor.extract(noisy)
         for m in desc:
             desc[m][t] = d[m]
+        if 'cells' in d:
+            cells[int(t)] = d['cells']
+    if out.verification is not None:
+        out = dataclasses.replace(out, verification=out.verification.replaced(cells)
+                                  if len(cells) == repeats.size else None)
     log.info('%s: %d of %d frames are repeats, extracted again with sensor noise (%g grey '
              'levels)', schedule.name, repeats.size, len(schedule),
              float(getattr(args, 'stop_noise', STOP_NOISE)))

@@ -83,7 +83,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
                       max_pose_gap: float = 1.0, min_spacing: float | None = None,
                       min_change: float | None = None, stamp_source: str = 'header',
                       thumbnails: bool = False, cluster: str | None = None,
-                      transform=None) -> TemplateStore:
+                      transform=None, verify_dims: int | None = None) -> TemplateStore:
     """A map of every frame of ``source``, or of its keyframes.
 
     ``pose_topic`` (bags): each image's pose interpolated from that topic at the image's
@@ -94,7 +94,10 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     What was kept and why is logged and stored in ``stats['keyframes']``.
     ``cluster`` (``'local:N'`` or a Dask scheduler address): the descriptors are extracted on
     that cluster's workers (``tools/cluster.py``); the map is the same. ``transform``: applied
-    to every frame before anything else (``iter_frames``).
+    to every frame before anything else (``iter_frames``). ``verify_dims``: the map's
+    verification cells projected onto that many of their leading directions (``build-map``),
+    or kept in all channels with None (a descriptor file that ``evaluate`` caches: the map it
+    is matched as projects them, as a query the map's basis does).
     """
     from collections import Counter
     from mpf_ros.core.poses import KeyframeByChange, PoseError, interpolate, \
@@ -180,10 +183,11 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
         from mpf_ros.tools.cluster import ClusterExtractor, connect
         with connect(cluster) as client:
             store = build_store(kept_frames(), ClusterExtractor(extractor, client), kept_names,
-                                source=str(source), thumbnails=thumbnails)
+                                source=str(source), thumbnails=thumbnails,
+                                verify_dims=verify_dims)
     else:
         store = build_store(kept_frames(), extractor, kept_names, source=str(source),
-                            thumbnails=thumbnails)
+                            thumbnails=thumbnails, verify_dims=verify_dims)
     r = np.asarray(rows, int)
     store.timestamps = np.full(len(r), np.nan) if ts is None else np.asarray(ts, float)[r]
     if pos is not None:

@@ -1,0 +1,136 @@
+"""The held-out protocol of the robust preset's decision, as one command.
+
+Every development dataset of ../shared/data, both directions, stride 1 and query stride 2,
+without and with the synthetic viewpoint shift of +-0.15: the robust preset (its figures
+with and without verification, from the same run) and robust-window at stride 1 beside it.
+Writes one JSON with the command, commit, date and machine, every run's figures, and a
+Markdown table.
+
+    python -m experiments.trust_protocol [--datasets ...] [--shifts 0,0.15,-0.15]
+        [--strides 1,2] [--out results/trust/protocol.json]
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+DATA = ROOT.parent / 'shared' / 'data'
+PAIRS = {'gardens_point': ('day_right', 'night_right'), 'corridor': ('ref', 'query'),
+         'nordland_64x32': ('summer', 'winter')}
+KEYS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_threshold',
+        'n_accepted', 'n_accepted_wrong', 'n_queries')
+
+
+def provenance(argv) -> dict:
+    def git(*a):
+        try:
+            return subprocess.run(['git', *a], cwd=ROOT, capture_output=True, text=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.TimeoutExpired):
+            return ''
+    cpu = ''
+    try:
+        cpu = next(line.split(':', 1)[1].strip() for line in open('/proc/cpuinfo')
+                   if line.startswith('model name'))
+    except (OSError, StopIteration):
+        pass
+    return {'command': 'python -m experiments.trust_protocol ' + ' '.join(argv),
+            'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
+            'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),
+            'machine': f'{platform.node()}: {cpu}, {os.cpu_count()} cores, '
+                       f'{platform.python_implementation()} {platform.python_version()}'}
+
+
+def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Path,
+        timeout: float) -> dict:
+    a, b = PAIRS[ds]
+    ref, query = (a, b) if direction == 'fwd' else (b, a)
+    cmd = [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(DATA / ds / ref),
+           '--query', str(DATA / ds / query), '--gt', str(DATA / ds / 'ground_truth.csv'),
+           '--preset', preset, '--methods', 'sad,hog,cnn,cnnd', '--fusion', 'mpf',
+           '--cache', str(ROOT / '.mpf_cache'), '--query-stride', str(stride),
+           '--json', str(out)]
+    if shift:
+        cmd += ['--query-viewpoint-shift', str(shift)]
+    subprocess.run(cmd, cwd=ROOT, check=True, timeout=timeout, capture_output=True)
+    d = json.loads(out.read_text())
+    row = {'dataset': ds, 'direction': f'{ref} -> {query}', 'shift': shift, 'stride': stride,
+           'preset': preset, **{k: d[k] for k in KEYS}}
+    row['share_accepted'] = d['n_accepted'] / max(d['n_queries'], 1)
+    if 'unverified' in d:
+        row['unverified'] = {k: d['unverified'][k] for k in KEYS if k in d['unverified']}
+        row['unverified']['share_accepted'] = d['unverified']['n_accepted'] / \
+            max(d['n_queries'], 1)
+        row['n_verified'] = d['n_verified']
+        row['verify_ms_per_frame'] = d['verify_ms_per_frame']
+    return row
+
+
+def table(rows: list[dict]) -> str:
+    head = ('| dataset | direction | shift | stride | R@1 | R@100P | share accepted | '
+            'precision | recall | unverified: R@1 / P / R | robust-window R@1 |\n'
+            '|---|---|---|---|---|---|---|---|---|---|---|')
+    window = {(r['dataset'], r['direction'], r['shift'], r['stride']): r for r in rows
+              if r['preset'] == 'robust-window'}
+    lines = [head]
+    for r in rows:
+        if r['preset'] != 'robust':
+            continue
+        u = r.get('unverified', {})
+        w = window.get((r['dataset'], r['direction'], r['shift'], r['stride']))
+        lines.append(
+            f"| {r['dataset']} | {r['direction']} | {r['shift']:+g} | {r['stride']} | "
+            f"{r['recall_at_1']:.3f} | {r['recall_at_100p']:.3f} | {r['share_accepted']:.3f} | "
+            f"{r['precision_at_threshold']:.3f} | {r['recall_at_threshold']:.3f} | "
+            + (f"{u['recall_at_1']:.3f} / {u['precision_at_threshold']:.3f} / "
+               f"{u['recall_at_threshold']:.3f}" if u else '-')
+            + (f" | {w['recall_at_1']:.3f} |" if w else ' | - |'))
+    return '\n'.join(lines)
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else argv
+    p = argparse.ArgumentParser(prog='python -m experiments.trust_protocol')
+    p.add_argument('--datasets', default=','.join(PAIRS))
+    p.add_argument('--shifts', default='0,0.15,-0.15')
+    p.add_argument('--strides', default='1,2')
+    p.add_argument('--window-strides', default='1', help='strides of the robust-window rows')
+    p.add_argument('--out', type=Path, default=ROOT / 'results' / 'trust' / 'protocol.json')
+    p.add_argument('--workdir', type=Path, default=Path('/tmp/mpf_trust'))
+    p.add_argument('--timeout', type=float, default=1800.0, help='seconds per run')
+    a = p.parse_args(argv)
+    a.workdir.mkdir(parents=True, exist_ok=True)
+    rows = []
+    t0 = time.time()
+    for ds in a.datasets.split(','):
+        for direction in ('fwd', 'rev'):
+            for shift in (float(v) for v in a.shifts.split(',')):
+                for stride in (int(v) for v in a.strides.split(',')):
+                    presets = ['robust'] + (['robust-window'] if str(stride) in
+                                            a.window_strides.split(',') else [])
+                    for preset in presets:
+                        name = f'{ds}_{direction}_{shift:g}_q{stride}_{preset}.json'
+                        rows.append(run(ds, direction, shift, stride, preset,
+                                        a.workdir / name, a.timeout))
+                        r = rows[-1]
+                        print(f"{name}: R@1 {r['recall_at_1']:.3f} P "
+                              f"{r['precision_at_threshold']:.3f} R "
+                              f"{r['recall_at_threshold']:.3f} ({time.time() - t0:.0f} s)",
+                              flush=True)
+    out = {**provenance(argv), 'seconds': round(time.time() - t0), 'rows': rows,
+           'table': table(rows)}
+    a.out.parent.mkdir(parents=True, exist_ok=True)
+    a.out.write_text(json.dumps(out, indent=1))
+    print(out['table'])
+    return 0
+
+
+if __name__ == '__main__':
+    sys.exit(main())
