@@ -45,7 +45,7 @@ def peak_ratio(sums, best, r: int = 2):
 
 def evaluate(d, rule: str, q: float = 0.99, margin: float = 1.0, lam: float = 0.0,
              min_pool: int = 40, rho: float = 0.0, r: int = 2, cmin: float = 0.0,
-             align: bool = True):
+             align: bool = True, keep_engine: bool = False):
     sums, oks = d['sums'], d['oks']
     best = sums.argmax(1)
     # ties: prefer the smallest shift
@@ -84,6 +84,8 @@ def evaluate(d, rule: str, q: float = 0.99, margin: float = 1.0, lam: float = 0.
             okb = ok0
         ver = (s_best > tau_t) & (peak_ratio(sums, best, r) > rho) & (d['confidence'] >= cmin)
         report, acc = np.where(ver, okb, ok0), acc0 | ver
+        if keep_engine:  # an accepted engine match is reported as the engine has it
+            report = np.where(acc0, ok0, report)
     elif rule == 'engine|verified0':  # verify without aligning
         report, acc = ok0, acc0 | (sums[:, centre] >= tau)
     n_m = hm.sum()

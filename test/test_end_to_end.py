@@ -218,7 +218,8 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
 
 def test_ablation_rows_give_what_evaluate_gives(demo_stores):
     """The ablation replays precomputed distances through an engine per row; each row must be
-    exactly what ``evaluate`` (a Localizer on stored descriptors) computes with its flags."""
+    exactly what ``evaluate`` (a Localizer on stored descriptors) computes with its flags,
+    verification off (the rows are the engine's alone: distances hold no cells)."""
     from mpf_ros.core.config import engine_config_from_preset
     from mpf_ros.tools.ablation import query_distances, run_engine
     from mpf_ros.tools.evaluate import run_on_descriptors
@@ -226,7 +227,7 @@ def test_ablation_rows_give_what_evaluate_gives(demo_stores):
     distances = query_distances(ref, query)
     for preset, overrides in (('paper', {}), ('robust', {}),
                               ('robust', {'stationary_discount': 0.0})):
-        cfg = engine_config_from_preset(preset, **overrides)
+        cfg = engine_config_from_preset(preset, **overrides, verify=False)
         replay, _ = run_engine(distances, cfg)
         direct = run_on_descriptors(ref, query, cfg).results
         assert [(r.template, r.quality, r.accepted, r.sequence_length) for r in replay] == \

@@ -98,9 +98,10 @@ def test_a_still_view_costs_a_stopped_robot_nothing():
 def test_the_cue_reaches_the_engine_the_same_way_on_every_path(demo_stores):
     """``evaluate`` (the Localizer, as the node runs it) and ``sweep`` / ``ablation``
     (precomputed distances with ``VIEW_CHANGE``) give the same answers; without the cue
-    they differ somewhere, so the cue is really used."""
+    they differ somewhere, so the cue is really used. The engine alone: verification, which
+    needs the frames' cells, off."""
     ref, query = demo_stores
-    cfg = engine_config_from_preset('robust')
+    cfg = engine_config_from_preset('robust', verify=False)
     assert cfg.stop_view_cost > 0
     live = run_on_descriptors(ref, query, cfg).results
     dist = query_distances(ref, query)

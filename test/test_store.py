@@ -206,7 +206,14 @@ def test_compact_map_is_small_and_near_lossless(tmp_path, demo_stores):
     ref.save(tmp_path / 'l.npz', codec='lossless')
     c, lossless = TemplateStore.load(tmp_path / 'c.npz'), TemplateStore.load(tmp_path / 'l.npz')
     n = ref.n_templates
-    assert (tmp_path / 'c.npz').stat().st_size / n <= 8192
+    # the descriptors within 8 KB a template, the verification cells beside them: 196 cells
+    # of 64 int8 dimensions (12 544 bytes) and the basis (112 x 64 float32, over n)
+    cells = c.verification
+    assert cells is not None and cells.codes.shape == (n, 196, 64)
+    assert cells.nbytes_per_image == 196 * 64 + 112 * 64 * 4 / n
+    np.testing.assert_array_equal(cells.codes, ref.verification.codes)
+    np.testing.assert_array_equal(cells.basis, ref.verification.basis)
+    assert ((tmp_path / 'c.npz').stat().st_size - cells.nbytes_per_image * n) / n <= 8192
     assert (tmp_path / 'l.npz').stat().st_size / n > 30000
     assert c.codec == 'compact' and lossless.codec == 'lossless'
     for m in ('sad', 'cnnd'):  # stored exactly

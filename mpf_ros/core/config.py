@@ -365,8 +365,8 @@ class EngineConfig:
     With ``verify`` the engine's path is checked against the map's verification cells
     (``core/verify.py``: dense CNN cells matched by mutual nearest neighbour, counted by the
     one similarity transform that explains most of them, summed over the path's last frames
-    and shifted by a few templates): a match whose inlier sum is twice the best of the
-    decoys seen on this traverse (the same path moved far along the map) and stands out
+    and shifted by a few templates): a match whose inlier sum is twice the 99th percentile
+    of the decoys seen on this traverse (the same path moved far along the map) and stands out
     from the shifts beside it is ``verified``, accepted whatever its confidence, and reported
     at its best shift. A map without cells (built before them, or with another network) runs
     unverified, and says so."""
@@ -503,7 +503,7 @@ class EngineConfig:
             rule += f' (the confidence discounted by the share of matches revised ' \
                     f'{self.hindsight_frames} frames later)'
         if self.verify:
-            rule += '; or geometrically verified (twice the best decoy on the route)'
+            rule += '; or geometrically verified (twice the decoys on the route)'
         return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':

@@ -62,7 +62,7 @@ class MatchResult:
         off.
     verified : geometric verification (``core/verify.py``, ``verify``) confirmed the match:
         it is then accepted, and reported at the verified shift of the engine's path.
-    verify_ratio : the path's inlier sum over the best decoy sum so far on this traverse
+    verify_ratio : the path's inlier sum over the decoys' 99th percentile on this traverse
         (``Verdict.ratio``; verified from ``verify.MARGIN`` on); NaN when not verified at all.
     """
 

@@ -181,7 +181,8 @@ class Localizer:
 
     def verify(self, result: MatchResult, cells) -> MatchResult:
         """The engine's result checked by the verifier (``core/verify.py``): a verified match
-        is accepted and moved to its verified shift (the path with it)."""
+        is accepted and, unless the engine accepted it already, moved to its verified shift
+        (the path with it)."""
         t0 = time.perf_counter()
         path = result.path if result.localized else ()
         verdict = self.verifier.step(cells, path)
@@ -191,6 +192,8 @@ class Localizer:
         ratio = verdict.ratio if math.isfinite(verdict.decoy) else float('nan')
         if not verdict.verified:
             return dataclasses.replace(result, verify_ratio=ratio)
+        if result.accepted:  # the engine's own acceptance stands where it put it
+            return dataclasses.replace(result, verified=True, verify_ratio=ratio)
         n = self.store.n_templates
         s = verdict.shift
         return dataclasses.replace(

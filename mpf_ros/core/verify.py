@@ -14,6 +14,7 @@ ROS-free; numpy and OpenCV only.
 
 from __future__ import annotations
 
+import collections
 from typing import Mapping, Sequence
 
 import cv2
@@ -243,10 +244,17 @@ FRAMES = 5
 #: The path is verified at shifts of up to this many templates, and reported at the best one.
 SHIFT = 4
 #: Decoys: the same path moved by these fractions of the map, far from every true place. The
-#: best decoy sum seen so far on this traverse is the route's own measure of what a wrong
-#: place scores with this camera, in this light, against this map.
+#: decoy sums seen on this traverse are the route's own measure of what a wrong place scores
+#: with this camera, in this light, against this map: their ``DECOY_QUANTILE`` is the bar.
 DECOYS = (0.2, 0.4, 0.6, 0.8)
-#: A verified match sums at least this many times the best decoy so far ...
+#: The quantile of the recent decoy sums (the last ``DECOY_MEMORY``, a thousand frames'
+#: worth) that a verified match must beat ``MARGIN`` times. Their maximum instead (measured)
+#: lets one decoy that happens to land on a look-alike stretch raise the bar for the rest of
+#: the route: Gardens Point's shifted runs then verified almost nothing (mean recall of
+#: accepted .58 against .78, the same precision).
+DECOY_QUANTILE = 0.99
+DECOY_MEMORY = 4000
+#: A verified match sums at least this many times the decoys' quantile ...
 MARGIN = 2.0
 #: ... and at least this many times the best shift more than ``PEAK_RADIUS`` templates from
 #: its own: one place, singled out at the ground truth's resolution, not a stretch of alike
@@ -262,7 +270,7 @@ MODEL, THRESHOLD = 'similarity', 1.0
 class Verdict:
     """What verification said of one frame: ``shift`` (templates the reported match moved:
     the path's best aligned offset), ``verified``, ``score`` (the path's inlier sum at that
-    shift), ``decoy`` (the best decoy sum so far; inf before ``MIN_DECOYS``) and ``ratio``
+    shift), ``decoy`` (the decoys' quantile so far; inf before ``MIN_DECOYS``) and ``ratio``
     (``score / decoy``; 0 before)."""
 
     __slots__ = ('shift', 'verified', 'score', 'decoy', 'ratio', 'ms')
@@ -280,8 +288,11 @@ class Verifier:
     Each frame: the query's cells against the templates along the last ``FRAMES`` frames of
     the matched path, shifted by ``-SHIFT..SHIFT``, and against ``DECOYS`` (the path moved far
     away). A match is verified when the best shift's inlier sum is at least ``MARGIN`` times
-    every decoy sum seen on this traverse and ``PEAK`` times every shift more than
-    ``PEAK_RADIUS`` from it; it is then reported at that shift. Work per frame: about
+    the ``DECOY_QUANTILE`` of the decoy sums seen on this traverse and ``PEAK`` times every
+    shift more than
+    ``PEAK_RADIUS`` from it, over a window in which the path moved (a path standing still
+    repeats one view, whose inliers cannot place it among its neighbours); it is then
+    reported at that shift, unless the engine accepted it itself. Work per frame: about
     ``2 * SHIFT + 1 + len(DECOYS)`` cell matchings (the older frames' are kept), never the
     whole map."""
 
@@ -297,8 +308,7 @@ class Verifier:
     def reset(self) -> None:
         self._frames: dict[int, np.ndarray] = {}
         self._pairs: dict[tuple[int, int], int] = {}
-        self._decoy = -np.inf
-        self._n_decoys = 0
+        self._decoys: collections.deque = collections.deque(maxlen=DECOY_MEMORY)
         self._t = -1
 
     def project(self, cells: np.ndarray) -> np.ndarray:
@@ -364,13 +374,16 @@ class Verifier:
         self._fill([p for group in shifts + decoys for p in group])
         sums = np.array([sum(self._pairs[p] for p in group) for group in shifts], np.float64)
         for group in decoys:
-            self._decoy = max(self._decoy, sum(self._pairs[p] for p in group))
-            self._n_decoys += 1
+            self._decoys.append(sum(self._pairs[p] for p in group))
         best = int(np.argmax(sums - 1e-6 * np.abs(np.arange(-SHIFT, SHIFT + 1))))
         score = float(sums[best])
         far = np.abs(np.arange(len(sums)) - best) > PEAK_RADIUS
         other = float(sums[far].max()) if far.any() else 0.0
-        decoy = float(self._decoy) if self._n_decoys >= MIN_DECOYS else float('inf')
-        verified = bool(score > MARGIN * decoy and score > PEAK * max(other, 1.0))
+        decoy = float(np.quantile(np.fromiter(self._decoys, float), DECOY_QUANTILE)) \
+            if len(self._decoys) >= MIN_DECOYS else float('inf')
+        # a path that stood still over the window repeats one view: no alignment evidence
+        window = path[-min(FRAMES, len(path), t + 1):]
+        moved = window[0] != window[-1]
+        verified = bool(moved and score > MARGIN * decoy and score > PEAK * max(other, 1.0))
         return Verdict(best - SHIFT, verified, score, decoy,
                        (time.perf_counter() - t0) * 1000.0)

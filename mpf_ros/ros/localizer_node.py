@@ -190,6 +190,10 @@ class LocalizerNode(LifecycleNode):
             f'{loc.config.acceptance_rule()}')
         if loc.fast is not None:
             self.get_logger().info(f'fast path index: {loc.fast.cache_status}')
+        verification = loc.verification()
+        if loc.config.verify:
+            (self.get_logger().info if loc.verifier is not None else
+             self.get_logger().warning)(f'geometric verification {verification}')
         cue = loc.view_cue()
         if cue.startswith('unavailable'):
             self.get_logger().warning(f'view-change motion cue {cue}')
@@ -530,6 +534,7 @@ class LocalizerNode(LifecycleNode):
         out.confidence = float(result.confidence)
         out.speed = float(result.speed)
         out.revision_rate = float(result.revision_rate)
+        out.verified = bool(result.verified)
         out.sequence_length = int(result.sequence_length)
         out.frame_index = int(result.frame)
         out.methods = list(loc.methods)

@@ -122,8 +122,9 @@ def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> No
 
 def ablation_row(distances, gt, preset: str, overrides: dict) -> tuple[dict, float]:
     """One row: the report of ``preset`` with ``overrides`` over precomputed distances, and
-    its engine time (runs in this process or on a cluster worker)."""
-    cfg = engine_config_from_preset(preset, **overrides)
+    its engine time (runs in this process or on a cluster worker). The engine's own decision:
+    verification needs the frames' cells, which distances do not hold."""
+    cfg = engine_config_from_preset(preset, **{'verify': False, **overrides})
     res, engine_ms = run_engine(distances, cfg)
     return report(res, gt, 'standard', pr_score(cfg)), engine_ms
 

@@ -146,6 +146,11 @@ def main(args) -> int:
                       + (f', {res["active_templates"]:.0f} templates scored a frame (lost: '
                          f'{res["active_templates_lost"]:.0f})'
                          if res.get('active_templates') else ''), flush=True)
+                if res.get('verify_ms') is not None:
+                    print(f'          verification: {res["verify_ms"]:.2f} ms a frame '
+                          '(median, inside matching), '
+                          f'{res["verification_bytes_per_template"]:.0f} bytes/template',
+                          flush=True)
                 if res.get('engine_ms_by_preset'):
                     print(f'          engine alone (best of {res.get("engine_rounds", 5)} '
                           'interleaved rounds): ' + ', '.join(
@@ -165,6 +170,10 @@ def main(args) -> int:
                     out['engine_ms_by_preset'].setdefault(name, {})[str(n)] = t
                 if chosen.get('contention'):
                     out['contention'] = chosen['contention']
+                if chosen.get('verify_ms') is not None:
+                    out.setdefault('verify_ms', {})[str(n)] = chosen['verify_ms']
+                    out.setdefault('verification_bytes_per_template', {})[str(n)] = \
+                        chosen['verification_bytes_per_template']
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
@@ -214,10 +223,17 @@ def write_synthetic_map(path: Path, n: int, ecfg, ex, codec: str, rng) -> None:
         part = a.astype(np.uint8 if enc == 'u8' else np.int16)
         stored['cnnd'] = StoredDescriptors('cnnd', enc, {'u8' if enc == 'u8' else '': part},
                                            a.shape)
+    cells = None
+    if ex.cells:  # verification cells as build-map stores them: int8 codes in a map basis
+        from mpf_ros.core.verify import MAP_DIMS, Cells
+        h, w = ex.cells_grid
+        basis, _ = np.linalg.qr(rng.standard_normal((ex.backbone.cells_channels, MAP_DIMS)))
+        cells = Cells(rng.integers(-127, 128, (n, h * w, MAP_DIMS), dtype=np.int8), (h, w),
+                      ecfg.verify_block, basis.astype(np.float32))
     store = TemplateStore(extractor=ecfg, network=ex.network_identity(),
                           descriptors=DescriptorMap(stored), names=[f's{i}' for i in range(n)],
                           timestamps=np.arange(n, dtype=np.float64), source='bench (synthetic)',
-                          frame_size=(640, 480), codec=codec)
+                          frame_size=(640, 480), codec=codec, verification=cells)
     store.save(path, codec=codec)
 
 
@@ -265,12 +281,16 @@ def child(args) -> int:
     route = route_queries(store, rng)
     active = []
 
+    verify_ms = []
+
     def match(i=[0]):
         """A robot on its route: query k is template start + k with sensor noise."""
         loc.process_descriptors(route[i[0] % len(route)])
         i[0] += 1
         if loc.fast is not None:
             active.append(loc.fast.last_active)
+        if loc.verifier is not None:
+            verify_ms.append(loc.timing['verify_ms'])
 
     def match_lost(i=[0]):
         """A robot off the map: random queries, no template close."""
@@ -316,6 +336,10 @@ def child(args) -> int:
            'end_to_end_over_extraction_rounds': [r[2] for r in rounds],
            'matching_lost_ms': t_lost, 'matcher_memory_mb': mem, 'load_s': load_s,
            'active_templates': active_route,
+           'verification': loc.verification(),
+           'verify_ms': float(np.median(verify_ms)) if verify_ms else None,
+           'verification_bytes_per_template': None if store.verification is None else
+           store.verification.nbytes_per_image,
            'active_templates_lost': float(np.mean(active)) if active else None}
     if args.contention:
         res['contention'] = contention(e2e, args.contention, max(3, reps // 2))
@@ -368,8 +392,13 @@ def route_queries(store, rng, length: int = 64) -> list[dict]:
     start = int(rng.integers(0, max(1, store.n_templates - length)))
     rows = np.arange(start, min(store.n_templates, start + length))
     out = []
+    cells = store.verification
     for k in rows:
         q = {}
+        if cells is not None:  # the template's own cells, with noise
+            c = cells.channel_rows(int(k))
+            c = c + 0.1 * rng.standard_normal(c.shape).astype(np.float32)
+            q['cells'] = c / np.linalg.norm(c, axis=1, keepdims=True)
         for m in store.methods:
             a = store.stored(m).rows(np.array([k]))[0]
             if m == 'sad':

@@ -45,3 +45,9 @@ float32 speed
 # localized). A share well above a few percent means the view or the route has changed from
 # the map's and the matches are less reliable than usual.
 float32 revision_rate
+# The match was confirmed by geometric verification (robust preset): the query's dense CNN
+# cells agree, along the path's last frames, with the templates' on one image transform,
+# at least twice as well as with the decoy places seen on this traverse (their 99th
+# percentile). A verified match is
+# accepted, and reported where the verification put it.
+bool verified
