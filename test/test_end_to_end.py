@@ -140,8 +140,10 @@ def test_corridor_real_data(extractor):
 def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     """Gardens Point day -> night with the night camera turned by ~15 % of its field of view
     (a stand-in for the other side of the path): the robust preset matches worse, and what it
-    accepts stays right (README, "Under a synthetic viewpoint change": 105 accepted, 0 wrong),
-    also with the robot at half the mapping speed (reference stride 2: 104 accepted, 0 wrong)."""
+    accepts keeps the preset's promise, precision >= .99, also with the robot at half the
+    mapping speed. Recorded (2-core VM): unverified 105 and 104 accepted, 0 wrong (README,
+    "Under a synthetic viewpoint change"); with verification 185 and 178 accepted, 0 and 1
+    wrong (results/trust/protocol.json has the stride-1 run)."""
     import argparse
     from functools import partial
 
@@ -158,23 +160,23 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     s = report(run_on_descriptors(ref, query, engine_config_from_preset('robust')).results,
                gt, 'standard', 'confidence')
     assert s['recall_at_1'] >= 0.85
-    assert s['n_accepted'] >= 20 and s['n_accepted_wrong'] == 0
+    assert s['n_accepted'] >= 150 and s['precision_at_threshold'] >= 0.99
     args = argparse.Namespace(query_stride=1, reference_stride=2, speed_profile=None)
     ref2, query2, gt2 = speed_protocol.apply(ref, query, gt, args)
     assert ref2.n_templates == (ref.n_templates + 1) // 2
     s2 = report(run_on_descriptors(ref2, query2, engine_config_from_preset('robust')).results,
                 gt2, 'standard', 'confidence')
     assert s2['recall_at_1'] >= 0.85
-    assert s2['n_accepted'] >= 50 and s2['n_accepted_wrong'] == 0
+    assert s2['n_accepted'] >= 150 and s2['precision_at_threshold'] >= 0.99
 
 
-@pytest.mark.parametrize('appended', [3, 2, 0])
+@pytest.mark.parametrize('appended', [4, 3, 2, 0])
 def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
     pytest.importorskip('rosbags')
     from mpf_ros.bags import MATCH_TYPE, typestore
     from rosbags.rosbag2 import StoragePlugin, Writer
-    # every release of Match: the current one, the one before revision_rate (confidence and
-    # speed appended) and the first (none of them)
+    # every release of Match: the current one, the one before verified, the one before
+    # revision_rate (confidence and speed appended) and the first (none of them)
     legacy = appended == 0
     ts = typestore(appended=appended)
     Match = ts.types[MATCH_TYPE]
@@ -187,8 +189,10 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
             loc = i >= 4
             extra = {} if legacy else {'confidence': 1.0 - 0.05 * i if loc else float('nan'),
                                        'speed': 1.0 if loc else float('nan')}
-            if appended == 3:
+            if appended >= 3:
                 extra['revision_rate'] = 0.1 if loc else float('nan')
+            if appended >= 4:
+                extra['verified'] = False
             m = Match(header=Header(stamp=Time(sec=i, nanosec=0), frame_id='camera'),
                       localized=loc, template_index=(i if i != 7 else 30) if loc else -1,
                       template_name='', template_stamp=Time(sec=0, nanosec=0),

@@ -267,6 +267,18 @@ MIN_DECOYS = 40
 MODEL, THRESHOLD = 'similarity', 1.0
 
 
+_BLAS = None
+
+
+def _one_blas_thread():
+    """A context in which numpy's BLAS runs on one thread (``threadpoolctl``)."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api='blas')
+
+
 class Verdict:
     """What verification said of one frame: ``shift`` (templates the reported match moved:
     the path's best aligned offset), ``verified``, ``score`` (the path's inlier sum at that
@@ -352,7 +364,16 @@ class Verifier:
     def step(self, cells: np.ndarray | None, path: Sequence[int]) -> Verdict | None:
         """One frame: its cells (unit rows in the network's channels; None: no cells, the
         frame is not verified and the window restarts) and the engine's path over the frames
-        so far (oldest first, the newest frame's template last; empty: not localized)."""
+        so far (oldest first, the newest frame's template last; empty: not localized).
+
+        Its matrix products are small (196 x 64 by 64 x 2 548 at most): run on one BLAS
+        thread. On more, the BLAS pool's threads spin on after each product and slowed the
+        CNN's next forward pass to 2.5 times its time (bench, robust, N = 4000: extraction
+        64 ms beside verification against 25 ms without it)."""
+        with _one_blas_thread():
+            return self._step(cells, path)
+
+    def _step(self, cells: np.ndarray | None, path: Sequence[int]) -> Verdict | None:
         import time
         t0 = time.perf_counter()
         if cells is None:

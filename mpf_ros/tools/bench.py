@@ -175,8 +175,26 @@ def main(args) -> int:
                     out.setdefault('verification_bytes_per_template', {})[str(n)] = \
                         chosen['verification_bytes_per_template']
     if args.json:
+        out.update(provenance())
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
+
+
+def provenance() -> dict:
+    """``command``, ``commit`` (with ``dirty``) and ``date`` of this run, for its JSON."""
+    import subprocess
+    import sys
+    root = Path(__file__).resolve().parents[2]
+
+    def git(*a) -> str:
+        try:
+            return subprocess.run(['git', *a], cwd=root, capture_output=True, text=True,
+                                  timeout=30).stdout.strip()
+        except (OSError, subprocess.TimeoutExpired):
+            return ''
+    return {'command': 'python -m mpf_ros ' + ' '.join(sys.argv[1:]),
+            'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
+            'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
 
 
 def _default_mode(args, n, cfg, modes) -> str:
