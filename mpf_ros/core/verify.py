@@ -301,8 +301,8 @@ class Verifier:
     the matched path, shifted by ``-SHIFT..SHIFT``, and against ``DECOYS`` (the path moved far
     away). A match is verified when the best shift's inlier sum is at least ``MARGIN`` times
     the ``DECOY_QUANTILE`` of the decoy sums seen on this traverse and ``PEAK`` times every
-    shift more than
-    ``PEAK_RADIUS`` from it, over a window in which the path moved (a path standing still
+    shift more than ``PEAK_RADIUS`` from it, over a window in which the path moved (a path
+    standing still
     repeats one view, whose inliers cannot place it among its neighbours); it is then
     reported at that shift, unless the engine accepted it itself. Work per frame: about
     ``2 * SHIFT + 1 + len(DECOYS)`` cell matchings (the older frames' are kept), never the
