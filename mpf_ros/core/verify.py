@@ -15,6 +15,7 @@ ROS-free; numpy and OpenCV only.
 from __future__ import annotations
 
 import collections
+import functools
 from typing import Mapping, Sequence
 
 import cv2
@@ -30,21 +31,15 @@ def unit_cells(fmap: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x / np.where(n > 0, n, 1.0))
 
 
+@functools.lru_cache(maxsize=8)
 def cell_centres(grid: tuple[int, int]) -> np.ndarray:
-    """``(h * w, 2)`` float32 (x, y) of each cell's centre, in cells, row-major."""
-    h, w = grid
+    """``(h * w, 2)`` float32 (x, y) of each cell's centre, in cells, row-major (one
+    read-only array per grid)."""
+    h, w = (int(v) for v in grid)
     ys, xs = np.mgrid[0:h, 0:w]
-    return np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1).astype(np.float32)
-
-
-def mutual_matches(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Indices ``(i, j)`` of the cells of ``a`` and ``b`` (unit rows) that are each other's
-    nearest neighbour by cosine."""
-    sim = a @ b.T
-    ab = sim.argmax(axis=1)
-    ba = sim.argmax(axis=0)
-    i = np.flatnonzero(ba[ab] == np.arange(len(a)))
-    return i, ab[i]
+    pts = np.stack([xs.ravel() + 0.5, ys.ravel() + 0.5], axis=1).astype(np.float32)
+    pts.flags.writeable = False
+    return pts
 
 
 def inliers_many(a: np.ndarray, bs: np.ndarray, grid: tuple[int, int],
@@ -58,7 +53,7 @@ def inliers_many(a: np.ndarray, bs: np.ndarray, grid: tuple[int, int],
     ab = sim.argmax(axis=2)                      # (na, K): a's best cell of each b
     ba = sim.argmax(axis=0)                      # (K, nb): each b's best cell of a
     rows = np.arange(len(a))
-    pts = cell_centres(grid)
+    pts = cell_centres(tuple(grid))
     out = []
     for j in range(k):
         i = np.flatnonzero(ba[j][ab[:, j]] == rows)
@@ -92,8 +87,7 @@ def inliers(a: np.ndarray, b: np.ndarray, grid: tuple[int, int],
     the same ``grid``) one transform explains to within ``threshold`` cells: a homography
     (``model='homography'``) or a similarity (``'similarity'``: rotation, scale and
     shift)."""
-    i, j = mutual_matches(a, b)
-    return _consensus(cell_centres(grid), i, j, grid, threshold, model)
+    return inliers_many(a, np.asarray(b)[None], grid, threshold, model)[0]
 
 
 def translation_votes(i: np.ndarray, j: np.ndarray, grid: tuple[int, int],
@@ -180,12 +174,6 @@ class Cells:
                 raise ValueError(f'verification cells: a basis of shape {basis.shape} for '
                                  f'codes of {codes.shape[2]} dimensions')
         self.codes, self.grid, self.block, self.basis = codes, (h, w), int(block), basis
-
-    @classmethod
-    def from_maps(cls, maps: Sequence[np.ndarray], block: int) -> 'Cells':
-        """Cells of feature maps ``(C, h, w)`` each, in all channels."""
-        rows = np.stack([unit_cells(m) for m in maps])
-        return cls(quantise_rows(rows), tuple(int(v) for v in np.shape(maps[0])[1:]), block)
 
     def projected(self, dims: int = MAP_DIMS) -> 'Cells':
         """These cells (in all channels) onto the leading ``dims`` directions of their own
@@ -285,13 +273,11 @@ class Verdict:
     shift), ``decoy`` (the decoys' quantile so far; inf before ``MIN_DECOYS``) and ``ratio``
     (``score / decoy``; 0 before)."""
 
-    __slots__ = ('shift', 'verified', 'score', 'decoy', 'ratio', 'ms')
+    __slots__ = ('shift', 'verified', 'score', 'decoy', 'ratio')
 
-    def __init__(self, shift: int, verified: bool, score: float, decoy: float,
-                 ms: float = 0.0) -> None:
+    def __init__(self, shift: int, verified: bool, score: float, decoy: float) -> None:
         self.shift, self.verified, self.score, self.decoy = shift, verified, score, decoy
         self.ratio = score / decoy if np.isfinite(decoy) and decoy > 0 else 0.0
-        self.ms = ms
 
 
 class Verifier:
@@ -374,8 +360,6 @@ class Verifier:
             return self._step(cells, path)
 
     def _step(self, cells: np.ndarray | None, path: Sequence[int]) -> Verdict | None:
-        import time
-        t0 = time.perf_counter()
         if cells is None:
             self.reset()
             return None
@@ -406,5 +390,4 @@ class Verifier:
         window = path[-min(FRAMES, len(path), t + 1):]
         moved = window[0] != window[-1]
         verified = bool(moved and score > MARGIN * decoy and score > PEAK * max(other, 1.0))
-        return Verdict(best - SHIFT, verified, score, decoy,
-                       (time.perf_counter() - t0) * 1000.0)
+        return Verdict(best - SHIFT, verified, score, decoy)
