@@ -124,6 +124,27 @@ def test_the_verifier_confirms_a_true_path_and_not_a_wrong_one():
         assert not v.step(noisy, wrong).verified
 
 
+def test_a_path_that_lags_at_its_newest_frame_is_not_confirmed_there():
+    """Where the robot sped up, the path's older frames are right and its newest is several
+    templates behind: the window's sum still peaks at shift 0, but the newest frame's own
+    inliers peak where the robot is, so the lagging report is not verified (AGREE_RADIUS).
+    The same frames on the right path are."""
+    rng = np.random.default_rng(11)
+    rows, cells = _map_cells(n=60, grid=(14, 14), dims=64, seed=5)
+    noisy = lambda k: rows[k] + 0.05 * rng.normal(size=rows[k].shape).astype(np.float32)  # noqa: E731
+    lag = verify.SHIFT  # templates the newest report is behind the robot
+    for behind in (False, True):
+        v = Verifier(cells)
+        for t in range(20):
+            v.step(noisy(t), list(range(t + 1)))
+        true_place = 20 + lag  # the robot jumped ahead; the path says 20
+        path = list(range(20)) + [20 if behind else true_place]
+        verdict = v.step(noisy(true_place), path)
+        # the window sum alone would confirm the lagging path at shift 0
+        assert verdict.shift == 0 and verdict.ratio >= verify.MARGIN
+        assert verdict.verified is (not behind)
+
+
 def test_a_map_without_cells_runs_unverified_and_says_so(demo_stores, caplog):
     ref, query = demo_stores
     assert ref.verification is not None and ref.verification.basis is not None

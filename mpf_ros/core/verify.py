@@ -251,6 +251,15 @@ PEAK = 1.1
 PEAK_RADIUS = 2
 #: Decoy sums seen before any match may be verified (10 frames' worth).
 MIN_DECOYS = 40
+#: The newest frame's own inliers must agree with the window's shift: within this many
+#: templates of it (the robust preset's confidence radius) they are at least as many as at
+#: every shift more than ``PEAK_RADIUS`` away. The window's sum assumes the path is off by
+#: the same shift over all its frames; where the robot changed speed, the path lags (or
+#: runs ahead) at its newest frames, the sum still peaks where the older frames put it, and
+#: the report would be confirmed templates off (measured: all 11 wrong verified
+#: acceptances of Gardens Point's speed profiles and its one constant-speed run below .99;
+#: docs/verification.md).
+AGREE_RADIUS = 1
 #: RANSAC model and threshold (cells) of ``inliers``.
 MODEL, THRESHOLD = 'similarity', 1.0
 
@@ -288,8 +297,8 @@ class Verifier:
     away). A match is verified when the best shift's inlier sum is at least ``MARGIN`` times
     the ``DECOY_QUANTILE`` of the decoy sums seen on this traverse and ``PEAK`` times every
     shift more than ``PEAK_RADIUS`` from it, over a window in which the path moved (a path
-    standing still
-    repeats one view, whose inliers cannot place it among its neighbours); it is then
+    standing still repeats one view, whose inliers cannot place it among its neighbours),
+    and the newest frame's own inliers agree with that shift (``AGREE_RADIUS``); it is then
     reported at that shift, unless the engine accepted it itself. Work per frame: about
     ``2 * SHIFT + 1 + len(DECOYS)`` cell matchings (the older frames' are kept), never the
     whole map."""
@@ -390,4 +399,9 @@ class Verifier:
         window = path[-min(FRAMES, len(path), t + 1):]
         moved = window[0] != window[-1]
         verified = bool(moved and score > MARGIN * decoy and score > PEAK * max(other, 1.0))
+        if verified and far.any():  # ... and the newest frame agrees (AGREE_RADIUS)
+            own = np.array([self._pairs.get((t, int(path[-1]) + s), -1)
+                            for s in range(-SHIFT, SHIFT + 1)], np.float64)
+            near = np.abs(np.arange(len(sums)) - best) <= AGREE_RADIUS
+            verified = bool(own[near].max() >= own[far].max())
         return Verdict(best - SHIFT, verified, score, decoy)
