@@ -149,7 +149,10 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog='python -m experiments.confidence_study')
     p.add_argument('--features', type=Path, required=True)
     p.add_argument('--out', type=Path, default=ROOT / 'results' / 'confidence' / 'study.json')
+    p.add_argument('--engine-only', action='store_true',
+                   help="report the engine's own acceptances (without verification's)")
     a = p.parse_args(argv)
+    with_verified = not a.engine_only
     runs = load(a.features)
     stats = [statistics(r) for r in runs]
     for r in runs[:4]:  # the stored differences reproduce the engine's confidence
@@ -170,7 +173,7 @@ def main(argv=None) -> int:
                 test = [(r, s[stat]) for r, s in zip(runs, stats) if r['dataset'] == held]
                 figs = []
                 for r, s in test:
-                    f = figures(r, s, t)
+                    f = figures(r, s, t, with_verified)
                     figs.append(f)
                     rows.append({'rule': label, 'held_out': held, 'threshold': t,
                                  'run': r['name'], 'shift': r['shift'], 'stride': r['stride'],

@@ -7,7 +7,7 @@ Writes one JSON with the command, commit, date and machine, every run's figures,
 Markdown table.
 
     python -m experiments.trust_protocol [--datasets ...] [--shifts 0,0.15,-0.15]
-        [--strides 1,2] [--out results/trust/protocol.json]
+        [--strides 1,2] [--profiles mixed,ramp,stop-and-go] [--out results/trust/protocol.json]
 """
 from __future__ import annotations
 
@@ -49,7 +49,7 @@ def provenance(argv) -> dict:
 
 
 def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Path,
-        timeout: float) -> dict:
+        timeout: float, profile: str = '') -> dict:
     a, b = PAIRS[ds]
     ref, query = (a, b) if direction == 'fwd' else (b, a)
     cmd = [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(DATA / ds / ref),
@@ -59,10 +59,12 @@ def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Pa
            '--json', str(out)]
     if shift:
         cmd += ['--query-viewpoint-shift', str(shift)]
+    if profile:
+        cmd += ['--speed-profile', profile]
     subprocess.run(cmd, cwd=ROOT, check=True, timeout=timeout, capture_output=True)
     d = json.loads(out.read_text())
     row = {'dataset': ds, 'direction': f'{ref} -> {query}', 'shift': shift, 'stride': stride,
-           'preset': preset, **{k: d[k] for k in KEYS}}
+           'profile': profile, 'preset': preset, **{k: d[k] for k in KEYS}}
     row['share_accepted'] = d['n_accepted'] / max(d['n_queries'], 1)
     if 'unverified' in d:
         row['unverified'] = {k: d['unverified'][k] for k in KEYS if k in d['unverified']}
@@ -74,19 +76,21 @@ def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Pa
 
 
 def table(rows: list[dict]) -> str:
-    head = ('| dataset | direction | shift | stride | R@1 | R@100P | share accepted | '
+    head = ('| dataset | direction | shift | stride or profile | R@1 | R@100P | share accepted | '
             'precision | recall | unverified: R@1 / P / R | robust-window R@1 |\n'
             '|---|---|---|---|---|---|---|---|---|---|---|')
-    window = {(r['dataset'], r['direction'], r['shift'], r['stride']): r for r in rows
-              if r['preset'] == 'robust-window'}
+    window = {(r['dataset'], r['direction'], r['shift'], r['stride'], r.get('profile', '')): r
+              for r in rows if r['preset'] == 'robust-window'}
     lines = [head]
     for r in rows:
         if r['preset'] != 'robust':
             continue
         u = r.get('unverified', {})
-        w = window.get((r['dataset'], r['direction'], r['shift'], r['stride']))
+        w = window.get((r['dataset'], r['direction'], r['shift'], r['stride'],
+                        r.get('profile', '')))
         lines.append(
-            f"| {r['dataset']} | {r['direction']} | {r['shift']:+g} | {r['stride']} | "
+            f"| {r['dataset']} | {r['direction']} | {r['shift']:+g} | "
+            f"{r.get('profile') or r['stride']} | "
             f"{r['recall_at_1']:.3f} | {r['recall_at_100p']:.3f} | {r['share_accepted']:.3f} | "
             f"{r['precision_at_threshold']:.3f} | {r['recall_at_threshold']:.3f} | "
             + (f"{u['recall_at_1']:.3f} / {u['precision_at_threshold']:.3f} / "
@@ -102,6 +106,9 @@ def main(argv=None) -> int:
     p.add_argument('--shifts', default='0,0.15,-0.15')
     p.add_argument('--strides', default='1,2')
     p.add_argument('--window-strides', default='1', help='strides of the robust-window rows')
+    p.add_argument('--profiles', default='mixed,ramp,stop-and-go',
+                   help='speed profiles (evaluate --speed-profile), stride 1, no shift, '
+                        'robust only (only precision is a target there)')
     p.add_argument('--out', type=Path, default=ROOT / 'results' / 'trust' / 'protocol.json')
     p.add_argument('--workdir', type=Path, default=Path('/tmp/mpf_trust'))
     p.add_argument('--timeout', type=float, default=1800.0, help='seconds per run')
@@ -124,6 +131,15 @@ def main(argv=None) -> int:
                               f"{r['precision_at_threshold']:.3f} R "
                               f"{r['recall_at_threshold']:.3f} ({time.time() - t0:.0f} s)",
                               flush=True)
+        for direction in ('fwd', 'rev'):
+            for profile in (v for v in a.profiles.split(',') if v):
+                name = f'{ds}_{direction}_{profile}_robust.json'
+                rows.append(run(ds, direction, 0.0, 1, 'robust', a.workdir / name, a.timeout,
+                                profile))
+                r = rows[-1]
+                print(f"{name}: R@1 {r['recall_at_1']:.3f} P "
+                      f"{r['precision_at_threshold']:.3f} R "
+                      f"{r['recall_at_threshold']:.3f} ({time.time() - t0:.0f} s)", flush=True)
     out = {**provenance(argv), 'seconds': round(time.time() - t0), 'rows': rows,
            'table': table(rows)}
     a.out.parent.mkdir(parents=True, exist_ok=True)

@@ -24,10 +24,14 @@ from experiments.trust_protocol import ROOT, provenance
 TARGET = 0.99
 
 
-def run_figures(path: Path) -> dict:
+def run_figures(path: Path, engine_only: bool = False) -> dict:
+    """One run's figures; ``engine_only``: the engine's own matches and acceptances, as if
+    verification were off (a variant of the engine judged apart from verification)."""
     z = np.load(path, allow_pickle=False)
     meta = json.loads(str(z['meta']))
     has, ok, acc = z['has_match'], z['fin_ok'], z['fin_acc']
+    if engine_only:
+        ok, acc = z['eng_ok'] & z['loc'], z['eng_acc']
     n = max(int(has.sum()), 1)
     good = acc & ok
     eng = z['eng_acc']
@@ -63,9 +67,11 @@ def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog='python -m experiments.variant_study')
     p.add_argument('--variant', action='append', required=True, metavar='NAME=FOLDER')
     p.add_argument('--out', type=Path, required=True)
+    p.add_argument('--engine-only', action='store_true',
+                   help="score the engine's own matches and acceptances (verification apart)")
     a = p.parse_args(argv)
     variants = dict(v.split('=', 1) for v in a.variant)
-    rows = {name: [run_figures(f) for f in sorted(Path(folder).glob('*.npz'))]
+    rows = {name: [run_figures(f, a.engine_only) for f in sorted(Path(folder).glob('*.npz'))]
             for name, folder in variants.items()}
     common = set.intersection(*({r['run'] for r in rs} for rs in rows.values()))
     rows = {k: [r for r in rs if r['run'] in common] for k, rs in rows.items()}
