@@ -11,6 +11,43 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 
+#: With MPF_FAIL_ON_SKIP=1 (.ci/run sets it) a skipped test fails the run unless its reason
+#: matches one of these, or one of MPF_ALLOWED_SKIPS (comma separated; .ci/run adds
+#: 'colcon' only when it could not install colcon, and says so). A data, ROS or tool skip
+#: in CI means a broken install, not a test to leave out.
+ALLOWED_SKIPS = ('GPU', 'CUDA')
+_skipped: list[tuple[str, str]] = []
+
+
+def _skip_reason(report) -> str:
+    longrepr = report.longrepr
+    if isinstance(longrepr, tuple) and len(longrepr) == 3:
+        return str(longrepr[2])
+    return str(longrepr)
+
+
+def pytest_runtest_logreport(report):
+    if report.skipped and not hasattr(report, 'wasxfail'):
+        _skipped.append((report.nodeid, _skip_reason(report)))
+
+
+def pytest_collectreport(report):
+    if report.skipped:
+        _skipped.append((report.nodeid, _skip_reason(report)))
+
+
+def pytest_sessionfinish(session, exitstatus):
+    if os.environ.get('MPF_FAIL_ON_SKIP') != '1':
+        return
+    allowed = ALLOWED_SKIPS + tuple(
+        a.strip() for a in os.environ.get('MPF_ALLOWED_SKIPS', '').split(',') if a.strip())
+    unexpected = [(n, r) for n, r in _skipped if not any(a in r for a in allowed)]
+    if unexpected:
+        lines = '\n'.join(f'  {n}: {r}' for n, r in unexpected)
+        print(f'\nMPF_FAIL_ON_SKIP: {len(unexpected)} unexpected skip(s) (allowed: '
+              f'{", ".join(allowed)}):\n{lines}')
+        session.exitstatus = 1
+
 
 @pytest.fixture(scope='session')
 def demo_route():

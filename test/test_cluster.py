@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import pytest
 
-pytest.importorskip('distributed')
-
-from mpf_ros.cli import main  # noqa: E402
-from mpf_ros.core.errors import ConfigError  # noqa: E402
-from mpf_ros.tools.cluster import parse_cluster  # noqa: E402
+from mpf_ros.cli import main
+from mpf_ros.core.errors import ConfigError
+from mpf_ros.tools.cluster import parse_cluster
 
 
 def test_local_two_worker_cluster_builds_the_same_map_byte_for_byte(tmp_path, demo_route,

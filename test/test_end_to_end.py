@@ -35,7 +35,7 @@ def test_core_imports_without_ros():
     code = ('import sys, mpf_ros.core, mpf_ros.core.localizer, mpf_ros.tools.evaluate; '
             'bad = [m for m in sys.modules if m.startswith("rclpy") or m.endswith("_msgs")]; '
             'print(bad); sys.exit(1 if bad else 0)')
-    subprocess.run([sys.executable, '-c', code], check=True, cwd=ROOT)
+    subprocess.run([sys.executable, '-c', code], check=True, cwd=ROOT, timeout=600)
 
 
 def test_fusion_beats_every_single_method_on_demo_route(demo_route, demo_stores):
@@ -77,11 +77,11 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
         f'{i},{" ".join(map(str, sorted(s)))}\n' for i, s in enumerate(demo_route.ground_truth[:80])))
     run = [sys.executable, '-m', 'mpf_ros']
     subprocess.run(run + ['build-map', str(tmp_path / 'ref'), '-o', str(tmp_path / 'map.npz'),
-                          '--methods', 'sad,hog'], check=True, cwd=ROOT)
+                          '--methods', 'sad,hog'], check=True, cwd=ROOT, timeout=600)
     subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
                           '--fusion', 'none', '--json', str(tmp_path / 'out.json'),
-                          '--plot', str(tmp_path / 'pr.png')], check=True, cwd=ROOT)
+                          '--plot', str(tmp_path / 'pr.png')], check=True, cwd=ROOT, timeout=600)
     out = json.loads((tmp_path / 'out.json').read_text())
     for key in ('recall_at_100p', 'auc', 'max_f1', 'recall_at_1', 'n_queries', 'ms_per_frame',
                 'pr_points'):
@@ -94,7 +94,7 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
                           '--fusion', 'none', '--query-stride', '2', '--breakdown', '--json',
                           str(tmp_path / 'fast.json')], check=True, cwd=ROOT,
-                   capture_output=True, text=True)
+                   capture_output=True, text=True, timeout=600)
     fast = json.loads((tmp_path / 'fast.json').read_text())
     assert fast['n_queries'] == 40 and fast['query_stride'] == 2
     strided_gt = demo_route.ground_truth[:80:2]
@@ -112,14 +112,14 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
                           '--preset', 'robust', '--json', str(tmp_path / 'robust.json')],
-                   check=True, cwd=ROOT)
+                   check=True, cwd=ROOT, timeout=600)
     robust = json.loads((tmp_path / 'robust.json').read_text())
     rates = [m['revision_rate'] for m in robust['matches'] if m['status'] == 'localized']
     assert rates and all(0.0 <= r <= 1.0 for r in rates)
     assert all(m['revision_rate'] is None for m in fast['matches'])  # paper: no hindsight
     bad = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'nope'), '--query',
                                 str(tmp_path / 'query'), '--tolerance', '2'],
-                         cwd=ROOT, capture_output=True, text=True)
+                         cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert bad.returncode == 2 and 'does not exist' in bad.stderr
 
 
@@ -172,7 +172,6 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
 
 @pytest.mark.parametrize('appended', [4, 3, 2, 0])
 def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
-    pytest.importorskip('rosbags')
     from mpf_ros.bags import MATCH_TYPE, typestore
     from rosbags.rosbag2 import StoragePlugin, Writer
     # every release of Match: the current one, the one before verified, the one before
@@ -203,7 +202,7 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
     out = tmp_path / 'rec.json'
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--matches-bag', str(bag),
                     '--tolerance', '1', '--n-templates', '40', '--json', str(out)],
-                   check=True, cwd=ROOT)
+                   check=True, cwd=ROOT, timeout=600)
     s = json.loads(out.read_text())
     assert s['n_queries'] == 10 and s['recall_at_1'] == pytest.approx(0.5)  # frames 4-6, 8, 9
     assert s['recall_at_100p'] == pytest.approx(0.3)  # 4, 5, 6 correct, then 7 wrong
@@ -213,7 +212,7 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
     by_conf = subprocess.run(
         [sys.executable, '-m', 'mpf_ros', 'evaluate', '--matches-bag', str(bag), '--tolerance',
          '1', '--n-templates', '40', '--pr-score', 'confidence'], cwd=ROOT,
-        capture_output=True, text=True)
+        capture_output=True, text=True, timeout=600)
     if legacy:
         assert by_conf.returncode != 0 and 'no confidence field' in by_conf.stderr
     else:

@@ -282,11 +282,12 @@ def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
            '--query', str(tmp_path / 'query.npz'), '--tolerance', '3', '--preset', 'robust',
            '--search', 'fast', '--candidates', '16', '--sample', '24', '--beam', '4',
            '--map-codec', 'compact', '--json', str(tmp_path / 'out.json')]
-    subprocess.run(cmd, check=True, capture_output=True)
+    subprocess.run(cmd, check=True, capture_output=True, timeout=600)
     out = json.loads((tmp_path / 'out.json').read_text())
     assert out['search'] == 'fast' and out['map_codec'] == 'compact'
     assert out['fast_options'] == {'candidates': 16, 'sample': 24, 'beam': 4}
-    bad = subprocess.run(cmd[:-2] + ['--candidates', '0'], capture_output=True, text=True)
+    bad = subprocess.run(cmd[:-2] + ['--candidates', '0'], capture_output=True, text=True,
+                         timeout=600)
     assert bad.returncode != 0 and 'expected an integer >= 1' in bad.stderr
 
 

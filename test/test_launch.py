@@ -24,8 +24,19 @@ def test_launch_file_compiles_and_declares_the_documented_arguments():
     declared = [c.args[0].value for c in ast.walk(_tree()) if isinstance(c, ast.Call)
                 and getattr(c.func, 'id', '') == 'DeclareLaunchArgument']
     assert declared == ['map_path', 'image_topic', 'params_file', 'autostart']
-    assert "'config',\n                                           'localizer.yaml'" in \
-        LAUNCH.read_text() or "'localizer.yaml'" in LAUNCH.read_text()
+    # params_file defaults to <share of mpf_ros>/config/localizer.yaml
+    joins = [c for c in ast.walk(_tree()) if isinstance(c, ast.Call)
+             and getattr(c.func, 'id', '') == 'PathJoinSubstitution']
+    assert len(joins) == 1
+    parts = joins[0].args[0].elts
+    assert isinstance(parts[0], ast.Call) and parts[0].func.id == 'FindPackageShare' and \
+        parts[0].args[0].value == 'mpf_ros'
+    assert [p.value for p in parts[1:]] == ['config', 'localizer.yaml']
+    params = [c for c in ast.walk(_tree()) if isinstance(c, ast.Call)
+              and getattr(c.func, 'id', '') == 'DeclareLaunchArgument'
+              and c.args[0].value == 'params_file']
+    default = {k.arg: k.value for k in params[0].keywords}['default_value']
+    assert isinstance(default, ast.Name) and default.id == 'default_params'
 
 
 def test_every_parameter_the_launch_file_sets_is_declared_by_the_node():

@@ -12,7 +12,6 @@ from mpf_ros.core.errors import MPFError
 from mpf_ros.core.poses import (KeyframeByChange, PoseError, PoseTrack, interpolate,
                                 keyframes_by_distance, pose_covariance, wrap_angle)
 
-pytest.importorskip('rosbags')
 
 R, STEP = 15.0, 0.26   # the robot drives an arc of radius 15 m, 0.26 m per camera frame
 HZ, ODOM_HZ, T0 = 10.0, 50.0, 1_700_000_000.0
@@ -56,9 +55,9 @@ def test_keyframes_by_distance_and_by_change():
     pos = np.stack([x, np.zeros_like(x)], 1)
     keep = keyframes_by_distance(pos, 'xy', 0.5)
     assert np.all(np.diff(x[keep]) >= 0.5 - 1e-9) and keep[0] == 0
-    # the 20 frames standing still add nothing
-    assert len(keep) == int(x[-1] // 0.5) + 1 - (1 if x[-1] % 0.5 < 1e-9 else 0) or \
-        len(keep) <= int(x[-1] / 0.5) + 1
+    # by hand: 0.6, 1.2 and 1.8 m are the first frames 0.5 m past the last kept one; the 20
+    # frames standing still at 2.0 m add nothing; then 2.3, 2.9 and 3.5 m
+    assert keep.tolist() == [0, 3, 6, 9, 31, 33, 35]
     # lat/lon: 0.00001 deg of latitude is 1.11 m
     ll = np.stack([np.arange(10) * 1e-5, np.zeros(10)], 1)
     assert keyframes_by_distance(ll, 'latlon', 2.0).tolist() == [0, 2, 4, 6, 8]

@@ -17,13 +17,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-rclpy = pytest.importorskip('rclpy', reason='ROS 2 (rclpy) is not installed in this Python')
-pytest.importorskip('mpf_ros_msgs.msg', reason='mpf_ros_msgs is not built (scripts/setup_venv.sh)')
-
-from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
-from mpf_ros_msgs.msg import Match  # noqa: E402
-from rclpy.executors import MultiThreadedExecutor  # noqa: E402
-from sensor_msgs.msg import Image  # noqa: E402
+try:  # a broken or missing ROS install fails these tests loudly, never skips them
+    import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
+    from mpf_ros_msgs.msg import Match
+    from rclpy.executors import MultiThreadedExecutor
+    from sensor_msgs.msg import Image
+except ImportError as err:
+    raise ImportError(f'ROS 2 or mpf_ros_msgs cannot be imported in this Python ({err}): '
+                      f'scripts/setup_venv.sh installs and builds them') from err
 
 from mpf_ros.ros.client import LifecycleClient  # noqa: E402
 
@@ -126,7 +128,7 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference',
                     str(data / 'map.npz'), '--query', str(data / 'query_bag'), '--topic',
                     '/test/image', '--tolerance', '3', '--fusion', 'mpf', '--preset', preset,
-                    '--json', str(offline)], check=True, cwd=ROOT, env=env)
+                    '--json', str(offline)], check=True, cwd=ROOT, env=env, timeout=600)
     expected = json.loads(offline.read_text())['matches']
     assert len(expected) == N_QUERY
 

@@ -420,7 +420,7 @@ def test_evaluate_refuses_bad_protocol_values(tmp_path, flags, message):
     proc = subprocess.run(
         [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(tmp_path),
          '--query', str(tmp_path), '--tolerance', '1', *flags],
-        cwd=ROOT, capture_output=True, text=True)
+        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode != 0
     assert message in proc.stderr, proc.stderr
 
@@ -429,7 +429,7 @@ def test_unknown_profile_is_refused_by_the_cli(tmp_path):
     proc = subprocess.run(
         [sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(tmp_path),
          '--query', str(tmp_path), '--tolerance', '1', '--speed-profile', 'zigzag'],
-        cwd=ROOT, capture_output=True, text=True)
+        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert proc.returncode != 0 and 'zigzag' in proc.stderr
 
 
@@ -660,7 +660,7 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
     subprocess.run([sys.executable, '-m', 'mpf_ros', 'evaluate', '--reference', str(folder),
                     '--query', str(folder), '--tolerance', '1', '--methods', 'sad',
                     '--query-viewpoint-shift', '-0.2', '--json', str(out)],
-                   check=True, cwd=ROOT, capture_output=True)
+                   check=True, cwd=ROOT, capture_output=True, timeout=600)
     summary = json.loads(out.read_text())
     assert summary['query_viewpoint_shift'] == -0.2 and summary['n_queries'] == 30
 

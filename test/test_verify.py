@@ -131,7 +131,9 @@ def test_a_path_that_lags_at_its_newest_frame_is_not_confirmed_there():
     The same frames on the right path are."""
     rng = np.random.default_rng(11)
     rows, cells = _map_cells(n=60, grid=(14, 14), dims=64, seed=5)
-    noisy = lambda k: rows[k] + 0.05 * rng.normal(size=rows[k].shape).astype(np.float32)  # noqa: E731
+
+    def noisy(k):
+        return rows[k] + 0.05 * rng.normal(size=rows[k].shape).astype(np.float32)
     lag = verify.SHIFT  # templates the newest report is behind the robot
     for behind in (False, True):
         v = Verifier(cells)
