@@ -191,7 +191,10 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     assert stats['frames_accepted'] == str(sum(e['accepted'] for e in expected))
     last = [e['revision_rate'] for e in expected if e['status'] == 'localized'][-1]
     assert stats['revision_rate'] == ('nan' if last is None else f'{last:.3f}')
-    assert stats['frames_lost'] in ('0', 'not reported')
+    # the installed rmw either reports lost messages (none were lost here) or says at
+    # activation that it does not
+    unreported = 'does not report lost messages' in out
+    assert stats['frames_lost'] == ('not reported' if unreported else '0')
     assert '0 dropped, 0 rejected' in out
 
 
@@ -361,7 +364,10 @@ def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path, pipeline):
     assert t['answered'] == t['processed'] and t['processed'] > 0.8 * 20 * 30 * 0.8
     assert t['failed'] == 0 and t['rejected'] == 0
     assert all(tr['count'] >= 3 for name, tr in rep['transitions'].items())
-    assert rep['per_minute'][0]['latency_ms']['p50'] is not None
+    lat = rep['per_minute'][0]['latency_ms']
+    # recorded p50 43 ms (docs/soak.json, sad + hog, 2-core VM); a node that queued frames
+    # instead of answering the newest would be seconds behind at 20 Hz
+    assert 0 < lat['p50'] <= lat['p95'] <= lat['p99'] and lat['p50'] < 500
 
 
 def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(ros_env,
