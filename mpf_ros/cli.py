@@ -53,8 +53,16 @@ def _bench(args) -> int:
 
 
 def _demo(args) -> int:
-    from mpf_ros.tools.demo import main
-    return main(args)
+    """The demo through the ROS node when ROS 2 is here (tools/demo_ros.py), else the core
+    pipeline alone (tools/demo.py)."""
+    from mpf_ros.tools import demo
+    if not args.no_ros:
+        if demo.ros_available():
+            from mpf_ros.tools.demo_ros import main as ros_main
+            return ros_main(args)
+        demo.log.warning('ROS 2 (rclpy + mpf_ros_msgs) not found: running the core pipeline '
+                         'only')
+    return demo.main(args)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -164,13 +172,54 @@ def build_parser() -> argparse.ArgumentParser:
     demo_args(p)
     p.set_defaults(func=_demo)
 
-    try:
-        from mpf_ros.bags import add_commands
-    except ImportError:
-        pass
-    else:
-        add_commands(sub)
+    _add_bag_commands(sub)
     return parser
+
+
+def _make_bag_cmd(args) -> int:
+    from mpf_ros.bags import make_bag
+    make_bag(Path(args.folder), Path(args.output), args.topic, args.rate, args.timestamps,
+             args.storage, args.frame_id)
+    return 0
+
+
+def _play_bag_cmd(args) -> int:
+    from mpf_ros.ros.play import main
+    return main(args)
+
+
+def _add_bag_commands(sub) -> None:
+    """make-bag and play-bag (bags.py, ros/play.py)."""
+    p = sub.add_parser('make-bag', help='convert an image folder into a rosbag2 of '
+                       'sensor_msgs/Image')
+    p.add_argument('folder', type=Path)
+    p.add_argument('-o', '--output', type=Path, required=True, help='bag folder to create')
+    p.add_argument('--topic', default='/camera/image_raw')
+    p.add_argument('--rate', type=float, default=10.0, help='frames per second (default 10)')
+    p.add_argument('--timestamps', type=Path, help='CSV with a timestamp column (seconds)')
+    p.add_argument('--storage', choices=['mcap', 'sqlite3'], default='mcap')
+    p.add_argument('--frame-id', default='camera')
+    p.set_defaults(func=_make_bag_cmd)
+
+    p = sub.add_parser('play-bag', help="publish a bag's images (like ros2 bag play)")
+    p.add_argument('bag', type=Path)
+    p.add_argument('--topic', help='image topic in the bag (default: the only one)')
+    p.add_argument('--remap', help='publish on this topic instead')
+    p.add_argument('--rate', type=float, default=1.0, help='rate factor (1 = real time)')
+    p.add_argument('--hz', type=float, help='fixed publishing rate instead of the bag timing')
+    p.add_argument('--wait-subscribers', type=int, default=0,
+                   help='wait until this many subscribers are matched (max 30 s)')
+    p.add_argument('--settle', type=float, default=1.0,
+                   help='with --wait-subscribers: seconds to wait after the match before the '
+                        'first image, so the subscribers have matched this publisher too')
+    p.add_argument('--reliability', choices=['reliable', 'best_effort'], default='reliable')
+    p.add_argument('--restamp', action='store_true', help='stamp each image with the time '
+                   'it is sent (for latency measurements)')
+    p.add_argument('--guarantee', action='store_true', help='deliver every image to every '
+                   'matched reader, in order: a KEEP_ALL reliable writer that never overwrites '
+                   'an unacknowledged image, and wait for all acknowledgements before exiting '
+                   '(for evaluation replays)')
+    p.set_defaults(func=_play_bag_cmd)
 
 
 def main(argv: list[str] | None = None) -> int:

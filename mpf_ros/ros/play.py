@@ -117,10 +117,3 @@ def main(args) -> int:
          args.reliability, getattr(args, 'restamp', False), settle=args.settle,
          guarantee=getattr(args, 'guarantee', False))
     return 0
-
-
-def cli(argv=None) -> int:
-    """Entry point of the ``play_bag`` ROS executable."""
-    import sys
-    from mpf_ros.cli import main as mpf_main
-    return mpf_main(['play-bag'] + list(sys.argv[1:] if argv is None else argv))

@@ -61,11 +61,8 @@ def ros_available() -> bool:
 
 
 def main(args) -> int:
-    if not args.no_ros:
-        if ros_available():
-            from mpf_ros.tools.demo_ros import main as ros_main
-            return ros_main(args)
-        log.warning('ROS 2 (rclpy + mpf_ros_msgs) not found: running the core pipeline only')
+    """The demo's core pipeline, without ROS (``python -m mpf_ros demo --no-ros``; cli.py
+    runs tools/demo_ros.py instead when ROS 2 is here)."""
     cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
     ecfg = ExtractorConfig(methods=cfg.methods)
     t0 = time.perf_counter()
