@@ -389,7 +389,8 @@ def decide(rows) -> dict:
             def key(m):
                 return (np.mean([means(rows, o, m)['r1'] for o in others]),
                         np.mean([means(rows, o, m)['recall_accepted'] for o in others]))
-            chosen = max(members, key=key)
+            ranked = sorted(members, key=key, reverse=True)
+            chosen = ranked[0]
             mv, mb = means(rows, d, chosen), means(rows, d, 'max')
             ok_p, bad = precision_ok(rows, d, chosen)
             held[d] = {'chosen_on_others': chosen, 'delta_r1': mv['r1'] - mb['r1'],
@@ -397,6 +398,9 @@ def decide(rows) -> dict:
                        'delta_precision_accepted':
                            mv['precision_accepted'] - mb['precision_accepted'],
                        'precision_floor_kept': ok_p, 'precision_floor_broken_in': bad}
+            if len(ranked) > 1:  # how clearly the other datasets chose
+                held[d]['runner_up'] = ranked[1]
+                held[d]['choice_margin_r1'] = float(key(ranked[0])[0] - key(ranked[1])[0])
             held[d].update(run_counts(rows, d, chosen))
             held[d]['pays'] = held[d]['delta_r1'] > 0 and \
                 held[d]['delta_recall_accepted'] > 0 and ok_p
@@ -429,6 +433,9 @@ NOTES = {
            'descriptors (so pcaw256 keeps 199 dims on Gardens Point, 110 on Corridor, 256 on '
            'Nordland; see each row\'s pca_dims); the product\'s CNNMatcher then z-scores and '
            'cosine-matches the whitened vectors as it does the raw ones',
+    'nordland_subset': 'on Nordland pcaw256_gem3 and pcaw256_rmac were not run (time box: '
+                       'about 40 s of engine per run there); both already fail the rule on '
+                       'Gardens Point and Corridor, so Nordland could not change their verdict',
     'single_frame': 'single_frame.r1/auc/r100p: the product\'s CNNMatcher alone (reference '
                     'z-scored, query z-scored with running statistics, cosine), ranked by the '
                     'best distance; plain_cosine_r1: cosine of the raw vectors',
@@ -455,9 +462,22 @@ def conclusion(decision: dict, summary: dict) -> str:
             if h['delta_recall_accepted'] <= 0:
                 bits.append(f'recall acc. {h["delta_recall_accepted"]:+.3f}')
             if not h['precision_floor_kept']:
-                bits.append(f'precision < .99 in {len(h["precision_floor_broken_in"])} run(s)')
+                bits.append('precision of accepted < .99 in ' + ', '.join(
+                    f'{b["direction"]} shift {b["shift"]:+g} ({b["variant"]:.3f})'
+                    for b in h['precision_floor_broken_in']))
+            if h.get('choice_margin_r1', 1.0) < 0.002:
+                bits.append(f'chosen over {h["runner_up"]} by only '
+                            f'{h["choice_margin_r1"]:.4f} R@1 on the others')
             why.append(f'{ds} ({h["chosen_on_others"]}: {", ".join(bits)})')
-        parts.append(f'{fam} fails on ' + '; '.join(why) + '.')
+        miss = d.get('not_measured_on')
+        parts.append(f'{fam} fails on ' + '; '.join(why) +
+                     (f' (not measured on {", ".join(miss)})' if miss else '') + '.')
+    best_sf = {ds: max(s, key=lambda v: s[v]['single_frame_r1']) for ds, s in summary.items()}
+    parts.append('Best single-frame R@1: ' + ', '.join(
+        f'{ds} {v} ({summary[ds][v]["single_frame_r1"]:.3f} vs max '
+        f'{summary[ds]["max"]["single_frame_r1"]:.3f})' for ds, v in best_sf.items()) +
+        '; single-frame gains shrink to a few points or less in the whole system. '
+        'Lite1/Lite2 not measured (no weights installed).')
     return ' '.join(parts)
 
 
@@ -473,6 +493,8 @@ def main(argv=None) -> int:
                    'the datasets and directions not run now; every command is listed')
     p.add_argument('--extract-only', action='store_true',
                    help='only fill the scratch cache of pooled candidates')
+    p.add_argument('--summarise-only', action='store_true', help='run nothing: recompute '
+                   'the summary, decision and conclusion of the rows already in --out')
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format='%(asctime)s %(message)s')
     logging.getLogger('mpf_ros').setLevel(logging.WARNING)
@@ -487,6 +509,11 @@ def main(argv=None) -> int:
     unknown = [v for v in variants if v not in ALL_VARIANTS]
     if unknown or any(d not in PAIRS for d in datasets):
         p.error(f'unknown variants {unknown} or datasets {datasets}')
+    if args.summarise_only:
+        doc = json.loads(args.out.read_text())
+        doc['commands'] = doc.get('commands', []) + [provenance(argv)['command']]
+        finish(doc, provenance(argv), args.out)
+        return 0
     trunk = Trunk(dataclasses.replace(extractor_config().cnn, threads=1))
     if args.extract_only:
         for ds in datasets:
@@ -514,11 +541,19 @@ def main(argv=None) -> int:
     doc = {'commands': [], 'rows': [], 'checks': {}}
     if args.merge and args.out.is_file():  # read only now: runs side by side each merge
         doc = json.loads(args.out.read_text())
-        now = {(r['dataset'], r['direction']) for r in new_rows}
-        doc['rows'] = [r for r in doc['rows'] if (r['dataset'], r['direction']) not in now]
+        def key(r):
+            return r['dataset'], r['direction'], r['shift'], r['variant']
+        now = {key(r) for r in new_rows}
+        doc['rows'] = [r for r in doc['rows'] if key(r) not in now]
     doc['commands'] = doc.get('commands', []) + [prov['command']]
     doc['rows'] += new_rows
     doc.setdefault('checks', {}).update(new_checks)
+    finish(doc, prov, args.out)
+    return 0
+
+
+def finish(doc: dict, prov: dict, out: Path) -> None:
+    """Summary per dataset, the decision and the conclusion of ``doc['rows']``; written."""
     rows = doc['rows']
     summary = {d: {v: means(rows, d, v) for v in ALL_VARIANTS if means(rows, d, v)}
                for d in PAIRS if any(r['dataset'] == d for r in rows)}
@@ -529,12 +564,11 @@ def main(argv=None) -> int:
     doc['decision'] = decide(rows)
     doc['notes'] = NOTES
     doc['conclusion'] = conclusion(doc['decision'], summary)
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(doc, indent=1))
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(doc, indent=1))
     print(json.dumps({d: {v: {k: round(x, 3) for k, x in m.items() if k != 'n_runs'}
                           for v, m in s.items()} for d, s in summary.items()}, indent=1))
-    print(json.dumps(doc['decision'], indent=1))
-    return 0
+    print(doc['conclusion'])
 
 
 if __name__ == '__main__':
