@@ -4,6 +4,7 @@ declares the documented arguments, sets only parameters the node declares, and i
 from __future__ import annotations
 
 import ast
+import re
 import sys
 from pathlib import Path
 
@@ -60,3 +61,24 @@ def test_the_install_places_the_launch_file():
     if not (Path(sys.prefix) / 'share' / 'mpf_ros').is_dir():
         pytest.skip('mpf_ros is not installed into this Python (scripts/setup_venv.sh)')
     assert installed.read_text() == LAUNCH.read_text()
+
+
+def test_docs_node_md_is_generated_from_the_nodes_definitions():
+    """docs/node.md is `python -m mpf_ros.ros.node_doc`'s output: a parameter, a message field
+    or a topic changed without regenerating it fails here."""
+    from mpf_ros.ros import node_doc
+    doc = (ROOT / 'docs' / 'node.md').read_text()
+    assert doc == node_doc.markdown(), 'regenerate: python -m mpf_ros.ros.node_doc > docs/node.md'
+    from mpf_ros.ros.params import PARAMS
+    assert all(f'| `{p.name}` |' in doc for p in PARAMS)
+    # every topic the node creates is in the table, and every table topic is in the node
+    node = (ROOT / 'mpf_ros' / 'ros' / 'localizer_node.py').read_text()
+    created = set(re.findall(r"'(/mpf/\w+|/diagnostics)'", node))
+    listed = {t for t, *_ in node_doc.TOPICS if t.startswith('/')}
+    assert created == listed
+
+
+def test_message_fields_are_read_with_their_comments():
+    from mpf_ros.ros.node_doc import message_fields
+    assert message_fields('# a\nint32 x\nint32 y\n\n# b\n# c\nbool z\n') == [
+        ('int32', 'x', 'a'), ('int32', 'y', 'a'), ('bool', 'z', 'b c')]
