@@ -6,7 +6,7 @@ mpf_localizer:
     image_topic: '/camera/image_raw'
     # Subscribe to sensor_msgs/CompressedImage instead of Image.
     compressed: false
-    # Named engine preset: paper (faithful to the paper) or robust (velocity-state HMM, calibrated confidence; see the README). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
+    # Named engine preset: paper (faithful to the paper) or robust (velocity-state HMM, calibrated confidence, verification; docs/algorithm.md). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
     preset: 'paper'
     # Comma-separated subset of sad,hog,cnn,cnnd (the map must hold them).
     methods: 'sad,hog,cnn,cnnd'
@@ -24,7 +24,7 @@ mpf_localizer:
     v_max: -1
     # Templates per camera frame at the usual speed: the unit of the robust preset's speed classes (which already cover a stopped robot to 5x the mapping speed, so it rarely needs setting), or the centre of the step penalty of the window model. -1 = the preset's (1).
     reference_speed: -1.0
-    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; README: Faster than 3x). '' = the preset's (0,1/3,1/2,2/3,1,4/3,3/2,2,3,7/2,4,5).
+    # Robust preset: the velocity-state model's speed classes, comma-separated templates per frame in units of reference_speed, e.g. '0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their neighbours; docs/algorithm.md). '' = the preset's (0,1/3,1/2,2/3,1,4/3,3/2,2,3,7/2,4,5).
     speed_classes: ''
     # Robust preset: moving speed classes slower than this are entered only from their neighbouring classes (a robot slows to a crawl through half speed or starts into it from a stop). 0 = none. -1 = the preset's (0.5).
     speed_free_min: -1.0
@@ -60,7 +60,7 @@ mpf_localizer:
     cnn_threads: 1
     # int8 (fast) | float32 (exact) HOG matching.
     hog_storage: 'int8'
-    # exact (every template every frame) | fast (a candidate set per frame, for large maps: see the README, Fast path) | auto (fast from 30000 templates on).
+    # exact (every template every frame) | fast (a candidate set per frame, for large maps: docs/algorithm.md, the map) | auto (fast from 30000 templates on).
     search: 'auto'
     # Fast path: templates taken from the coarse indices per frame (1..100000).
     fast_candidates: 256

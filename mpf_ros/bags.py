@@ -39,7 +39,7 @@ def match_msg_definition() -> str:
     raise MPFError('Match.msg not found (install mpf_ros_msgs or run from the source tree)')
 
 
-#: fields appended to Match.msg after the first release (issue 7), newest last; each
+#: fields appended to Match.msg after the first release, newest last; each
 #: release of the message has a prefix of them (none, confidence + speed, all)
 APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed', 'float32 revision_rate',
                          'bool verified')

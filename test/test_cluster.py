@@ -1,4 +1,4 @@
-"""Map builds on a Dask cluster (issue 10, fourth part): a local 2-worker cluster gives the
+"""Map builds on a Dask cluster: a local 2-worker cluster gives the
 single-process map byte for byte, and bad cluster values are refused before any work."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""The fast path for large maps (issue 10): ``core/fast.py`` against the exact path."""
+"""The fast path for large maps: ``core/fast.py`` against the exact path."""
 
 from __future__ import annotations
 

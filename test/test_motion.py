@@ -1,4 +1,4 @@
-"""The view-change motion cue of the velocity-state model (``core/motion.py``, issue 7)."""
+"""The view-change motion cue of the velocity-state model (``core/motion.py``)."""
 
 from __future__ import annotations
 

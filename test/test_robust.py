@@ -1,4 +1,4 @@
-"""The beyond-the-paper mechanisms (issue 4) on hand-made cases, and the presets."""
+"""The beyond-the-paper mechanisms on hand-made cases, and the presets."""
 
 import numpy as np
 import pytest

@@ -374,7 +374,7 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
                                                                                tmp_path):
     """``bench-node --map M --search fast``: the real node runs the fast path on a map written
     as ``bench`` writes one, answers the stream, and the report gives the node process's own
-    RSS once the map is loaded and its peak (issue 10: peak RSS for the node), and it
+    RSS once the map is loaded and its peak, and it
     caches its fast-path index under its default ``fast_index_cache``."""
     env, _ = ros_env
     import numpy as np

@@ -61,7 +61,7 @@ def test_speed_changes_within_one_traverse_are_followed():
     settled = [i for i in range(len(steps)) if i >= 8 and len(set(steps[i - 8:i + 1])) == 1]
     err = np.array([abs(res[i].template - pos[i]) for i in settled])
     assert np.mean(err <= 1) >= 0.9 and err.max() <= 3
-    # issue 4's preset, whose step penalty assumes the mapping speed, loses the 3x stretch
+    # the robust-window preset, whose step penalty assumes the mapping speed, loses the 3x stretch
     old = run(engine_config_from_preset('robust-window'), frames, n)
     paper = run(EngineConfig(), frames, n)
     fast = range(40, 60)

@@ -192,7 +192,7 @@ def test_a_corrupted_npy_header_is_a_format_error(tmp_path):
         TemplateStore.load(p, mmap=True)  # mapped: the header parser, wrapped
 
 
-# --- issue 10: compact maps, memory-mapped loading, version 1 maps -------------------------
+# --- compact maps, memory-mapped loading, version 1 maps ----------------------------------
 
 def _cosine(a, b):
     a = a / np.linalg.norm(a, axis=1, keepdims=True)

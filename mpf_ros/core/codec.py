@@ -1,4 +1,4 @@
-"""Compact descriptor storage (issue 10): what a map holds per template on disk.
+"""Compact descriptor storage: what a map holds per template on disk.
 
 ``compact`` (the default of ``build-map``, about 6.5 KB a template with all four methods):
 

@@ -557,7 +557,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # hindsight moved by more than the confidence radius discounts the confidence
         'hindsight_frames': 10,
         # ... and only once the traverse holds half a memory (s_max / 2 frames) of evidence:
-        # over its first few frames a wrong place can match them all (README, issue 7)
+        # over its first few frames a wrong place can match them all
         'accept_min_evidence': 10.0,
         # ... and only a match that continues the previous frame's at the path's speed (+-1
         # template): a frame at which the estimate jumped is a revision not yet confirmed
@@ -566,7 +566,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # confidence, and reported where the geometry puts it (core/verify.py, README)
         'verify': True,
     },
-    # issue 4's robust preset: the paper's window over a dynamic-length sequence with a step
+    # the earlier robust preset: the paper's window over a dynamic-length sequence with a step
     # penalty around reference_speed, accepted on the quality (kept for comparison)
     'robust-window': {
         'o_thresh': 0.0, 'template_standardise': True, 'template_prior': 100.0,

@@ -391,8 +391,7 @@ def continues(previous: int | None, match: int, speed: float) -> bool:
 
 
 class Hindsight:
-    """How often the engine's own matches are revised by what it sees next (beyond the paper,
-    issue 7).
+    """How often the engine's own matches are revised by what it sees next (beyond the paper).
 
     The match reported at frame t is checked ``lag`` frames later against the best path then,
     which places frame t again with the evidence of the frames since: it counts as revised

@@ -1,4 +1,4 @@
-"""The fast path for large maps (issue 10): exact scores over a small set of templates per frame.
+"""The fast path for large maps: exact scores over a small set of templates per frame.
 
 The exact path computes every method's distance to all N templates for every frame, and runs
 the sequence model over all N. At 100 000 templates that is 600 MB of descriptors read per

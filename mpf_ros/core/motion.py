@@ -19,9 +19,9 @@ map step, ``stop_view_cost`` (log) in full from 1.5 steps on, and linearly in be
 (``stop_cost``): a change of more than a whole template's worth is charged. Without it a
 stationary path can pick the one template that best matches a run of similar frames (a
 tunnel, a blank stretch) and sit on it while the robot drives on: measured on Nordland, ~10 %
-of all frames were matched as "stopped", nearly all of them wrongly (README, issue 7).
+of all frames were matched as "stopped", nearly all of them wrongly.
 
-Two more uses of the same cue (also beyond the paper, issue 7):
+Two more uses of the same cue (also beyond the paper):
 
 - **Evidence by view change** (``evidence_weight``): a frame counts as ``min(1, change)``
   frames of evidence, and the filter's memory fades by ``memory ** weight`` instead of

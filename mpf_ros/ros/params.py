@@ -27,7 +27,7 @@ PARAMS: tuple[Param, ...] = (
           '(sensor_msgs/CompressedImage with compressed:=true).'),
     Param('compressed', False, 'Subscribe to sensor_msgs/CompressedImage instead of Image.'),
     Param('preset', 'paper', 'Named engine preset: paper (faithful to the paper) or robust '
-          '(velocity-state HMM, calibrated confidence; see the README). The parameters below '
+          '(velocity-state HMM, calibrated confidence, verification; docs/algorithm.md). The parameters below '
           "override it; their \"unset\" values ('' or -1) keep the preset's value."),
     Param('methods', 'sad,hog,cnn,cnnd', 'Comma-separated subset of sad,hog,cnn,cnnd (the map '
           'must hold them).'),
@@ -50,7 +50,7 @@ PARAMS: tuple[Param, ...] = (
     Param('speed_classes', '', "Robust preset: the velocity-state model's speed classes, "
           "comma-separated templates per frame in units of reference_speed, e.g. "
           "'0,0.5,1,1.5,2,3' to stop at 3x (classes above 3 are entered only from their "
-          "neighbours; README: Faster than 3x). '' = the preset's "
+          "neighbours; docs/algorithm.md). '' = the preset's "
           '(0,1/3,1/2,2/3,1,4/3,3/2,2,3,7/2,4,5).'),
     Param('speed_free_min', -1.0, 'Robust preset: moving speed classes slower than this are '
           'entered only from their neighbouring classes (a robot slows to a crawl through '
@@ -117,7 +117,7 @@ PARAMS: tuple[Param, ...] = (
           '0 = torch default (all cores).'),
     Param('hog_storage', 'int8', 'int8 (fast) | float32 (exact) HOG matching.'),
     Param('search', 'auto', 'exact (every template every frame) | fast (a candidate set per '
-          'frame, for large maps: see the README, Fast path) | auto (fast from 30000 templates '
+          'frame, for large maps: docs/algorithm.md, the map) | auto (fast from 30000 templates '
           'on).'),
     Param('fast_candidates', 256, 'Fast path: templates taken from the coarse indices per '
           'frame (1..100000).'),

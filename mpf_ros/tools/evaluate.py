@@ -477,7 +477,7 @@ def speed_list(text: str) -> tuple[float, ...]:
 
 
 def add_engine_arguments(p) -> None:
-    """The velocity-state model and confidence options (issue 7)."""
+    """The velocity-state model and confidence options."""
     p.add_argument('--motion-model', choices=['window', 'speed'], help="window: the paper's "
                    'flat window of 0..V_max steps over a dynamic-length sequence; speed: the '
                    'velocity-state HMM (robust preset)')

@@ -1,6 +1,6 @@
 """``python -m mpf_ros fast-check``: the fast path and the compact map against the exact path
 and the lossless map, on every development dataset in both directions, for each preset
-(issue 10: accuracy does not pay for the speed).
+(accuracy does not pay for the speed).
 
 Each row is ``evaluate --reference A --query B --gt GT --preset P`` with ``--search exact``
 (the reference figures), ``--search fast`` (default sizes) and ``--map-codec compact``, on two
