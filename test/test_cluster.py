@@ -10,6 +10,7 @@ from mpf_ros.core.errors import ConfigError
 from mpf_ros.tools.cluster import parse_cluster
 
 
+@pytest.mark.slow
 def test_local_two_worker_cluster_builds_the_same_map_byte_for_byte(tmp_path, demo_route,
                                                                     monkeypatch):
     import cv2
@@ -35,6 +36,7 @@ def test_bad_cluster_values_are_refused(tmp_path, capsys):
     assert 'local:N' in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_sweep_on_a_local_cluster_gives_the_same_rows(tmp_path):
     import json
     from pathlib import Path
@@ -53,6 +55,7 @@ def test_sweep_on_a_local_cluster_gives_the_same_rows(tmp_path):
     assert rows('one.json') == rows('two.json') and len(rows('one.json')) == 8
 
 
+@pytest.mark.slow
 def test_ablation_on_a_local_cluster_gives_the_same_rows(tmp_path):
     import json
     from pathlib import Path

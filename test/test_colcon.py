@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(shutil.which('colcon') is None, reason='colcon is not installed '
                     '(apt-get install colcon)')
 def test_colcon_builds_both_packages_and_the_node_runs_from_the_workspace():

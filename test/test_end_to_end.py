@@ -56,6 +56,7 @@ def test_fusion_beats_every_single_method_on_demo_route(demo_route, demo_stores)
         assert robust[key] > value + 0.02, key  # the robust preset: clearly, on every metric
 
 
+@pytest.mark.slow
 def test_streaming_images_equals_stored_descriptors(demo_route, demo_stores, extractor):
     ref, query = demo_stores
     cfg = EngineConfig(fusion='mpf')
@@ -66,6 +67,7 @@ def test_streaming_images_equals_stored_descriptors(demo_route, demo_stores, ext
     assert live[3].status == 'not_localized' and live[4].localized
 
 
+@pytest.mark.slow
 def test_evaluate_cli_json_contract(tmp_path, demo_route):
     import cv2
     for name, frames in (('ref', demo_route.reference[:80]), ('query', demo_route.query[:80])):
@@ -123,6 +125,7 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     assert bad.returncode == 2 and 'does not exist' in bad.stderr
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (DATA / 'corridor').is_dir(),
                     reason=f'real data not found at {DATA} (shared/data is not beside the repo)')
 def test_corridor_real_data(extractor):
@@ -135,6 +138,7 @@ def test_corridor_real_data(extractor):
     assert s['recall_at_1'] >= 0.65
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(not (DATA / 'gardens_point').is_dir(),
                     reason=f'real data not found at {DATA} (shared/data is not beside the repo)')
 def test_accepted_stays_right_under_a_viewpoint_shift(extractor):

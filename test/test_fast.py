@@ -18,6 +18,7 @@ def _run(ref, query, preset, search, **options):
     return run_on_descriptors(ref, query, cfg, search=search, fast_options=options).results
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
 def test_fast_path_covering_the_map_is_the_exact_path(demo_stores, preset):
     """With every template in the set every frame nothing is estimated: the answers are the
@@ -48,6 +49,7 @@ def test_fast_path_takes_a_new_acceptance_rule_at_run_time(demo_stores):
     assert eng.evidence_seen == 0.0
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
 def test_fast_path_scoring_a_quarter_of_the_map_keeps_the_accuracy(demo_route, demo_stores,
                                                                    preset):
@@ -80,6 +82,7 @@ def test_fast_path_scores_few_templates_and_tracks_the_route(demo_route, demo_st
     assert np.mean(hits) >= 0.85
 
 
+@pytest.mark.slow
 def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
         demo_stores):
     """Template standardisation on the fast path estimates each template's mean over all
@@ -152,6 +155,7 @@ def _variance_run(ref, spread: float, frames: int = 300, seed: int = 0):
     return ratio, slope, eng
 
 
+@pytest.mark.slow
 def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(demo_stores):
     """A template's variance over the frames, from the few frames it was sampled in: right
     for templates that follow the frame level and for those that do not (the frame means'
@@ -214,6 +218,7 @@ def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset, monke
         FastEngine(ref, cfg, wide_candidates=0)
 
 
+@pytest.mark.slow
 def test_fast_path_on_a_memory_mapped_compact_map(tmp_path, demo_stores):
     ref, query = demo_stores
     ref.save(tmp_path / 'map.npz', codec='compact')
@@ -269,6 +274,7 @@ def test_node_parameters_of_the_fast_path_are_checked(bad):
         validate(values)
 
 
+@pytest.mark.slow
 def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
     """``evaluate --search fast --candidates ...`` runs, says what it used, and refuses a
     size below 1 with the reason."""
@@ -327,6 +333,7 @@ def _same(a, b):
     return all(x == y or (x != x and y != y) for u, v in zip(a, b) for x, y in zip(u, v))
 
 
+@pytest.mark.slow
 def test_fast_index_cache_gives_the_same_answers_and_survives_damage(tmp_path, demo_stores):
     """The index a FastEngine derives from a map, cached by the map's checksums: a second
     engine on the same map loads it instead of passing over the map, and answers frame by

@@ -115,6 +115,7 @@ def test_ament_layout_is_what_ros2_run_executes():
         assert os.access(prefix / 'lib' / 'mpf_ros' / tool, os.X_OK)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('pipeline,preset', [(False, 'paper'), (True, 'paper'),
                                              (False, 'robust')])
 def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
@@ -316,6 +317,7 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
     assert 'frame of 320x120 (aspect 2.667) does not match the map' in out
 
 
+@pytest.mark.slow
 def test_readme_main_command_runs_through_the_node_and_exits_cleanly(ros_env):
     env, _ = ros_env
     out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'demo', '--places', '60', '--hz', '20'],
@@ -327,6 +329,7 @@ def test_readme_main_command_runs_through_the_node_and_exits_cleanly(ros_env):
     assert n == int(summary[0].split()[1].split('/')[1])  # every frame answered
 
 
+@pytest.mark.slow
 def test_fuzzed_messages_through_the_node(ros_env, tmp_path):
     """Malformed Image and CompressedImage messages published to the real node: it stays up,
     answers exactly the frames the offline decoder answers, counts the rest as rejected (none
@@ -346,6 +349,7 @@ def test_fuzzed_messages_through_the_node(ros_env, tmp_path):
     assert ros['refusal_kinds'] >= 10 and ros['refusal_kinds_not_logged'] == []
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize('pipeline', [False, True])
 def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path, pipeline):
     """The 30-second soak: a 20 Hz stream while the node is deactivated/activated and swapped
@@ -370,6 +374,7 @@ def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path, pipeline):
     assert 0 < lat['p50'] <= lat['p95'] <= lat['p99'] and lat['p50'] < 500
 
 
+@pytest.mark.slow
 def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(ros_env,
                                                                                tmp_path):
     """``bench-node --map M --search fast``: the real node runs the fast path on a map written
@@ -400,9 +405,10 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
     assert len(entries) == 1 and (entries[0] / 'manifest.json').is_file()
 
 
+@pytest.mark.slow
 def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp_path,
                                                                      demo_route):
-    """Issue 8's acceptance run: a bag with images and odometry written by another tool (rosbags
+    """The pose acceptance run: a bag with images and odometry written by another tool (rosbags
     directly) -> build-map --pose-topic /odom --min-spacing 0.5 -> the node with autostart:=true
     publishes /mpf/pose within two template spacings of the truth for its accepted matches, the
     debug image, and /initialpose at most once per period."""

@@ -1,4 +1,4 @@
-"""Issue 7: the velocity-state model, the calibrated confidence, the speed and stop protocol."""
+"""The velocity-state model, the calibrated confidence, the speed and stop protocol."""
 
 import argparse
 import subprocess
