@@ -124,30 +124,6 @@ def build_parser() -> argparse.ArgumentParser:
     bench_args(p)
     p.set_defaults(func=_bench)
 
-    from mpf_ros.tools.table import add_arguments as table_args
-    p = sub.add_parser('table', help="the paper's Table I rows on one dataset (Markdown)")
-    table_args(p)
-    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.table', fromlist=['main']).main(a))
-
-    from mpf_ros.tools.fast_check import add_arguments as fast_check_args
-    p = sub.add_parser('fast-check', help='the fast path and the compact map against the '
-                       'exact path on every dataset, both directions, both presets')
-    fast_check_args(p)
-    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.fast_check',
-                                             fromlist=['main']).main(a))
-
-    from mpf_ros.tools.sweep import add_arguments as sweep_args
-    p = sub.add_parser('sweep', help='every dataset, both directions, every speed of the '
-                       'speed protocol; --calibrate fits the confidence temperature '
-                       '(leave-one-dataset-out)')
-    sweep_args(p)
-    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.sweep', fromlist=['main']).main(a))
-
-    from mpf_ros.tools.ablation import add_arguments as ablation_args
-    p = sub.add_parser('ablation', help='beyond-the-paper changes alone and together')
-    ablation_args(p)
-    p.set_defaults(func=lambda a: __import__('mpf_ros.tools.ablation', fromlist=['main']).main(a))
-
     from mpf_ros.tools.bench_node import add_arguments as bench_node_args
     p = sub.add_parser('bench-node', help='latency and throughput of the ROS node at a camera '
                        'rate (needs ROS)')

@@ -45,4 +45,4 @@ for ds in ${DATASETS:-gardens_point corridor nordland_64x32}; do
   done
 done
 # the README table and the summary JSON from the runs above
-"$PY" -m mpf_ros.tools.viewpoint_table "$OUT" --json "${SUMMARY:-$OUT/summary.json}"
+"$PY" -m experiments.viewpoint_table "$OUT" --json "${SUMMARY:-$OUT/summary.json}"

@@ -41,11 +41,14 @@ def test_sweep_on_a_local_cluster_gives_the_same_rows(tmp_path):
     data = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
     if not (data / 'corridor').is_dir():
         pytest.skip('../shared/data/corridor is not here')
-    args = ['sweep', '--data', str(data), '--datasets', 'corridor', '--speeds',
+    from experiments import sweep
+    from experiments.harness import run
+    args = ['--data', str(data), '--datasets', 'corridor', '--speeds',
             'stride 1,profile mixed', '--presets', 'paper,robust', '--cache',
             str(tmp_path / 'cache')]
-    assert main(args + ['--json', str(tmp_path / 'one.json')]) == 0
-    assert main(args + ['--cluster', 'local:2', '--json', str(tmp_path / 'two.json')]) == 0
+    for extra, out in (([], 'one.json'), (['--cluster', 'local:2'], 'two.json')):
+        assert run('sweep', sweep.add_arguments, sweep.main, '',
+                   args + extra + ['--json', str(tmp_path / out)]) == 0
 
     def rows(name):
         return [{k: v for k, v in r.items() if k != 'engine_ms'}
@@ -59,10 +62,13 @@ def test_ablation_on_a_local_cluster_gives_the_same_rows(tmp_path):
     data = Path(__file__).resolve().parents[1].parent / 'shared' / 'data' / 'corridor'
     if not data.is_dir():
         pytest.skip('../shared/data/corridor is not here')
-    args = ['ablation', '--reference', str(data / 'ref'), '--query', str(data / 'query'),
+    from experiments import ablation
+    from experiments.harness import run
+    args = ['--reference', str(data / 'ref'), '--query', str(data / 'query'),
             '--gt', str(data / 'ground_truth.csv'), '--cache', str(tmp_path / 'cache')]
-    assert main(args + ['--json', str(tmp_path / 'one.json')]) == 0
-    assert main(args + ['--cluster', 'local:2', '--json', str(tmp_path / 'two.json')]) == 0
+    for extra, out in (([], 'one.json'), (['--cluster', 'local:2'], 'two.json')):
+        assert run('ablation', ablation.add_arguments, ablation.main, '',
+                   args + extra + ['--json', str(tmp_path / out)]) == 0
 
     def rows(name):
         return {label: {k: v for k, v in r.items() if not k.endswith('_ms')}

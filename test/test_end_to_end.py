@@ -224,7 +224,7 @@ def test_ablation_rows_give_what_evaluate_gives(demo_stores):
     exactly what ``evaluate`` (a Localizer on stored descriptors) computes with its flags,
     verification off (the rows are the engine's alone: distances hold no cells)."""
     from mpf_ros.core.config import engine_config_from_preset
-    from mpf_ros.tools.ablation import query_distances, run_engine
+    from experiments.ablation import query_distances, run_engine
     from mpf_ros.tools.evaluate import run_on_descriptors
     ref, query = demo_stores
     distances = query_distances(ref, query)

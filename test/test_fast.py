@@ -173,15 +173,16 @@ def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(dem
 
 
 def test_fast_check_seed_flag(capsys):
-    """``fast-check --seed N`` reruns the fast path with another random sample; a negative or
+    """``experiments.fast_check --seed N`` reruns the fast path with another random sample; a negative or
     non-integer seed is refused with the reason."""
-    from mpf_ros.cli import build_parser
-    parser = build_parser()
-    assert parser.parse_args(['fast-check', '--seed', '3']).seed == 3
-    assert parser.parse_args(['fast-check']).seed == 0
+    from experiments import fast_check
+    from experiments.harness import parser as harness_parser
+    parser = harness_parser('fast_check', fast_check.add_arguments, '')
+    assert parser.parse_args(['--seed', '3']).seed == 3
+    assert parser.parse_args([]).seed == 0
     for bad in ('-1', 'x'):
         with pytest.raises(SystemExit):
-            parser.parse_args(['fast-check', '--seed', bad])
+            parser.parse_args(['--seed', bad])
         assert 'expected a whole number >= 0' in capsys.readouterr().err
 
 

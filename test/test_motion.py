@@ -10,7 +10,7 @@ from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.engine import MAP_STEPS, VIEW_CHANGE, run_batch
 from mpf_ros.core.errors import ConfigError
 from mpf_ros.core.hmm import SpeedFilter
-from mpf_ros.tools.ablation import query_distances
+from experiments.ablation import query_distances
 from mpf_ros.tools.evaluate import run_on_descriptors
 
 

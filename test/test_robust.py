@@ -280,7 +280,7 @@ def test_match_on_values_are_checked():
     # nothing happens under the window model (it has no stationary path)
     cfg = engine_config_from_preset('robust', motion_model='window', match_on='window-at-stop')
     assert cfg.match_on == 'window-at-stop' and not cfg.match_by_window(0.0, 0.0)
-    from mpf_ros.tools.sweep import preset_config  # sweep --match-on
+    from experiments.sweep import preset_config  # sweep --match-on
     assert preset_config('robust', match_on='window-at-stop').match_on == 'window-at-stop'
     assert preset_config('paper', match_on='window').match_on == 'path'
     from mpf_ros.ros.params import PARAMS, engine_config

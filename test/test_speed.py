@@ -551,7 +551,7 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
     """``sweep --calibrate``: one wrong match per run with a score margin of 2 over five
     rivals is accepted below T ~ 0.32 (confidence 1 / (1 + 5 exp(-2 / T)) >= 0.99), which
     drops that run's precision of accepted to 50 / 51; the rule takes the next grid value."""
-    from mpf_ros.tools.sweep import calibrate, precision_rule
+    from experiments.sweep import calibrate, precision_rule
     n = 10
     sure = np.full(n, -10.0)
     sure[0] = 0.0
@@ -646,7 +646,7 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
                                     extractor=FeatureExtractor(ecfg))
     assert np.array_equal(q0.descriptors['sad'][t], shifted.descriptors['sad'][src])
     # ablation (and table) load the query the same way, shifted
-    from mpf_ros.tools.table import load_dataset
+    from experiments.table import load_dataset
     gt_csv = tmp_path / 'gt.csv'
     gt_csv.write_text('query_index,reference_indices\n' +
                       ''.join(f'{i},{i}\n' for i in range(30)))
@@ -704,7 +704,7 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
 def test_viewpoint_table_summarises_the_runs(tmp_path):
     import json
 
-    from mpf_ros.tools.viewpoint_table import summarise
+    from experiments.viewpoint_table import summarise
     run = {'reference': 'r', 'query': 'q', 'n_queries': 111, 'recall_at_1': 0.3, 'auc': 0.2,
            'recall_at_100p': 0.0, 'precision_at_threshold': 0.0, 'recall_at_threshold': 0.0,
            'n_accepted': 1, 'n_accepted_wrong': 1, 'query_stride': 1,
@@ -722,7 +722,7 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
              'n_accepted': 1, 'n_accepted_wrong': 1}]}))
     rows, table = summarise(tmp_path)
     assert len(rows) == 2 and rows[1]['speed'] == 'reference stride 2'
-    from mpf_ros.tools.sweep import pooled_breakdown
+    from experiments.sweep import pooled_breakdown
     assert pooled_breakdown(rows) == [{
         'preset': 'robust', 'dataset': 'corridor', 'runs': 'constant speed', 'group': group,
         'n_frames': 9, 'n_with_match': 8, 'n_correct': 4, 'recall_at_1': 0.5,

@@ -1,4 +1,4 @@
-"""``python -m mpf_ros fast-check``: the fast path and the compact map against the exact path
+"""``python -m experiments.fast_check``: the fast path and the compact map against the exact path
 and the lossless map, on every development dataset in both directions, for each preset
 (accuracy does not pay for the speed).
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.tools.evaluate import compact_copy, pr_score, report, run_on_descriptors
-from mpf_ros.tools.sweep import DATASETS, _pair, transpose
+from experiments.sweep import DATASETS, _pair, transpose
 
 METRICS = ('recall_at_1', 'auc', 'recall_at_100p', 'precision_at_threshold',
            'recall_at_threshold')
@@ -130,3 +130,10 @@ def add_arguments(p) -> None:
                    help="seed of the fast path's random sample (its only randomness; default "
                         "0, what the node uses): rerun with others to see how much a figure "
                         "moves with the sample alone")
+
+
+if __name__ == '__main__':
+    import sys
+
+    from experiments.harness import run
+    sys.exit(run('fast_check', add_arguments, main, 'the fast path and the compact map against the exact path on every dataset, both directions, both presets'))

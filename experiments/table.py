@@ -1,4 +1,4 @@
-"""``python -m mpf_ros table``: the paper's Table I rows on one dataset, as a Markdown table.
+"""``python -m experiments.table``: the paper's Table I rows on one dataset, as a Markdown table.
 
 Extracts both traverses once (through ``--cache``) and runs every row with the same code path
 as ``evaluate``, so each row equals ``evaluate --methods ... --fusion ...`` on the same data.
@@ -73,3 +73,10 @@ def add_arguments(p) -> None:
     p.add_argument('--json', type=Path)
     p.add_argument('--plot', type=Path)
     p.add_argument('--title')
+
+
+if __name__ == '__main__':
+    import sys
+
+    from experiments.harness import run
+    sys.exit(run('table', add_arguments, main, "the paper's Table I rows on one dataset (Markdown)"))

@@ -1,5 +1,5 @@
 """Summary and README table of ``scripts/viewpoint_shift.sh``'s evaluate runs (one JSON each,
-named ``DATASET_DIR_SHIFT_SPEED.json``): ``python -m mpf_ros.tools.viewpoint_table OUT_DIR
+named ``DATASET_DIR_SHIFT_SPEED.json``): ``python -m experiments.viewpoint_table OUT_DIR
 [--json SUMMARY]``."""
 from __future__ import annotations
 
@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     p.add_argument('folder', type=Path)
     p.add_argument('--json', type=Path, help='write the summary (docs/viewpoint_shift.json)')
     args = p.parse_args(argv)
-    from mpf_ros.tools.sweep import pooled_breakdown, pooled_table
+    from experiments.sweep import pooled_breakdown, pooled_table
     rows, table = summarise(args.folder)
     print(table)
     # where the shifted runs' R@1 and wrong acceptances fall: after a speed change or not
@@ -82,7 +82,7 @@ def main(argv=None) -> int:
             'command': '[SPEEDS="s1 q2 mixed q3 r2 ramp stopgo"] [SHIFTS="0.15 -0.15"] '
                        '[DATASETS="gardens_point corridor nordland_64x32"] bash '
                        'scripts/viewpoint_shift.sh OUT_DIR && python -m '
-                       'mpf_ros.tools.viewpoint_table OUT_DIR --json SUMMARY.json',
+                       'experiments.viewpoint_table OUT_DIR --json SUMMARY.json',
             'rows': rows, 'pooled_breakdown': pooled}, indent=1))
     return 0
 

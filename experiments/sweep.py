@@ -1,4 +1,4 @@
-"""``python -m mpf_ros sweep``: every development dataset, in both directions, at every speed of
+"""``python -m experiments.sweep``: every development dataset, in both directions, at every speed of
 the speed and stop protocol, for one or more presets; and the leave-one-dataset-out fit of the
 confidence temperature (``--calibrate``).
 
@@ -21,7 +21,7 @@ from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.engine import engine_for, frame_inputs
 from mpf_ros.core.hmm import posterior_confidence
 from mpf_ros.core.metrics import GroundTruth
-from mpf_ros.tools.ablation import query_distances
+from experiments.ablation import query_distances
 from mpf_ros.tools.evaluate import (free_list, map_featureless, pr_score, report,
                                     results_breakdown, speed_list)
 
@@ -408,3 +408,10 @@ def add_arguments(p) -> None:
                    help='run the cells on a Dask cluster (a scheduler address or local:N); '
                    'the workers must read --data and --cache at the same paths')
     p.add_argument('--json', type=Path)
+
+
+if __name__ == '__main__':
+    import sys
+
+    from experiments.harness import run
+    sys.exit(run('sweep', add_arguments, main, 'every dataset, both directions, every speed of the speed protocol; --calibrate fits the confidence temperature (leave-one-dataset-out)'))

@@ -1,4 +1,4 @@
-"""``python -m mpf_ros ablation``: each beyond-the-paper change alone and together, per dataset.
+"""``python -m experiments.ablation``: each beyond-the-paper change alone and together, per dataset.
 
 Every row is also an ``evaluate`` command line (printed in the table). Here the distance
 vectors of every query frame are computed once per dataset (the same matchers ``evaluate``
@@ -131,7 +131,7 @@ def ablation_row(distances, gt, preset: str, overrides: dict) -> tuple[dict, flo
 
 def main(args) -> int:
     from mpf_ros.tools import speed_protocol
-    from mpf_ros.tools.table import load_dataset
+    from experiments.table import load_dataset
     from mpf_ros.tools.traverse import is_store
     speed_protocol.validate(args)  # refuse bad values before any work
     ref, query, gt = load_dataset(args)
@@ -171,8 +171,15 @@ def main(args) -> int:
 
 def add_arguments(p) -> None:
     from mpf_ros.tools import speed_protocol
-    from mpf_ros.tools.table import add_arguments as table_arguments
+    from experiments.table import add_arguments as table_arguments
     table_arguments(p)
     speed_protocol.add_arguments(p)
     p.add_argument('--cluster', metavar='ADDRESS|local:N',
                    help='run the rows on a Dask cluster (a scheduler address or local:N)')
+
+
+if __name__ == '__main__':
+    import sys
+
+    from experiments.harness import run
+    sys.exit(run('ablation', add_arguments, main, 'the beyond-the-paper changes alone and together on one dataset'))
