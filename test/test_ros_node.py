@@ -398,7 +398,9 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
     rep = json.loads((tmp_path / 'bn.json').read_text())
     assert rep['n_templates'] == 300 and rep['search'] == 'fast'
     assert rep['frames_answered'] + rep['frames_dropped'] == 20 and rep['frames_answered'] > 0
-    assert 50 < rep['node_rss_mb_loaded'] <= rep['node_peak_rss_mb'] < 4000
+    # recorded on the 2-core VM: 416 MB loaded, 446 MB peak (the node's Python, torch and the
+    # network; a 300-template map is 6 MB of it): within half and twice of that
+    assert 208 < rep['node_rss_mb_loaded'] <= rep['node_peak_rss_mb'] < 892
     assert 'peak' in out.stdout
     # the node cached its fast-path index where its default fast_index_cache points
     entries = list((tmp_path / 'xdg' / 'mpf_ros' / 'fast_index').glob('[0-9a-f]*'))
