@@ -6,8 +6,8 @@ mpf_localizer:
     image_topic: '/camera/image_raw'
     # Subscribe to sensor_msgs/CompressedImage instead of Image.
     compressed: false
-    # Named engine preset: paper (faithful to the paper) or robust (velocity-state HMM, calibrated confidence, verification; docs/algorithm.md). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
-    preset: 'paper'
+    # Named engine preset: robust (velocity-state HMM, calibrated confidence, verification; docs/algorithm.md) or paper (faithful to the paper). The parameters below override it; their "unset" values ('' or -1) keep the preset's value.
+    preset: 'robust'
     # Comma-separated subset of sad,hog,cnn,cnnd (the map must hold them).
     methods: 'sad,hog,cnn,cnnd'
     # none | mpf (paper rule) | mpf-code (the authors' later code rule) | weighted; '' = the preset's (paper: mpf)

@@ -81,7 +81,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--device', choices=['cpu', 'cuda'])
     p.add_argument('--resize', choices=['pil-lanczos', 'area'])
     p.add_argument('--crop-bottom', type=int)
-    p.add_argument('--preset', default='paper', help='accepted for symmetry with evaluate')
+    p.add_argument('--preset', default='robust', help='accepted for symmetry with evaluate')
     p.add_argument('--pose-topic', help='bag topic with the poses (nav_msgs/Odometry, '
                    'geometry_msgs/PoseStamped or PoseWithCovarianceStamped, sensor_msgs/'
                    'NavSatFix), interpolated at each image stamp')

@@ -222,8 +222,9 @@ def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):
 def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
     env, node = ros_env
     # view_evidence takes a YAML/command-line boolean as well as 'on' / 'off' / ''
+    # the paper preset: its quality threshold is among the values changed at run time below
     proc = _start_node(env, {'map_path': data / 'map.npz', 'v_max': 0, 'methods': 'sad,hog',
-                             'view_evidence': 'false'})
+                             'view_evidence': 'false', 'preset': 'paper'})
     try:
         client = LifecycleClient(node)
         assert client.wait(60)

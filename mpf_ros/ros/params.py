@@ -26,9 +26,10 @@ PARAMS: tuple[Param, ...] = (
     Param('image_topic', '/camera/image_raw', 'sensor_msgs/Image topic to localize from '
           '(sensor_msgs/CompressedImage with compressed:=true).'),
     Param('compressed', False, 'Subscribe to sensor_msgs/CompressedImage instead of Image.'),
-    Param('preset', 'paper', 'Named engine preset: paper (faithful to the paper) or robust '
-          '(velocity-state HMM, calibrated confidence, verification; docs/algorithm.md). The parameters below '
-          "override it; their \"unset\" values ('' or -1) keep the preset's value."),
+    Param('preset', 'robust', 'Named engine preset: robust (velocity-state HMM, calibrated '
+          'confidence, verification; docs/algorithm.md) or paper (faithful to the paper). The '
+          "parameters below override it; their \"unset\" values ('' or -1) keep the preset's "
+          'value.'),
     Param('methods', 'sad,hog,cnn,cnnd', 'Comma-separated subset of sad,hog,cnn,cnnd (the map '
           'must hold them).'),
     Param('fusion', '', "none | mpf (paper rule) | mpf-code (the authors' later code rule) | "

@@ -467,7 +467,7 @@ def add_arguments(p) -> None:
     p.add_argument('--methods', default='sad,hog,cnn,cnnd')
     p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code', 'weighted'],
                    help="default: the preset's")
-    p.add_argument('--preset', default='paper', help='engine preset (paper, robust, '
+    p.add_argument('--preset', default='robust', help='engine preset (robust, paper, '
                    'robust-window)')
     p.add_argument('--compare', default='robust-window', help='presets whose engine alone is '
                    'timed beside the paper and --preset ones (comma separated)')

@@ -118,7 +118,7 @@ def add_arguments(p) -> None:
     p.add_argument('--places', type=int, default=240, help='length of the demo route')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd')
     p.add_argument('--fusion', choices=['none', 'mpf', 'mpf-code', 'weighted'])
-    p.add_argument('--preset', default='paper')
+    p.add_argument('--preset', default='robust', help='engine preset (robust, paper)')
     p.add_argument('--reference', type=Path, help='run on a dataset: reference image folder')
     p.add_argument('--query', type=Path, help='query image folder')
     p.add_argument('--gt', type=Path, help='ground truth CSV for --query')

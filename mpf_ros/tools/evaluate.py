@@ -414,7 +414,8 @@ def add_arguments(p) -> None:
                    help='none: sum all methods; mpf: paper rule (default); mpf-code: the '
                    "authors' later code rule; weighted: soft distinctiveness weights")
     p.add_argument('--baseline', choices=['seqslam'], help='run the SeqSLAM baseline instead')
-    p.add_argument('--preset', default='paper', help='named engine preset (default paper)')
+    p.add_argument('--preset', default='robust', help='named engine preset: robust (default), '
+                   'paper (the paper) or robust-window (an earlier robust preset)')
     p.add_argument('--recall', choices=['standard', 'code'], default='standard',
                    help='recall convention (REFERENCE.md section 5)')
     p.add_argument('--json', type=Path, help='write the metrics as JSON')
