@@ -82,7 +82,8 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
                           '--methods', 'sad,hog'], check=True, cwd=ROOT, timeout=600)
     subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'), '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
-                          '--fusion', 'none', '--json', str(tmp_path / 'out.json'),
+                          '--fusion', 'none', '--preset', 'paper', '--json',
+                          str(tmp_path / 'out.json'),
                           '--plot', str(tmp_path / 'pr.png')], check=True, cwd=ROOT, timeout=600)
     out = json.loads((tmp_path / 'out.json').read_text())
     for key in ('recall_at_100p', 'auc', 'max_f1', 'recall_at_1', 'n_queries', 'ms_per_frame',
@@ -94,7 +95,8 @@ def test_evaluate_cli_json_contract(tmp_path, demo_route):
     shown = subprocess.run(run + ['evaluate', '--reference', str(tmp_path / 'map.npz'),
                           '--query',
                           str(tmp_path / 'query'), '--gt', str(gt), '--methods', 'sad,hog',
-                          '--fusion', 'none', '--query-stride', '2', '--breakdown', '--json',
+                          '--fusion', 'none', '--preset', 'paper', '--query-stride', '2',
+                          '--breakdown', '--json',
                           str(tmp_path / 'fast.json')], check=True, cwd=ROOT,
                    capture_output=True, text=True, timeout=600)
     fast = json.loads((tmp_path / 'fast.json').read_text())
