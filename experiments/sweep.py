@@ -56,7 +56,7 @@ SPEEDS = {
     'speed 5/2': (5, 2, None),
     'speed 7/2': (7, 2, None),
 }
-#: the speeds a sweep runs unless --speeds names others (the 42 runs of the README's table)
+#: the speeds a sweep runs unless --speeds names others (42 runs)
 DEFAULT_SPEEDS = ('stride 1', 'query stride 2', 'query stride 3', 'reference stride 2',
                   'profile mixed', 'profile ramp', 'profile stop-and-go')
 

@@ -253,7 +253,7 @@ class EngineConfig:
     # 1.5 and 3.5, a crawl at a third of the mapping speed and the thirds 2/3 and 4/3 between
     # 1/2, 1 and 3/2; the classes above speed_free_max, below speed_free_min or not in
     # speed_free_classes are entered only from their neighbours (5/2, between 2 and 3, is
-    # not a class by default: README, Classes at 2/3 and 4/3)
+    # not a class by default: measured, it did not pay)
     speed_classes: tuple[float, ...] = (0.0, 1.0 / 3.0, 0.5, 2.0 / 3.0, 1.0, 4.0 / 3.0, 1.5,
                                         2.0, 3.0, 3.5, 4.0, 5.0)
     speed_change_cost: float = 2.0
@@ -514,7 +514,7 @@ class EngineConfig:
 
 
 #: Named presets. ``paper`` is the paper-faithful baseline (every default above).
-#: ``robust`` keeps the changes of the README's ablation that helped on all three development
+#: ``robust`` keeps the changes of the ablation that helped on all three development
 #: datasets (or on two at no measurable cost on the third), none fitted on query ground truth.
 PRESETS: dict[str, dict[str, Any]] = {
     'paper': {},
@@ -547,7 +547,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # the match is the best path's end; 'window-at-stop' (the posterior's best window
         # while stopped) raises the recall of accepted at stops on the development data but
         # accepted more wrong matches under a viewpoint change than the threshold allows
-        # (README: the match while stopped), so it is an option, not the default
+        # (measured), so it is an option, not the default
         'match_on': 'path',
         # the smallest temperature at which every run of the training datasets keeps the
         # precision of accepted >= 0.99 (leave-one-dataset-out, `python -m experiments.sweep --calibrate`),
@@ -563,7 +563,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # template): a frame at which the estimate jumped is a revision not yet confirmed
         'accept_continuity': True,
         # a match the geometry of dense CNN cells confirms is accepted whatever its
-        # confidence, and reported where the geometry puts it (core/verify.py, README)
+        # confidence, and reported where the geometry puts it (core/verify.py, docs/verification.md)
         'verify': True,
     },
     # the earlier robust preset: the paper's window over a dynamic-length sequence with a step

@@ -413,7 +413,7 @@ class Hindsight:
     the confidence counts its score differences by ``1 - rate`` of their face value, as the
     stationary discount counts a path that stood still (``engine.discounted``). Reports that
     hindsight keeps are not proof of being right (a smoothly tracked near-miss stays on the
-    path), which is why the temperature is still fitted on ground truth (README)."""
+    path), which is why the temperature is still fitted on ground truth (docs/algorithm.md)."""
 
     def __init__(self, lag: int, radius: int, horizon: float) -> None:
         self.lag = int(lag)

@@ -52,7 +52,7 @@ similarity predicts is averaged over all frames, only the rest over the visits).
 ``FastEngine._standardise`` has the formulas.
 
 Everything else (normalisation, fusion rules, confidence, quality, acceptance) is the exact
-path's, computed over the active set. ``README`` (Speed, Fast path) shows when it is used and
+path's, computed over the active set. docs/algorithm.md (the map) says when it is used and
 what it costs in accuracy.
 """
 
@@ -79,7 +79,7 @@ from mpf_ros.core.fusion import RULES
 _log = logging.getLogger('mpf_ros')
 
 #: Default sizes of the fast path (per frame): what measured within 0.01 of the exact path on
-#: every development dataset (README, Fast path).
+#: every development dataset (`python -m experiments.fast_check`).
 CANDIDATES, SAMPLE, BEAM, COARSE_DIMS = 256, 512, 128, 64
 #: Candidates while the velocity-state filter is unsure where the robot is (the previous
 #: frame's confidence below WIDEN_BELOW, or no match yet): a lost robot is found again

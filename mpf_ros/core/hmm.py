@@ -594,7 +594,7 @@ def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperatu
     scores' differences (a sequence that counts as fewer independent frames, see
     ``engine.discount_stationary``). The summed log observations are not true
     log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
-    with leave-one-dataset-out (README), so that the confidence is calibrated.
+    with leave-one-dataset-out (docs/algorithm.md), so that the confidence is calibrated.
     """
     z = (final - final[match]) * (evidence / temperature)
     np.exp(z, out=z)

@@ -62,7 +62,7 @@ import numpy as np
 #: Up to this view change (in map steps) a stationary state pays nothing, from ``FULL`` on it
 #: pays the whole ``stop_view_cost``; linear in between. ``FREE`` is the smallest whole step
 #: above the 90th percentile of a stopped camera's view change on the development data
-#: (1.06 on the demo route, README).
+#: (1.06 on the demo route).
 FREE, FULL = 1.0, 1.5
 
 #: The moving states of a template pay ``move_view_cost`` in full for a view change of 0 and
