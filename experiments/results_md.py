@@ -15,7 +15,8 @@ TITLES = {'trust/protocol.json': 'The robust preset on the development data, ver
           'verification/agreement.json': 'Verification with the newest frame\'s agreement',
           'confidence/study.json': 'Self-calibrating acceptance statistics, leave-one-dataset-out',
           'descriptors/study.json': 'Better CNN descriptors, leave-one-dataset-out',
-          'motion/stiffness.json': 'The velocity-state model\'s stiffness, leave-one-dataset-out'}
+          'motion/stiffness.json': 'The velocity-state model\'s stiffness, leave-one-dataset-out',
+          'ablation/robust.json': 'Remove-one ablation of the robust preset (verification on)'}
 
 
 def study_table(d: dict) -> str:
