@@ -68,7 +68,7 @@ def summarise(folder: Path) -> tuple[list[dict], str]:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument('folder', type=Path)
-    p.add_argument('--json', type=Path, help='write the summary (docs/viewpoint_shift.json)')
+    p.add_argument('--json', type=Path, help='write the summary JSON')
     args = p.parse_args(argv)
     from experiments.sweep import pooled_breakdown, pooled_table
     rows, table = summarise(args.folder)

@@ -8,7 +8,7 @@
 # evaluate flags to every run.
 # Usage: [SPEEDS="..."] [SHIFTS="..."] [DATASETS="..."] bash scripts/viewpoint_shift.sh [OUT_DIR]  (default /tmp/mpf_viewpoint_shift;
 # one evaluate JSON per run, then the README table and SUMMARY (default OUT_DIR/summary.json;
-# docs/viewpoint_shift.json is one); about 25 minutes on 2 cores, the first time extracting the
+# one JSON); about 25 minutes on 2 cores, the first time extracting the
 # shifted queries into .mpf_cache).
 set -euo pipefail
 cd "$(dirname "$0")/.."

@@ -370,7 +370,7 @@ def test_soak_with_lifecycle_cycling_and_map_swaps(ros_env, tmp_path, pipeline):
     assert t['failed'] == 0 and t['rejected'] == 0
     assert all(tr['count'] >= 3 for name, tr in rep['transitions'].items())
     lat = rep['per_minute'][0]['latency_ms']
-    # recorded p50 44 ms with all four methods (docs/soak.json, 10 minutes, 2-core VM; this
+    # recorded p50 44 ms with all four methods (a 10-minute soak on the 2-core VM; this
     # soak's sad + hog cost less); a node that queued frames instead of answering the newest
     # would be seconds behind at 20 Hz
     assert 0 < lat['p50'] <= lat['p95'] <= lat['p99'] and lat['p50'] < 500
