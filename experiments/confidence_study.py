@@ -193,8 +193,8 @@ def main(argv=None) -> int:
         lines.append(f'| {label} | ' + ' | '.join(cells) + ' |')
     table = '\n'.join(lines)
     print(table)
-    out = {**provenance(argv), 'command': 'python -m experiments.confidence_study '
-           + ' '.join(argv), 'features': 'python -m experiments.confidence_features --out '
+    out = {**provenance(argv, 'confidence_study'),
+           'features': 'python -m experiments.confidence_features --out '
            + str(a.features), 'summary': summary, 'rows': rows, 'table': table}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1))

@@ -43,8 +43,6 @@ import argparse  # noqa: E402
 import dataclasses  # noqa: E402
 import json  # noqa: E402
 import logging  # noqa: E402
-import platform  # noqa: E402
-import subprocess  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 import warnings  # noqa: E402
@@ -52,12 +50,11 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
-DATA = ROOT.parent / 'shared' / 'data'
+from experiments.trust_protocol import DATA, PAIRS, ROOT  # noqa: E402
+from experiments.trust_protocol import provenance as trust_provenance  # noqa: E402
+
 CACHE = ROOT / '.mpf_cache'
 SCRATCH = Path('/tmp/desc_feats')
-PAIRS = {'gardens_point': ('day_right', 'night_right'), 'corridor': ('ref', 'query'),
-         'nordland_64x32': ('summer', 'winter')}
 SHIFTS = (0.0, 0.15, -0.15)
 BLOCKS = (11, 12, 13)
 GEM_P = (2, 3, 4)
@@ -76,23 +73,7 @@ PRECISION_FLOOR = 0.99
 
 
 def provenance(argv) -> dict:
-    def git(*a):
-        try:
-            return subprocess.run(['git', *a], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=30).stdout.strip()
-        except (OSError, subprocess.TimeoutExpired):
-            return ''
-    cpu = ''
-    try:
-        cpu = next(line.split(':', 1)[1].strip() for line in open('/proc/cpuinfo')
-                   if line.startswith('model name'))
-    except (OSError, StopIteration):
-        pass
-    return {'command': 'python -m experiments.descriptor_study ' + ' '.join(argv),
-            'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
-            'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),
-            'machine': f'{platform.node()}: {cpu}, {os.cpu_count()} cores, '
-                       f'{platform.python_implementation()} {platform.python_version()}'}
+    return trust_provenance(argv, 'descriptor_study')
 
 
 # ---------------------------------------------------------------- feature maps and pooling

@@ -28,7 +28,9 @@ KEYS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_th
         'n_accepted', 'n_accepted_wrong', 'n_queries')
 
 
-def provenance(argv) -> dict:
+def provenance(argv, name: str = 'trust_protocol') -> dict:
+    """Command, commit (and whether the tree was dirty), date and machine of a run of
+    ``python -m experiments.<name>`` with ``argv``."""
     def git(*a):
         try:
             return subprocess.run(['git', *a], cwd=ROOT, capture_output=True, text=True,
@@ -41,7 +43,7 @@ def provenance(argv) -> dict:
                    if line.startswith('model name'))
     except (OSError, StopIteration):
         pass
-    return {'command': 'python -m experiments.trust_protocol ' + ' '.join(argv),
+    return {'command': f'python -m experiments.{name} ' + ' '.join(argv),
             'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
             'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),
             'machine': f'{platform.node()}: {cpu}, {os.cpu_count()} cores, '

@@ -100,9 +100,8 @@ def main(argv=None) -> int:
                      f"{', '.join(c['trained_on'])}: {', '.join(c['eligible']) or 'none'})")
     table = '\n'.join(lines)
     print(table)
-    out = {**provenance(argv), 'command': 'python -m experiments.variant_study '
-           + ' '.join(argv), 'variants': variants, 'summary': per, 'choice': choice,
-           'rows': rows, 'table': table}
+    out = {**provenance(argv, 'variant_study'), 'variants': variants, 'summary': per,
+           'choice': choice, 'rows': rows, 'table': table}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1))
     return 0

@@ -54,7 +54,7 @@ def main(argv=None) -> int:
         ok = [r for r in rows if r['decoy_quantile'] == 0.99 and r[train]['runs_below_099'] == 0]
         best = min(ok, key=lambda r: r['margin'])
         chosen[held] = {'trained_on': train, 'margin': best['margin'], 'held_out': best[held]}
-    out = {**provenance(argv), 'inputs': str(a.features), 'rows': rows,
+    out = {**provenance(argv, 'verification_study'), 'inputs': str(a.features), 'rows': rows,
            'leave_one_dataset_out': chosen}
     a.out.parent.mkdir(parents=True, exist_ok=True)
     a.out.write_text(json.dumps(out, indent=1))
