@@ -13,8 +13,9 @@ DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 
 #: With MPF_FAIL_ON_SKIP=1 (.ci/run sets it) a skipped test fails the run unless its reason
 #: matches one of these, or one of MPF_ALLOWED_SKIPS (comma separated; .ci/run adds
-#: 'colcon' only when it could not install colcon, and says so). A data, ROS or tool skip
-#: in CI means a broken install, not a test to leave out.
+#: 'colcon' only when it could not install colcon and 'shared/data' only when ../shared/data
+#: is not beside the clone, and says so). A ROS or tool skip in CI means a broken install,
+#: not a test to leave out.
 ALLOWED_SKIPS = ('GPU', 'CUDA')
 _skipped: list[tuple[str, str]] = []
 
