@@ -182,4 +182,5 @@ if __name__ == '__main__':
     import sys
 
     from experiments.harness import run
-    sys.exit(run('ablation', add_arguments, main, 'the beyond-the-paper changes alone and together on one dataset'))
+    sys.exit(run('ablation', add_arguments, main,
+                 'the beyond-the-paper changes alone and together on one dataset'))

@@ -136,4 +136,6 @@ if __name__ == '__main__':
     import sys
 
     from experiments.harness import run
-    sys.exit(run('fast_check', add_arguments, main, 'the fast path and the compact map against the exact path on every dataset, both directions, both presets'))
+    sys.exit(run('fast_check', add_arguments, main,
+                 'the fast path and the compact map against the exact path on every dataset, '
+                 'both directions, both presets'))

@@ -414,4 +414,6 @@ if __name__ == '__main__':
     import sys
 
     from experiments.harness import run
-    sys.exit(run('sweep', add_arguments, main, 'every dataset, both directions, every speed of the speed protocol; --calibrate fits the confidence temperature (leave-one-dataset-out)'))
+    sys.exit(run('sweep', add_arguments, main,
+                 ('every dataset, both directions, every speed of the speed protocol; --calibrate '
+                  'fits the confidence temperature (leave-one-dataset-out)')))

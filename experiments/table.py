@@ -79,4 +79,5 @@ if __name__ == '__main__':
     import sys
 
     from experiments.harness import run
-    sys.exit(run('table', add_arguments, main, "the paper's Table I rows on one dataset (Markdown)"))
+    sys.exit(run('table', add_arguments, main,
+                 "the paper's Table I rows on one dataset (Markdown)"))

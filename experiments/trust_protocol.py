@@ -13,12 +13,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
 from pathlib import Path
+
+from mpf_ros.tools.provenance import provenance as made_by
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / 'shared' / 'data'
@@ -31,23 +31,7 @@ KEYS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_th
 def provenance(argv, name: str = 'trust_protocol') -> dict:
     """Command, commit (and whether the tree was dirty), date and machine of a run of
     ``python -m experiments.<name>`` with ``argv``."""
-    def git(*a):
-        try:
-            return subprocess.run(['git', *a], cwd=ROOT, capture_output=True, text=True,
-                                  timeout=30).stdout.strip()
-        except (OSError, subprocess.TimeoutExpired):
-            return ''
-    cpu = ''
-    try:
-        cpu = next(line.split(':', 1)[1].strip() for line in open('/proc/cpuinfo')
-                   if line.startswith('model name'))
-    except (OSError, StopIteration):
-        pass
-    return {'command': f'python -m experiments.{name} ' + ' '.join(argv),
-            'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
-            'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime()),
-            'machine': f'{platform.node()}: {cpu}, {os.cpu_count()} cores, '
-                       f'{platform.python_implementation()} {platform.python_version()}'}
+    return made_by(f'python -m experiments.{name} ' + ' '.join(argv))
 
 
 def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Path,

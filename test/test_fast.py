@@ -177,8 +177,8 @@ def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(dem
 
 
 def test_fast_check_seed_flag(capsys):
-    """``experiments.fast_check --seed N`` reruns the fast path with another random sample; a negative or
-    non-integer seed is refused with the reason."""
+    """``experiments.fast_check --seed N`` reruns the fast path with another random sample; a
+    negative or non-integer seed is refused with the reason."""
     from experiments import fast_check
     from experiments.harness import parser as harness_parser
     parser = harness_parser('fast_check', fast_check.add_arguments, '')

@@ -550,8 +550,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         # (measured), so it is an option, not the default
         'match_on': 'path',
         # the smallest temperature at which every run of the training datasets keeps the
-        # precision of accepted >= 0.99 (leave-one-dataset-out, `python -m experiments.sweep --calibrate`),
-        # with the hindsight discount below
+        # precision of accepted >= 0.99 (leave-one-dataset-out, `python -m experiments.sweep
+        # --calibrate`), with the hindsight discount below
         'confidence_temperature': 0.30,
         # every match is checked again half a memory (s_max / 2 frames) later: the share that
         # hindsight moved by more than the confidence radius discounts the confidence

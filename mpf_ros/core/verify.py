@@ -256,8 +256,8 @@ MIN_DECOYS = 40
 #: every shift more than ``PEAK_RADIUS`` away. The window's sum assumes the path is off by
 #: the same shift over all its frames; where the robot changed speed, the path lags (or
 #: runs ahead) at its newest frames, the sum still peaks where the older frames put it, and
-#: the report would be confirmed templates off (measured: all 11 wrong verified
-#: acceptances of Gardens Point's speed profiles and its one constant-speed run below .99;
+#: the report would be confirmed templates off (measured: the 15 wrong verified acceptances
+#: of Gardens Point's speed profiles and the 2 of its one constant-speed run below .99;
 #: docs/verification.md).
 AGREE_RADIUS = 1
 #: RANSAC model and threshold (cells) of ``inliers``.

@@ -181,20 +181,10 @@ def main(args) -> int:
 
 
 def provenance() -> dict:
-    """``command``, ``commit`` (with ``dirty``) and ``date`` of this run, for its JSON."""
-    import subprocess
+    """``command``, ``commit`` (with ``dirty``), ``date`` and ``machine`` of this run."""
     import sys
-    root = Path(__file__).resolve().parents[2]
-
-    def git(*a) -> str:
-        try:
-            return subprocess.run(['git', *a], cwd=root, capture_output=True, text=True,
-                                  timeout=30).stdout.strip()
-        except (OSError, subprocess.TimeoutExpired):
-            return ''
-    return {'command': 'python -m mpf_ros ' + ' '.join(sys.argv[1:]),
-            'commit': git('rev-parse', 'HEAD'), 'dirty': bool(git('status', '--porcelain')),
-            'date': time.strftime('%Y-%m-%dT%H:%M:%SZ', time.gmtime())}
+    from mpf_ros.tools.provenance import provenance as made_by
+    return made_by('python -m mpf_ros ' + ' '.join(sys.argv[1:]))
 
 
 def _default_mode(args, n, cfg, modes) -> str:
