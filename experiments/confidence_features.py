@@ -56,22 +56,10 @@ def run(ds: str, direction: str, shift: float, stride: int, overrides: dict,
         profile: str = '') -> dict:
     from mpf_ros.core.config import engine_config_from_preset
     from mpf_ros.core.localizer import Localizer
-    from mpf_ros.tools import speed_protocol
-    from mpf_ros.tools.evaluate import load_ground_truth
-    from mpf_ros.tools.traverse import extractor_config, load_or_build
+    from mpf_ros.tools.evaluate import traverses
     args, label = evaluate_args(ds, direction, shift, stride, profile)
     cfg = engine_config_from_preset('robust', **{'verify': True, **overrides})
-    ecfg = extractor_config(cfg.methods, layer=args.layer, device=args.device,
-                            resize=args.resize, crop_bottom=args.crop_bottom)
-    cache = Path(args.cache)
-    ref = load_or_build(Path(args.reference), ecfg, None, cache, None, 'reference')
-    transform, variant = speed_protocol.query_transform(args)
-    query = load_or_build(Path(args.query), ecfg, None, cache, None, 'query',
-                          transform=transform, variant=variant)
-    schedule = speed_protocol.schedule_for(args, query.n_templates, query)
-    gt = load_ground_truth(args, ref, query)
-    ref, query, gt = speed_protocol.apply(ref, query, gt, args, Path(args.query), None,
-                                          schedule=schedule)
+    ref, query, gt, _ = traverses(args, cfg)
     loc = Localizer(ref, cfg, load_extractor=False)
     cells = query.verification if cfg.verify else None
     n, R = query.n_templates, cfg.confidence_radius

@@ -199,8 +199,30 @@ def evaluate_recorded(args) -> int:
     return 0
 
 
-def main(args) -> int:
+def traverses(args, cfg: EngineConfig):
+    """``(map, query, ground truth, schedule)`` as evaluate's arguments ``args`` make them for
+    ``cfg``: both traverses' descriptors (extracted, or from the cache), the query's transform
+    and speed protocol applied, the ground truth following it, the map in its codec."""
     from mpf_ros.tools.traverse import extractor_config, load_or_build
+    ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
+                            layer=args.layer, device=args.device, resize=args.resize,
+                            crop_bottom=args.crop_bottom)
+    cache = Path(args.cache) if args.cache else None
+    ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
+    transform, variant = speed_protocol.query_transform(args)
+    query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query',
+                          transform=transform, variant=variant)
+    schedule = speed_protocol.schedule_for(args, query.n_templates, query)
+    gt = load_ground_truth(args, ref, query)
+    query_source = None if is_store(Path(args.query)) else Path(args.query)
+    ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic,
+                                          schedule=schedule)
+    if args.map_codec == 'compact' and ref.codec != 'compact':
+        ref = compact_copy(ref)
+    return ref, query, gt, schedule
+
+
+def main(args) -> int:
     if args.matches_bag:
         return evaluate_recorded(args)
     if not args.reference or not args.query:
@@ -232,21 +254,7 @@ def main(args) -> int:
         accept_min_evidence=args.accept_min_evidence,
         accept_continuity=args.accept_continuity, hindsight_frames=args.hindsight_frames,
         hindsight_horizon=args.hindsight_horizon, verify=args.verify)
-    ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
-                            layer=args.layer, device=args.device, resize=args.resize,
-                            crop_bottom=args.crop_bottom)
-    cache = Path(args.cache) if args.cache else None
-    ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
-    transform, variant = speed_protocol.query_transform(args)
-    query = load_or_build(Path(args.query), ecfg, None, cache, args.topic, 'query',
-                          transform=transform, variant=variant)
-    schedule = speed_protocol.schedule_for(args, query.n_templates, query)
-    gt = load_ground_truth(args, ref, query)
-    query_source = None if is_store(Path(args.query)) else Path(args.query)
-    ref, query, gt = speed_protocol.apply(ref, query, gt, args, query_source, args.topic,
-                                          schedule=schedule)
-    if args.map_codec == 'compact' and ref.codec != 'compact':
-        ref = compact_copy(ref)
+    ref, query, gt, schedule = traverses(args, cfg)
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage, args.search,
                              fast_options(args))
     score = args.pr_score or ('quality' if args.baseline else pr_score(cfg))
