@@ -15,9 +15,9 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import ALL_METHODS, EngineConfig, engine_config_from_preset
-from mpf_ros.core.engine import (MAP_STEPS, VIEW_CHANGE, VIEW_CHANGE2, engine_for,
+from mpf_ros.core.sequence.engine import (MAP_STEPS, VIEW_CHANGE, VIEW_CHANGE2, engine_for,
                                  frame_inputs)
-from mpf_ros.core.motion import ViewChange
+from mpf_ros.core.sequence.motion import ViewChange
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.tools.evaluate import plot_pr, pr_score, report, run_on_descriptors
 
@@ -84,7 +84,7 @@ def query_distances(ref, query, methods=ALL_METHODS) -> dict[str, np.ndarray]:
     """``(n_query, N)`` distances per method, from the matchers every engine run uses, and
     (with the sad method) the query's view changes under ``VIEW_CHANGE`` (over two frames
     under ``VIEW_CHANGE2``) and the map's local
-    steps under ``MAP_STEPS`` (``core/motion.py``; an engine that does not use the view cue
+    steps under ``MAP_STEPS`` (``core/sequence/motion.py``; an engine that does not use the view cue
     ignores them)."""
     loc = Localizer(ref, engine_config_from_preset('paper', methods=','.join(methods)),
                     load_extractor=False)

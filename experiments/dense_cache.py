@@ -10,7 +10,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from mpf_ros.core.imageops import viewpoint_shift  # noqa: E402
+from mpf_ros.core.describe.imageops import viewpoint_shift  # noqa: E402
 from mpf_ros.tools.traverse import iter_frames  # noqa: E402
 
 CACHE = ROOT / '.mpf_cache' / 'dense'

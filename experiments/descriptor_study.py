@@ -116,7 +116,7 @@ class Trunk:
         self.module, self.cfg, self.torch = module, cnn_cfg, torch
 
     def maps(self, rgb: np.ndarray) -> dict[int, np.ndarray]:
-        from mpf_ros.core.backbones import _prepare
+        from mpf_ros.core.describe.backbones import _prepare
         x = self.torch.from_numpy(_prepare(rgb, self.cfg))
         with self.torch.inference_mode():
             ys = self.module(x)
@@ -163,7 +163,7 @@ def rmac(fmap: np.ndarray) -> np.ndarray:
 
 
 def pooled(maps: dict[int, np.ndarray]) -> dict[str, np.ndarray]:
-    from mpf_ros.core.methods.cnn import pooled_max
+    from mpf_ros.core.describe.cnn import pooled_max
     m = maps[12]
     out = {'max': pooled_max(m), 'rmac': rmac(m)}
     out.update({f'gem{p}': gem5(m, p) for p in GEM_P})
@@ -173,7 +173,7 @@ def pooled(maps: dict[int, np.ndarray]) -> dict[str, np.ndarray]:
 
 def extract(trunk: Trunk, ds: str, trav: str, shift: float) -> dict[str, np.ndarray]:
     """Every frame's pooled candidates (cached under ``SCRATCH``)."""
-    from mpf_ros.core.imageops import list_images, load_rgb, viewpoint_shift
+    from mpf_ros.core.describe.imageops import list_images, load_rgb, viewpoint_shift
     path = SCRATCH / f'{ds}-{trav}-{shift:+.2f}.npz'
     if path.is_file():
         with np.load(path) as z:
@@ -226,8 +226,8 @@ def candidate(name: str, ref: dict, query: dict) -> tuple[np.ndarray, np.ndarray
 
 def single_frame(ref_rows: np.ndarray, q_rows: np.ndarray, gt) -> dict:
     """The product's CNN matcher alone, frame by frame, and the plain cosine neighbour."""
-    from mpf_ros.core.methods.cnn import CNNMatcher
-    from mpf_ros.core.metrics import summarise
+    from mpf_ros.core.describe.cnn import CNNMatcher
+    from mpf_ros.core.eval.metrics import summarise
     m = CNNMatcher(ref_rows)
     best, dist = [], []
     for q in q_rows:
@@ -268,8 +268,8 @@ def whole_system(ref_store, q_store, ref_rows, q_rows, gt, cfg) -> dict:
 def run_dataset(ds: str, variants: list[str], trunk: Trunk, log_rows,
                 directions=('fwd', 'bwd')) -> tuple[list, dict]:
     from mpf_ros.core.config import engine_config_from_preset
-    from mpf_ros.core.metrics import GroundTruth
-    from mpf_ros.core.methods.cnn import CNNMatcher  # noqa: F401 - import check
+    from mpf_ros.core.eval.metrics import GroundTruth
+    from mpf_ros.core.describe.cnn import CNNMatcher  # noqa: F401 - import check
     from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.traverse import extractor_config, load_or_build
     cfg = engine_config_from_preset('robust', methods=('sad', 'hog', 'cnn', 'cnnd'),

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import engine_for, frame_inputs
-from mpf_ros.core.hmm import posterior_confidence
-from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.sequence.engine import engine_for, frame_inputs
+from mpf_ros.core.decide.confidence import posterior_confidence
+from mpf_ros.core.eval.metrics import GroundTruth
 from experiments.ablation import query_distances
 from mpf_ros.tools.evaluate import (free_list, map_featureless, pr_score, report,
                                     results_breakdown, speed_list)
@@ -99,7 +99,7 @@ def cell_case(spec, data: Path, cache: Path, details: bool = False):
     """The distances and ground truth of one cell (what ``evaluate`` with the cell's flags
     computes); with ``details`` also the robot's speed per frame (times the mapping speed)
     and which frames lie at featureless places of the map (``evaluate``'s breakdown)."""
-    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.core.describe.extractor import FeatureExtractor
     from mpf_ros.tools import speed_protocol
     from mpf_ros.tools.traverse import extractor_config
     name, direction, speed = spec
@@ -199,7 +199,7 @@ def run_engine(distances, cfg, keep_finals: bool = False):
 
 
 def confidences(finals, radius: int, temperature: float) -> np.ndarray:
-    """``hmm.posterior_confidence`` of stored final scores at another temperature."""
+    """``confidence.posterior_confidence`` of stored final scores at another temperature."""
     return np.array([posterior_confidence(f.astype(np.float64), m, radius, temperature, ev)
                      for _, m, ev, f in finals])
 
@@ -237,7 +237,7 @@ def calibrate(collected, args) -> dict:
         for t in temps:
             conf = confidences(finals, radius, t)
             acc = conf >= thr
-            if cfg.accept_continuity:  # what accepted also needs (engine.continues)
+            if cfg.accept_continuity:  # what accepted also needs (confidence.continues)
                 acc &= cont
             ok = int((acc & correct).sum())
             row[t] = (log_loss(conf, correct), ok / acc.sum() if acc.sum() else 1.0,

@@ -11,7 +11,7 @@ import json
 from pathlib import Path
 
 from mpf_ros.core.config import ALL_METHODS, EngineConfig
-from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.eval.metrics import GroundTruth
 from mpf_ros.tools.evaluate import plot_pr, report, run_on_descriptors
 from mpf_ros.tools.traverse import extractor_config, load_or_build
 

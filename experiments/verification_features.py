@@ -19,8 +19,9 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from dense_cache import dense_maps, ROOT  # noqa: E402
 sys.path.insert(0, str(ROOT))
-from mpf_ros.core.metrics import GroundTruth  # noqa: E402
-from mpf_ros.core.verify import inliers, unit_cells  # noqa: E402
+from mpf_ros.core.eval.metrics import GroundTruth  # noqa: E402
+from mpf_ros.core.decide.verify import inliers  # noqa: E402
+from mpf_ros.core.describe.cells import unit_cells  # noqa: E402
 
 SHIFTS = np.arange(-4, 5)
 L = 5

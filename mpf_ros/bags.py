@@ -16,7 +16,7 @@ from typing import Iterator
 import numpy as np
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core.imageops import list_images, load_rgb
+from mpf_ros.core.describe.imageops import list_images, load_rgb
 
 log = logging.getLogger('mpf_ros')
 
@@ -137,7 +137,7 @@ def read_bag_poses(path: Path, topic: str, stamp_source: str = 'header'):
     sensor_msgs/NavSatFix: lat, lon, samples without a fix dropped). ``stamp_source``:
     'header' (the message stamps) or 'bag' (the recording time)."""
     from rosbags.rosbag2 import Reader
-    from mpf_ros.core.poses import PoseError, PoseTrack
+    from mpf_ros.core.map.poses import PoseError, PoseTrack
     ts = typestore()
     with Reader(path) as reader:
         conns = [c for c in reader.connections if c.topic == topic]

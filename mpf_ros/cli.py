@@ -13,7 +13,7 @@ from mpf_ros.core.errors import MPFError
 def _build_map(args) -> int:
     from mpf_ros.tools.traverse import build_from_source, extractor_config
     import dataclasses
-    from mpf_ros.core.verify import MAP_DIMS
+    from mpf_ros.core.describe.cells import MAP_DIMS
     ecfg = extractor_config(args.methods, layer=args.layer, device=args.device,
                             resize=args.resize, crop_bottom=args.crop_bottom)
     if args.no_verification:
@@ -109,7 +109,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--no-thumbnails', action='store_true',
                    help='no thumbnails (the default; kept for older scripts)')
     p.add_argument('--no-verification', action='store_true',
-                   help='leave out the verification cells (core/verify.py, about 12.5 KB a '
+                   help='leave out the verification cells (core/decide/verify.py, about 12.5 KB a '
                    'template): the robust preset then matches the map unverified')
     p.set_defaults(func=_build_map)
 

@@ -1,4 +1,4 @@
-"""The fast path's matching with every coarse index ranked in one int8 product (``fast.Ranking``,
+"""The fast path's matching with every coarse index ranked in one int8 product (``fast_index.Ranking``,
 the default) against one product per index (``one_product=False``, the way before), both in
 one process on the same synthetic map, in interleaved rounds, each frame matched right after
 an extraction of a real image (the CNN's forward pass flushes the caches, as in the node).
@@ -36,10 +36,10 @@ def main() -> int:
     import torch
 
     from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
-    from mpf_ros.core.extractor import FeatureExtractor
-    from mpf_ros.core.imageops import load_rgb, resize
+    from mpf_ros.core.describe.extractor import FeatureExtractor
+    from mpf_ros.core.describe.imageops import load_rgb, resize
     from mpf_ros.core.localizer import Localizer
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     from mpf_ros.tools import bench
     if args.threads:
         torch.set_num_threads(args.threads)

@@ -41,9 +41,9 @@ python - "$WS" <<'PY'
 import sys, dataclasses
 from pathlib import Path
 from mpf_ros.core.config import ExtractorConfig
-from mpf_ros.core.demo_route import make_demo_route
-from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.store import build_store
+from mpf_ros.core.eval.demo_route import make_demo_route
+from mpf_ros.core.describe.extractor import FeatureExtractor
+from mpf_ros.core.map.store import build_store
 r = make_demo_route(60)
 ex = FeatureExtractor(dataclasses.replace(ExtractorConfig(), methods=('sad', 'hog')))
 build_store(r.reference[:30], ex, [f'r{i}' for i in range(30)]).save(Path(sys.argv[1]) / 'map.npz')

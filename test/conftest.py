@@ -52,20 +52,20 @@ def pytest_sessionfinish(session, exitstatus):
 
 @pytest.fixture(scope='session')
 def demo_route():
-    from mpf_ros.core.demo_route import make_demo_route
+    from mpf_ros.core.eval.demo_route import make_demo_route
     return make_demo_route()
 
 
 @pytest.fixture(scope='session')
 def extractor():
     from mpf_ros.core.config import ExtractorConfig
-    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.core.describe.extractor import FeatureExtractor
     return FeatureExtractor(ExtractorConfig())
 
 
 @pytest.fixture(scope='session')
 def demo_stores(demo_route, extractor):
-    from mpf_ros.core.store import build_store
+    from mpf_ros.core.map.build import build_store
     ref = build_store(demo_route.reference, extractor,
                       [f'r{i}' for i in range(len(demo_route.reference))])
     query = build_store(demo_route.query, extractor,

@@ -10,7 +10,7 @@ import pytest
 
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.eval.metrics import GroundTruth
 from mpf_ros.tools.evaluate import report, run_on_descriptors
 
 from conftest import DATA
@@ -156,7 +156,7 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     from mpf_ros.tools import speed_protocol
 
     from mpf_ros.core.config import engine_config_from_preset
-    from mpf_ros.core.imageops import viewpoint_shift
+    from mpf_ros.core.describe.imageops import viewpoint_shift
     from mpf_ros.tools.traverse import build_from_source
     gp = DATA / 'gardens_point'
     ref = build_from_source(gp / 'day_right', extractor.config, extractor)
@@ -241,10 +241,3 @@ def test_ablation_rows_give_what_evaluate_gives(demo_stores):
         direct = run_on_descriptors(ref, query, cfg).results
         assert [(r.template, r.quality, r.accepted, r.sequence_length) for r in replay] == \
             [(r.template, r.quality, r.accepted, r.sequence_length) for r in direct]
-
-
-def test_shipped_parameter_file_lists_the_node_defaults():
-    """config/localizer.yaml is what users copy; it must say what the node declares."""
-    from mpf_ros.ros.params import yaml_text
-    shipped = (Path(__file__).resolve().parents[1] / 'config' / 'localizer.yaml').read_text()
-    assert shipped == yaml_text(), 'regenerate config/localizer.yaml from mpf_ros.ros.params'

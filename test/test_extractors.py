@@ -6,10 +6,10 @@ from skimage.feature import hog as skimage_hog
 
 from mpf_ros.core.config import ExtractorConfig, HOGConfig
 from mpf_ros.core.errors import ImageError
-from mpf_ros.core.methods.cnn import (CNNDMatcher, CNNMatcher, argmax_coordinates,
+from mpf_ros.core.describe.cnn import (CNNDMatcher, CNNMatcher, argmax_coordinates,
                                       pooled_max)
-from mpf_ros.core.methods.hog import HOGMatcher, hog_descriptor
-from mpf_ros.core.methods.sad import SADMatcher, patch_normalise
+from mpf_ros.core.describe.hog import HOGMatcher, hog_descriptor
+from mpf_ros.core.describe.sad import SADMatcher, patch_normalise
 
 
 def test_patch_normalisation_stretches_each_patch():
@@ -101,7 +101,7 @@ def test_extractor_rejects_bad_frames(extractor):
 
 def test_torchscript_backbone(tmp_path):
     import torch
-    from mpf_ros.core.backbones import load_backbone
+    from mpf_ros.core.describe.backbones import load_backbone
     from mpf_ros.core.config import CNNConfig
 
     class Tiny(torch.nn.Module):

@@ -1,4 +1,4 @@
-"""The fast path for large maps: ``core/fast.py`` against the exact path."""
+"""The fast path for large maps: ``core/sequence/fast.py`` against the exact path."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import pytest
 
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.fast import AUTO_FROM, FAR, HUBS, FastEngine, resolve_search
-from mpf_ros.core.metrics import GroundTruth
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.sequence.fast import AUTO_FROM, FAR, HUBS, FastEngine, resolve_search
+from mpf_ros.core.eval.metrics import GroundTruth
+from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.tools.evaluate import report, run_on_descriptors
 
 
@@ -41,7 +41,7 @@ def test_fast_path_covering_the_map_is_the_exact_path(demo_stores, preset):
 def test_fast_path_takes_a_new_acceptance_rule_at_run_time(demo_stores):
     """The node replaces the engine's configuration when an acceptance parameter changes;
     the fast path's window model (paper preset) must use the new one too."""
-    from mpf_ros.core.fast import FastEngine
+    from mpf_ros.core.sequence.fast import FastEngine
     ref, _ = demo_stores
     eng = FastEngine(ref, engine_config_from_preset('paper'))
     eng.config = eng.config.replace(accept_threshold=0.5, accept_min_evidence=3.0)
@@ -198,7 +198,7 @@ def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset, monke
     calibrated confidence and keeps ``candidates``. (The ends of the ranges, which do not
     depend on the confidence, are left out here: on the small demo map they overlap the
     wide candidates.)"""
-    from mpf_ros.core import fast
+    from mpf_ros.core.sequence import fast
     monkeypatch.setattr(fast, 'EXTREMES', 0)
     ref, query = demo_stores
     cfg = engine_config_from_preset(preset)
@@ -249,32 +249,6 @@ def test_bad_fast_path_sizes_are_refused(demo_stores):
         FastEngine(ref, engine_config_from_preset('robust'), one_product='yes')
 
 
-def test_node_parameters_reach_the_fast_path(demo_stores):
-    """The node's fast_* parameters are what the fast path runs with."""
-    from mpf_ros.core.localizer import Localizer
-    from mpf_ros.ros.params import PARAMS, engine_config, fast_options
-    ref, _ = demo_stores
-    values = {p.name: p.default for p in PARAMS}
-    values.update(preset='robust', fast_candidates=8, fast_sample=16, fast_beam=4,
-                  fast_wide_candidates=48)
-    loc = Localizer(ref, engine_config(values), load_extractor=False, search='fast',
-                    fast_options=fast_options(values))
-    eng = loc.fast
-    assert (eng.candidates, eng._sample_size, eng.beam, eng.wide_candidates) == (8, 16, 4, 48)
-
-
-@pytest.mark.parametrize('bad', [{'search': 'fastest'}, {'fast_candidates': 0},
-                                 {'fast_sample': -3}, {'fast_beam': 10 ** 7},
-                                 {'fast_wide_candidates': 0}])
-def test_node_parameters_of_the_fast_path_are_checked(bad):
-    from mpf_ros.ros.params import PARAMS, validate
-    values = {p.name: p.default for p in PARAMS}
-    validate(values)
-    values.update(bad)
-    with pytest.raises(ConfigError, match=next(iter(bad))):
-        validate(values)
-
-
 @pytest.mark.slow
 def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
     """``evaluate --search fast --candidates ...`` runs, says what it used, and refuses a
@@ -302,8 +276,8 @@ def test_evaluate_cli_fast_path_flags(tmp_path, demo_stores):
 def test_sparse_viterbi_over_full_columns_is_hmm_viterbi(step_cost):
     """Columns that list every template are the dense problem: same path, same scores
     (ties included: rounded emissions make many)."""
-    from mpf_ros.core.fast import SparseColumn, sparse_viterbi
-    from mpf_ros.core.hmm import viterbi
+    from mpf_ros.core.sequence.sparse import SparseColumn, sparse_viterbi
+    from mpf_ros.core.sequence.hmm import viterbi
     rng = np.random.default_rng(11)
     n, tau = 120, 20
     em = np.round(np.log(rng.uniform(0.001, 1.0, (tau, n))) * 2) / 2
@@ -315,7 +289,7 @@ def test_sparse_viterbi_over_full_columns_is_hmm_viterbi(step_cost):
 
 
 def test_sparse_column_lookups():
-    from mpf_ros.core.fast import SparseColumn
+    from mpf_ros.core.sequence.sparse import SparseColumn
     col = SparseColumn(np.array([2, 5, 9]), np.array([-1.0, -2.0, -3.0]), -7.0, 12)
     ks = np.arange(12)
     assert np.array_equal(col.at_many(ks), [col.at(int(k)) for k in ks])
@@ -341,7 +315,7 @@ def test_fast_index_cache_gives_the_same_answers_and_survives_damage(tmp_path, d
     frame as an engine without the cache; a damaged entry is refused by its checksum and
     rebuilt; a changed map gets an entry of its own; a folder that cannot be written only
     costs the cache."""
-    from mpf_ros.core import fast_cache
+    from mpf_ros.core.map import fast_cache
     ref, query = demo_stores
     ref.save(tmp_path / 'map.npz')
     store = TemplateStore.load(tmp_path / 'map.npz')
@@ -385,28 +359,12 @@ def test_fast_index_cache_gives_the_same_answers_and_survives_damage(tmp_path, d
     assert fast_cache.cache_key(ref, cfg.methods, 64) is None
 
 
-def test_fast_index_cache_node_parameter(tmp_path):
-    from mpf_ros.core.fast_cache import default_dir
-    from mpf_ros.ros.params import PARAMS, fast_options, validate
-    values = {p.name: p.default for p in PARAMS}
-    assert fast_options(values)['cache_dir'] == default_dir()
-    values['fast_index_cache'] = ''
-    assert fast_options(values)['cache_dir'] is None
-    values['fast_index_cache'] = str(tmp_path / 'c')
-    validate(values)
-    assert fast_options(values)['cache_dir'] == tmp_path / 'c'
-    (tmp_path / 'f').write_text('x')
-    values['fast_index_cache'] = str(tmp_path / 'f')
-    with pytest.raises(ConfigError, match='fast_index_cache'):
-        validate(values)
-
-
 def test_fast_index_cache_keeps_the_most_recently_used_entries(tmp_path):
     """A folder holds at most KEEP_ENTRIES entries, the most recently used (a load counts
     as a use), and loses half-written ones a dead process left."""
     import os
     import time
-    from mpf_ros.core import fast_cache
+    from mpf_ros.core.map import fast_cache
     folder = tmp_path / 'c'
     a = {'x': np.arange(5)}
     for i, key in enumerate(['k0', 'k1', 'k2']):
@@ -430,7 +388,7 @@ def test_fast_path_holds_the_ends_of_each_methods_range(demo_stores, monkeypatch
     sample and candidates far smaller than the map, the active set still holds the
     template farthest from the frame for SAD, HOG and the CNN, and CNN-D's nearest, in most
     frames (the coarse indices' ends, ``EXTREMES``); without them it does far less often."""
-    from mpf_ros.core import fast
+    from mpf_ros.core.sequence import fast
     ref, query = demo_stores
     cfg = engine_config_from_preset('paper')
     everything = np.arange(ref.n_templates)
@@ -462,12 +420,12 @@ def test_fast_path_holds_the_ends_of_each_methods_range(demo_stores, monkeypatch
 
 
 def test_top_k_selection_is_torch_topk():
-    """``_top``'s threshold shortcut selects the same rows as a full selection, largest and
+    """``top_k``'s threshold shortcut selects the same rows as a full selection, largest and
     smallest, on rows large enough to take it, on tied values (where the threshold passes
     too many rows or the shortcut falls back) and on small rows."""
     import torch
 
-    from mpf_ros.core.fast import _top, _top_rows
+    from mpf_ros.core.map.fast_index import top_k, top_rows
     rng = np.random.default_rng(3)
     rows = [rng.standard_normal(100_000).astype(np.float32),
             np.round(rng.standard_normal(50_000), 1).astype(np.float32),  # many ties
@@ -476,15 +434,15 @@ def test_top_k_selection_is_torch_topk():
         t = torch.from_numpy(x)
         for k in (1, 16, 64, 1024):
             for largest in (True, False):
-                got = _top(t, k, largest)
+                got = top_k(t, k, largest)
                 assert got.shape == (min(k, x.shape[0]),) and np.unique(got).shape == got.shape
                 want = torch.topk(t, min(k, x.shape[0]), largest=largest).values.numpy()
                 # the same values (ties may pick other rows of the same value)
                 assert np.array_equal(np.sort(x[got]), np.sort(want))
     table = torch.from_numpy(np.stack([rows[0], -rows[0]]))
-    both = _top_rows(table, 16)
-    assert set(both[:16]) == set(_top(table[0], 16)) and set(both[16:]) == set(
-        _top(table[0], 16, largest=False))
+    both = top_rows(table, 16)
+    assert set(both[:16]) == set(top_k(table[0], 16)) and set(both[16:]) == set(
+        top_k(table[0], 16, largest=False))
 
 
 def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monkeypatch):
@@ -493,7 +451,7 @@ def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monke
     is used: both multiply the same quantised query)."""
     import torch
 
-    from mpf_ros.core import fast
+    from mpf_ros.core.map import fast_index
     ref = demo_stores[0]
     eng = FastEngine(ref, engine_config_from_preset('paper'))
     rows = eng.rows
@@ -502,15 +460,15 @@ def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monke
     q = rng.standard_normal(560).astype(np.float32)
     out = {}
     for choice in (True, False):
-        monkeypatch.setattr(fast._Rows, '_INT_MM', {560: choice})
+        monkeypatch.setattr(fast_index.Rows, '_INT_MM', {560: choice})
         out[choice] = rows._int8_dot(codes, q)
     want = codes.numpy().astype(np.float64) @ (np.rint(q / (np.abs(q).max() / 127.0)) *
                                                 (np.abs(q).max() / 127.0))
     for got in out.values():
         assert np.allclose(got, want, rtol=1e-5, atol=1e-3)
-    monkeypatch.setattr(fast._Rows, '_INT_MM', {})
+    monkeypatch.setattr(fast_index.Rows, '_INT_MM', {})
     rows._int8_dot(codes, q)
-    assert fast._Rows._INT_MM.get(560) in (True, False)  # timed once, remembered
+    assert fast_index.Rows._INT_MM.get(560) in (True, False)  # timed once, remembered
 
 
 def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
@@ -518,7 +476,7 @@ def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
     block-diagonal query: each index's scores are its own product's (``CoarseIndex.scores``)
     to within the query's quantisation step, so its nearest templates are the same ones, and
     an index without a feature this frame (no HOG) gives None and leaves the others alone."""
-    from mpf_ros.core.fast import CoarseIndex, Ranking, _top
+    from mpf_ros.core.map.fast_index import CoarseIndex, Ranking, top_k
     ref, query = demo_stores
     eng = FastEngine(ref, engine_config_from_preset('robust'))
     methods = [c.method for c in eng._ranking.indices]
@@ -540,7 +498,7 @@ def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
             x = x.numpy()
             spread = float(want.max() - want.min())
             assert np.abs(x - want).max() <= 0.03 * spread, c.method
-            overlap = np.intersect1d(_top(x, 16), _top(want, 16)).shape[0]
+            overlap = np.intersect1d(top_k(x, 16), top_k(want, 16)).shape[0]
             assert overlap >= 14, (c.method, overlap)
         none_hog = fused.scores([f if m != 'hog' else None for m, f in zip(methods, feats)])
         assert none_hog[1] is None

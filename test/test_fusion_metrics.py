@@ -4,9 +4,9 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.config import EngineConfig
-from mpf_ros.core.engine import MPFEngine, run_batch
-from mpf_ros.core.fusion import RULES, drop_furthest_from_mean, vote_within_window
-from mpf_ros.core.metrics import GroundTruth, pr_curve, summarise
+from mpf_ros.core.sequence.engine import MPFEngine, run_batch
+from mpf_ros.core.sequence.fusion import RULES, drop_furthest_from_mean, vote_within_window
+from mpf_ros.core.eval.metrics import GroundTruth, pr_curve, summarise
 
 METHODS = ('sad', 'hog', 'cnn', 'cnnd')
 

@@ -50,7 +50,7 @@ def test_the_fuzzer_reports_a_decoder_that_answers_garbage(monkeypatch):
 
 
 def test_the_fuzzer_reports_a_map_loader_that_accepts_corruption(monkeypatch, tmp_path):
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     path, _, _ = fuzz.demo_map(('sad',), tmp_path, n=12)
     good = TemplateStore.load(path)
     real_load = TemplateStore.load.__func__

@@ -4,8 +4,8 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.config import EngineConfig
-from mpf_ros.core.engine import MPFEngine
-from mpf_ros.core.hmm import (column_quality, normalise_observation, ratio_at, shifted_max,
+from mpf_ros.core.sequence.engine import MPFEngine
+from mpf_ros.core.sequence.hmm import (column_quality, normalise_observation, ratio_at, shifted_max,
                               viterbi, viterbi_step, viterbi_step_dense)
 
 

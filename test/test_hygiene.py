@@ -96,5 +96,5 @@ def test_the_circle_finder_finds_a_circle_and_only_one():
 
 def test_no_two_modules_of_the_package_import_each_other_in_a_circle():
     graph = package_imports()
-    assert 'mpf_ros.core.engine' in graph and 'mpf_ros.core.hmm' in graph['mpf_ros.core.engine']
+    assert 'mpf_ros.core.sequence.engine' in graph and 'mpf_ros.core.sequence.hmm' in graph['mpf_ros.core.sequence.engine']
     assert cycles(graph) == []

@@ -1,15 +1,15 @@
-"""The view-change motion cue of the velocity-state model (``core/motion.py``)."""
+"""The view-change motion cue of the velocity-state model (``core/sequence/motion.py``)."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from mpf_ros.core import motion
+from mpf_ros.core.sequence import motion
 from mpf_ros.core.config import engine_config_from_preset
-from mpf_ros.core.engine import MAP_STEPS, VIEW_CHANGE, run_batch
+from mpf_ros.core.sequence.engine import MAP_STEPS, VIEW_CHANGE, run_batch
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.hmm import SpeedFilter
+from mpf_ros.core.sequence.hmm import SpeedFilter
 from experiments.ablation import query_distances
 from mpf_ros.tools.evaluate import run_on_descriptors
 

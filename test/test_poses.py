@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core.poses import (KeyframeByChange, PoseError, PoseTrack, interpolate,
+from mpf_ros.core.map.poses import (KeyframeByChange, PoseError, PoseTrack, interpolate,
                                 keyframes_by_distance, pose_covariance, wrap_angle)
 
 
@@ -261,8 +261,8 @@ def test_build_map_cli_prints_what_it_kept_and_writes_nothing_on_error(tmp_path,
 
 
 def test_debug_view_shows_query_beside_template_with_the_verdict():
-    from mpf_ros.core.debug_view import compose, decode_thumbnail
-    from mpf_ros.core.store import make_thumbnail
+    from mpf_ros.core.describe.debug_view import compose, decode_thumbnail
+    from mpf_ros.core.map.store import make_thumbnail
     q = np.full((120, 160, 3), 200, np.uint8)
     t = decode_thumbnail(make_thumbnail(np.full((120, 160, 3), 50, np.uint8)))
     assert t.shape == (96, 128, 3)
@@ -276,8 +276,8 @@ def test_debug_view_shows_query_beside_template_with_the_verdict():
 
 
 def test_keyframe_ground_truth_follows_the_kept_frames():
-    from mpf_ros.core.metrics import GroundTruth
-    from mpf_ros.core.speeds import keyframe_ground_truth
+    from mpf_ros.core.eval.metrics import GroundTruth
+    from mpf_ros.core.eval.speeds import keyframe_ground_truth
     # frames 0..9; kept 0, 3, 4, 8: template 1 stands for frames 3 (and nothing else), 2 for
     # 4-7, 3 for 8-9
     gt = GroundTruth([frozenset({5, 6}), frozenset({0}), frozenset({2, 3}), frozenset()])
@@ -298,7 +298,7 @@ def test_evaluate_reference_min_change_refuses_bad_values():
 
 
 def test_template_spacing_and_heading_spread_use_the_known_neighbours():
-    from mpf_ros.core.poses import heading_spread, template_spacing
+    from mpf_ros.core.map.poses import heading_spread, template_spacing
     pos = np.array([[0, 0], [1, 0], [3, 0], [np.nan, np.nan], [6, 0]], float)
     assert np.allclose(template_spacing(pos, 'xy'), [1.0, 1.5, 2.0, np.nan, np.nan],
                        equal_nan=True)

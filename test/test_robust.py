@@ -4,10 +4,11 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.config import PRESETS, EngineConfig, engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine, discount_stationary, run_batch, sequence_quality
+from mpf_ros.core.decide.confidence import discount_stationary, sequence_quality
+from mpf_ros.core.sequence.engine import MPFEngine, run_batch
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.fusion import distinctiveness_weights
-from mpf_ros.core.hmm import local_contrast, normalise_robust
+from mpf_ros.core.sequence.fusion import distinctiveness_weights
+from mpf_ros.core.sequence.hmm import local_contrast, normalise_robust
 
 
 def test_paper_preset_is_exactly_the_defaults():
@@ -99,7 +100,7 @@ def test_robust_engine_streams_like_batch():
 
 
 def test_step_penalty_prefers_the_reference_speed_and_matches_brute_force():
-    from mpf_ros.core.hmm import viterbi
+    from mpf_ros.core.sequence.hmm import viterbi
     rng = np.random.default_rng(7)
     n, tau, v_max, eps = 30, 8, 2, 0.001
     e = np.log(rng.uniform(0.3, 0.6, (tau, n)))
@@ -162,7 +163,7 @@ def test_stationary_discount_lowers_confidence_only_while_standing_still():
 
 
 def test_reference_speed_moves_the_step_penalty_centre():
-    from mpf_ros.core.hmm import viterbi
+    from mpf_ros.core.sequence.hmm import viterbi
     rng = np.random.default_rng(11)
     n, tau, v_max = 60, 10, 5
     e = np.log(rng.uniform(0.3, 0.5, (tau, n)))
@@ -228,7 +229,7 @@ def test_a_stop_between_two_templates_reports_the_posterior_s_best_window():
 
 
 def test_window_mode_is_the_best_window_of_the_posterior():
-    from mpf_ros.core.hmm import posterior_confidence, window_mode
+    from mpf_ros.core.decide.confidence import posterior_confidence, window_mode
     final = np.log(np.array([0.01, 0.005, 0.5, 0.47, 0.017, 0.001]))
     assert int(np.argmax(final)) == 2
     assert window_mode(final, 1, 1.0) == 3     # 2 .. 4 holds .987, 1 .. 3 only .975
@@ -248,8 +249,8 @@ def test_fast_path_window_mode_counts_the_templates_it_did_not_score():
     of the window outside them, the weight the sample's templates stand for."""
     from types import SimpleNamespace
 
-    from mpf_ros.core.fast import FastEngine
-    from mpf_ros.core.hmm import window_mode
+    from mpf_ros.core.sequence.fast import FastEngine
+    from mpf_ros.core.decide.confidence import window_mode
     rng = np.random.default_rng(8)
     cfg = engine_config_from_preset('robust')
     n = 50
@@ -283,10 +284,3 @@ def test_match_on_values_are_checked():
     from experiments.sweep import preset_config  # sweep --match-on
     assert preset_config('robust', match_on='window-at-stop').match_on == 'window-at-stop'
     assert preset_config('paper', match_on='window').match_on == 'path'
-    from mpf_ros.ros.params import PARAMS, engine_config
-    values = {p.name: p.default for p in PARAMS}
-    values.update(preset='robust', match_on='path')
-    assert engine_config(values).match_on == 'path'
-    values.update(match_on='centre')
-    with pytest.raises(ConfigError, match='match_on'):
-        engine_config(values)

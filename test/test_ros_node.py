@@ -28,6 +28,7 @@ except ImportError as err:
                       f'scripts/setup_venv.sh installs and builds them') from err
 
 from mpf_ros.ros.client import LifecycleClient  # noqa: E402
+from mpf_ros.ros.params import INITIALPOSE_PERIOD  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 N_REF, N_QUERY = 90, 60
@@ -62,12 +63,17 @@ def ros_env():
 @pytest.fixture(scope='module')
 def data(tmp_path_factory, demo_route, extractor):
     import cv2
-    from mpf_ros.core.store import build_store
+    from mpf_ros.core.map.build import build_store
     from mpf_ros.bags import make_bag
     tmp = tmp_path_factory.mktemp('ros')
     store = build_store(demo_route.reference[:N_REF], extractor,
                         [f'ref{i:03d}.png' for i in range(N_REF)])
     store.save(tmp / 'map.npz')
+    from mpf_ros.core.config import ExtractorConfig
+    from mpf_ros.core.describe.extractor import FeatureExtractor
+    two = FeatureExtractor(ExtractorConfig(methods=('sad', 'hog')))  # no CNN: a quick node
+    build_store(demo_route.reference[:N_REF], two,
+                [f'ref{i:03d}.png' for i in range(N_REF)]).save(tmp / 'map_sad_hog.npz')
     (tmp / 'query').mkdir()
     for i, f in enumerate(demo_route.query[:N_QUERY]):
         cv2.imwrite(str(tmp / 'query' / f'{i:04d}.png'), cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
@@ -136,12 +142,11 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     received, diags = [], []
     sub = node.create_subscription(Match, '/mpf/match', received.append, 100)
     dsub = node.create_subscription(DiagnosticArray, '/diagnostics', diags.append, 10)
-    # the reader's history as deep as the bag: with the default KEEP_LAST 10, a node whose
+    # the reader's history (queue_size) as deep as the bag: with KEEP_LAST 10, a node whose
     # executor is starved for 10 frame periods (a loaded 2-core CI machine once lost a frame
     # this way, unreported: DDS overwrites the oldest unread sample) answers 59 of 60
     proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/test/image',
-                             'fusion': 'mpf', 'queue_size': 100, 'qos_depth': 100,
-                             'pipeline': pipeline, 'preset': preset})
+                             'queue_size': 100, 'pipeline': pipeline, 'preset': preset})
     try:
         client = LifecycleClient(node)
         assert client.wait(60), 'localizer services did not appear'
@@ -221,46 +226,50 @@ def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):
 
 def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
     env, node = ros_env
-    # view_evidence takes a YAML/command-line boolean as well as 'on' / 'off' / ''
-    # the paper preset: its quality threshold is among the values changed at run time below
-    proc = _start_node(env, {'map_path': data / 'map.npz', 'v_max': 0, 'methods': 'sad,hog',
-                             'view_evidence': 'false', 'preset': 'paper'})
+    # a value of the wrong type in the parameter file: the node comes up, configure fails
+    # naming it until it is set right
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'preset': 'paper',
+                             'queue_size': 'many'})
     try:
         client = LifecycleClient(node)
         assert client.wait(60)
-        # an out-of-range start-up value: configure fails with the reason, the node stays up
         assert client.change('configure') is False
         assert client.state() == 'unconfigured' and proc.poll() is None
-        ok, reason = client.set_parameter('s_min', 0)
-        assert not ok and 's_min' in reason
-        assert client.set_parameter('v_max', 3) == (True, '')
+        ok, reason = client.set_parameter('queue_size', 0)
+        assert not ok and 'queue_size' in reason
+        ok, reason = client.set_parameter('preset', 'fastest')
+        assert not ok and 'preset: expected one of robust, paper' in reason
+        assert client.set_parameter('queue_size', 20) == (True, '')
         assert client.change('configure') and client.state() == 'inactive'
         # read on configure: refused while configured, with what to do instead
-        ok, reason = client.set_parameter('s_max', 30)
+        ok, reason = client.set_parameter('pipeline', True)
         assert not ok and 'cleanup' in reason
-        # runtime-changeable, but out of range
-        ok, reason = client.set_parameter('accept_threshold', -2.0)
-        assert not ok and 'accept_threshold' in reason
-        assert client.set_parameter('accept_threshold', 0.5) == (True, '')
-        ok, reason = client.set_parameter('accept_threshold', 'high')
+        # a removed parameter is not declared: setting it is refused
+        ok, _ = client.set_parameter('s_min', 3)
         assert not ok
-        ok, reason = client.set_parameter('accept_confidence', 1.5)
-        assert not ok and 'accept_confidence: expected 0 .. 1' in reason
-        ok, reason = client.set_parameter('accept_min_evidence', -5.0)
-        assert not ok and 'accept_min_evidence' in reason
-        assert client.set_parameter('accept_min_evidence', 4.0) == (True, '')
-        ok, reason = client.set_parameter('accept_continuity', 'maybe')
-        assert not ok and "accept_continuity: expected 'on', 'off'" in reason
-        assert client.set_parameter('accept_continuity', 'on') == (True, '')
         assert proc.poll() is None and client.state() == 'inactive'
     finally:
         client.close()
         out = _stop(proc)
-    assert 'configure failed' in out and 'v_max: expected 1..1000' in out
-    assert 'accepting matches with quality <= 0.5' in out
-    assert 'accepting matches with quality <= 0.5 from 4 frames of evidence on' in out
-    assert ('accepting matches with quality <= 0.5 from 4 frames of evidence on, continuing '
-            'the previous match') in out
+    assert "configure failed: parameter 'queue_size': expected type integer" in out
+    assert 'accepting matches with quality <= 0.1' in out  # the paper preset's rule
+
+
+def test_a_removed_parameter_in_a_parameter_file_fails_configure_naming_its_replacement(
+        ros_env, data):
+    env, node = ros_env
+    proc = _start_node(env, {'map_path': data / 'map.npz', 'compressed': True, 's_min': 5})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60)
+        assert client.change('configure') is False
+        assert client.state() == 'unconfigured' and proc.poll() is None
+    finally:
+        client.close()
+        out = _stop(proc)
+    assert "parameter 'compressed' was removed: image_topic: a topic whose name ends in " \
+        "/compressed" in out
+    assert "parameter 's_min' was removed: fixed by the preset" in out
 
 
 def test_bad_frames_are_skipped_and_counted(ros_env, data):
@@ -272,9 +281,8 @@ def test_bad_frames_are_skipped_and_counted(ros_env, data):
     # a queue and a reader for all twelve frames: on a loaded machine the first ones would
     # otherwise be dropped (counted, by design) before they are checked, and this test is
     # about the checks
-    proc = _start_node(env, {'map_path': data / 'map.npz', 'image_topic': '/bad/image',
-                             'methods': 'sad,hog', 'autostart': True, 'queue_size': 20,
-                             'qos_depth': 20})
+    proc = _start_node(env, {'map_path': data / 'map_sad_hog.npz', 'image_topic': '/bad/image',
+                             'autostart': True, 'queue_size': 20})
     try:
         deadline = time.monotonic() + 60
         while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
@@ -386,7 +394,7 @@ def test_bench_node_on_a_given_map_with_the_fast_path_reports_the_nodes_memory(r
     env, _ = ros_env
     import numpy as np
     from mpf_ros.core.config import ExtractorConfig
-    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.core.describe.extractor import FeatureExtractor
     from mpf_ros.tools.bench import write_synthetic_map
     ex = FeatureExtractor(ExtractorConfig())
     write_synthetic_map(tmp_path / 'map', 300, ex.config, ex, 'compact',
@@ -427,7 +435,7 @@ def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp
                          cwd=ROOT, env=env, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr[-2000:]
     assert f'kept {n_ref // 2} of {n_ref} frames' in out.stdout
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     store = TemplateStore.load(tmp_path / 'map.npz')
     assert store.n_templates == n_ref // 2 and store.yaw is not None
     spacing = 2 * STEP
@@ -438,10 +446,9 @@ def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp
             node.create_subscription(PoseWithCovarianceStamped, '/initialpose', initial.append,
                                      10)]
     pub = node.create_publisher(Image, '/camera/image_raw', 50)
-    proc = _start_node(env, {'map_path': tmp_path / 'map.npz', 'methods': 'sad,hog',
-                             'preset': 'robust', 'autostart': True, 'queue_size': 50,
-                             'publish_debug_image': True, 'initialpose_topic': '/initialpose',
-                             'initialpose_period': 2.0})
+    proc = _start_node(env, {'map_path': tmp_path / 'map.npz', 'preset': 'robust',
+                             'autostart': True, 'queue_size': 50, 'publish_debug_image': True,
+                             'initialpose_topic': '/initialpose'})
     query = [k for k, p in enumerate(demo_route.query_positions) if p <= n_ref - 6]
     try:
         deadline = time.monotonic() + 60
@@ -479,20 +486,20 @@ def test_map_from_a_robot_bag_gives_a_pose_for_the_navigation_stack(ros_env, tmp
     assert not bad, (bad, len(poses))
     assert len(debug) >= 10 and debug[-1].encoding == 'rgb8'
     assert debug[-1].height > 240 and debug[-1].width > 2 * 160
-    assert 1 <= len(initial) <= duration / 2.0 + 1
+    assert 1 <= len(initial) <= duration / INITIALPOSE_PERIOD + 1
     assert 'poses: 70 templates, median spacing 0.52 m' in text
 
 
 def test_pose_outputs_on_a_map_without_poses_say_what_is_missing(ros_env, data):
     env, node = ros_env
-    proc = _start_node(env, {'map_path': data / 'map.npz', 'methods': 'sad,hog',
+    proc = _start_node(env, {'map_path': data / 'map_sad_hog.npz',
                              'initialpose_topic': '/initialpose'})
     try:
         client = LifecycleClient(node)
         assert client.wait(60)
         assert client.change('configure') is False and proc.poll() is None
-        ok, reason = client.set_parameter('initialpose_period', 0.0)
-        assert not ok and 'initialpose_period: expected 0.1 .. 3600' in reason
+        ok, reason = client.set_parameter('initialpose_topic', '/mpf/pose')
+        assert not ok and 'initialpose_topic: expected a topic name other' in reason
         assert client.set_parameter('initialpose_topic', '') == (True, '')
         assert client.change('configure') and client.state() == 'inactive'
     finally:

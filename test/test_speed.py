@@ -9,11 +9,12 @@ import numpy as np
 import pytest
 
 from mpf_ros.core.config import EngineConfig, engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine
+from mpf_ros.core.sequence.engine import MPFEngine
 from mpf_ros.core.errors import ConfigError, MPFError
-from mpf_ros.core.hmm import SpeedFilter, posterior_confidence
-from mpf_ros.core.metrics import GroundTruth
-from mpf_ros.core.speeds import (PROFILES, breakdown, featureless_frames, frames_since_change,
+from mpf_ros.core.decide.confidence import posterior_confidence
+from mpf_ros.core.sequence.hmm import SpeedFilter
+from mpf_ros.core.eval.metrics import GroundTruth
+from mpf_ros.core.eval.speeds import (PROFILES, breakdown, featureless_frames, frames_since_change,
                                  profile, query_stride, reference_stride_ground_truth,
                                  schedule_ground_truth)
 
@@ -87,7 +88,7 @@ def test_a_match_that_jumps_is_published_but_not_accepted():
     """accept_continuity: the frame at which the estimate jumps (here the kidnapped robot's
     new place) is not accepted, whatever its confidence; matches and confidences are the same
     either way, and a match that continues the previous one at the path's speed is accepted."""
-    from mpf_ros.core.engine import continues
+    from mpf_ros.core.decide.confidence import continues
     assert continues(10, 11, 1.0) and continues(10, 12, 1.0) and continues(10, 10, 0.5)
     assert continues(10, 13, 3.0) and continues(10, 12, 3.0) and continues(10, 10, 0.0)
     assert not continues(10, 13, 1.0) and not continues(10, 9, 1.0)
@@ -180,80 +181,6 @@ def test_bad_engine_values_are_refused_with_the_reason(bad):
     name = next(iter(bad))
     with pytest.raises(ConfigError, match=name):
         EngineConfig(**bad)
-
-
-def test_node_parameters_refuse_a_threshold_outside_0_1():
-    from mpf_ros.ros.params import PARAMS, validate
-    values = {p.name: p.default for p in PARAMS}
-    values.update(preset='robust', accept_confidence=1.5)
-    with pytest.raises(ConfigError, match='accept_confidence'):
-        validate(values)
-    values['accept_confidence'] = 0.95
-    validate(values)
-    values['stop_view_cost'] = -2.0  # -1 is "the preset's"
-    with pytest.raises(ConfigError, match='stop_view_cost'):
-        validate(values)
-    values['stop_view_cost'] = 0.0   # the cue off
-    validate(values)
-    values['move_view_cost'] = -2.0
-    with pytest.raises(ConfigError, match='move_view_cost'):
-        validate(values)
-    values['move_view_cost'] = 0.0
-    values['view_evidence'] = 'yes'
-    with pytest.raises(ConfigError, match="view_evidence: expected 'on', 'off', true, false"):
-        validate(values)
-    values['view_evidence'] = 'off'
-    validate(values)
-    from mpf_ros.ros.params import engine_config
-    assert engine_config(values).view_evidence is False
-    values['view_evidence'] = ''
-    assert engine_config(values).view_evidence is True   # the robust preset's
-    values['view_evidence'] = False                      # a YAML boolean works too
-    assert engine_config(values).view_evidence is False
-    values['accept_min_evidence'] = -2.0
-    with pytest.raises(ConfigError, match='accept_min_evidence'):
-        validate(values)
-    values['accept_min_evidence'] = -1.0                 # the preset's
-    assert engine_config(values).accept_min_evidence == 10.0
-    values['accept_min_evidence'] = 0.0
-    assert engine_config(values).accept_min_evidence == 0.0
-    values['accept_continuity'] = 'maybe'
-    with pytest.raises(ConfigError, match="accept_continuity: expected 'on', 'off'"):
-        validate(values)
-    values['accept_continuity'] = ''                     # the robust preset's
-    assert engine_config(values).accept_continuity is True
-    values['accept_continuity'] = 'off'
-    assert engine_config(values).accept_continuity is False
-    # the speed classes: '' = the preset's; a list of numbers; anything else refused
-    assert engine_config(values).speed_classes == (0.0, 1 / 3, 0.5, 2 / 3, 1.0, 4 / 3, 1.5,
-                                                   2.0, 3.0, 3.5, 4.0, 5.0)
-    values['speed_classes'] = '0,0.5,1,1.5,2,3'
-    assert engine_config(values).speed_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
-    values['speed_classes'] = '0,1/3,1,2'                # fractions are read as such
-    assert engine_config(values).speed_classes == (0.0, 1 / 3, 1.0, 2.0)
-    values['speed_free_min'] = 0.0                       # the crawl entered from anywhere
-    assert engine_config(values).speed_free_min == 0.0
-    values['speed_free_min'] = 5.0
-    with pytest.raises(ConfigError, match='speed_free_min: expected 0 .. speed_free_max'):
-        validate(values)
-    values['speed_free_min'] = -1.0                      # the preset's
-    assert engine_config(values).speed_free_min == 0.5
-    values['speed_free_classes'] = '0,1,fast'
-    with pytest.raises(ConfigError, match="speed_free_classes: expected 'all' or comma"):
-        validate(values)
-    values['speed_free_classes'] = 'all'                 # every class up to 3x is free
-    assert engine_config(values).speed_free_classes == ()
-    assert engine_config(values).free_speeds() is None
-    values['speed_free_classes'] = '0,1/2,1,2'
-    assert engine_config(values).speed_free_classes == (0.0, 0.5, 1.0, 2.0)
-    values['speed_free_classes'] = ''                    # the preset's
-    assert engine_config(values).speed_free_classes == (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
-    values['speed_classes'] = '0,1,fast'
-    with pytest.raises(ConfigError, match="speed_classes: expected comma-separated numbers"):
-        validate(values)
-    values['speed_classes'] = '2,1'
-    with pytest.raises(ConfigError, match='speed_classes: expected distinct, increasing'):
-        validate(values)
 
 
 @pytest.mark.parametrize('speed', [4.0, 5.0])
@@ -580,7 +507,7 @@ def test_calibration_picks_the_smallest_temperature_that_keeps_every_run_precise
 
 
 def test_viewpoint_shift_moves_the_view_sideways_and_keeps_the_size():
-    from mpf_ros.core.imageops import viewpoint_shift
+    from mpf_ros.core.describe.imageops import viewpoint_shift
     h, w = 60, 200
     img = np.repeat(np.tile(np.arange(w, dtype=np.uint8), (h, 1))[:, :, None], 3, axis=2)
     assert viewpoint_shift(img, 0.0) is img
@@ -627,7 +554,7 @@ def test_query_viewpoint_shift_reaches_the_descriptors_and_the_cache(tmp_path, d
     with pytest.raises(MPFError, match='needs the images'):
         load_or_build(stored, ecfg, None, None, transform=transform, variant=variant)
     # frames a profile repeats are extracted again from the shifted images (with noise)
-    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.core.describe.extractor import FeatureExtractor
     gt = GroundTruth.from_tolerance(30, 30, 1)
     ns = argparse.Namespace(query_stride=1, reference_stride=1, speed_profile='ramp',
                             query_viewpoint_shift=0.2)
@@ -742,10 +669,10 @@ def test_viewpoint_table_summarises_the_runs(tmp_path):
 
 
 def test_hindsight_counts_the_reports_a_later_path_moved():
-    """engine.Hindsight: the report of frame t is checked against the path ``lag`` frames
+    """confidence.Hindsight: the report of frame t is checked against the path ``lag`` frames
     later; moved by more than the radius it counts as revised; the rate is the revised share
     of the checked reports (exponentially averaged), 0 before the first check."""
-    from mpf_ros.core.engine import Hindsight
+    from mpf_ros.core.decide.confidence import Hindsight
     h = Hindsight(lag=2, radius=1, horizon=1e6)
     assert h.update(0, 10, (10,)) == 0.0
     assert h.update(1, 11, (10, 11)) == 0.0
@@ -778,7 +705,7 @@ def test_hindsight_sets_the_start_aside_once_the_route_outnumbers_it():
     """The start's reports (not eligible: before the evidence gate) are revised as a matter
     of course; the rate is over the eligible ones alone only once as many of them have been
     checked: a single unrevised check after a start that kept moving is no record."""
-    from mpf_ros.core.engine import Hindsight
+    from mpf_ros.core.decide.confidence import Hindsight
     h = Hindsight(lag=1, radius=0, horizon=1e6)
     h.update(0, 100, (100,), eligible=False)
     for f in range(1, 4):  # the start: each report moved by the next path (3 of 3)
@@ -865,16 +792,6 @@ def test_hindsight_checks_only_the_reports_that_could_be_accepted():
 def test_bad_hindsight_values_are_refused(bad, message):
     with pytest.raises(ConfigError, match=message):
         engine_config_from_preset('robust', **bad)
-
-
-def test_node_parameter_hindsight_frames():
-    from mpf_ros.ros.params import PARAMS, engine_config
-    values = {p.name: p.default for p in PARAMS}
-    values['preset'] = 'robust'
-    assert engine_config(values).hindsight_frames == 10
-    assert engine_config({**values, 'hindsight_frames': 0}).hindsight_frames == 0
-    with pytest.raises(ConfigError, match='hindsight_frames'):
-        engine_config({**values, 'hindsight_frames': 25})
 
 
 def test_a_path_that_stood_still_over_two_frames_pays_for_a_changing_view():

@@ -10,7 +10,7 @@ import pytest
 
 from mpf_ros.core.config import ExtractorConfig
 from mpf_ros.core.errors import MapCompatibilityError, MapFormatError
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.map.store import TemplateStore
 
 
 def _store(n=12, channels=16):
@@ -144,7 +144,7 @@ def test_frame_geometry_is_recorded_and_checked(tmp_path):
 
 
 def test_a_map_needs_one_camera_geometry(extractor_sad_only):
-    from mpf_ros.core.store import build_store
+    from mpf_ros.core.map.build import build_store
     frames = [np.full((120, 160, 3), 100, np.uint8), np.full((90, 120, 3), 120, np.uint8),
               np.full((120, 240, 3), 80, np.uint8)]
     with pytest.raises(MapFormatError, match=r'c\.png is 240x120 .*160x120'):
@@ -155,7 +155,7 @@ def test_a_map_needs_one_camera_geometry(extractor_sad_only):
 
 @pytest.fixture(scope='module')
 def extractor_sad_only():
-    from mpf_ros.core.extractor import FeatureExtractor
+    from mpf_ros.core.describe.extractor import FeatureExtractor
     return FeatureExtractor(ExtractorConfig(methods='sad'))
 
 

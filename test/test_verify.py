@@ -1,4 +1,4 @@
-"""Geometric verification (core/verify.py): the inlier count, the stored cells and the
+"""Geometric verification (core/decide/verify.py): the inlier count, the stored cells and the
 verifier's decision."""
 
 import dataclasses
@@ -6,10 +6,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from mpf_ros.core import verify
+from mpf_ros.core.decide import verify
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.verify import Cells, Verifier, inliers, inliers_many, translation_votes
+from mpf_ros.core.decide.verify import Verifier, inliers, inliers_many, translation_votes
+from mpf_ros.core.describe.cells import Cells, quantise_rows
 
 
 def test_translation_votes_counts_the_best_shift_by_brute_force():
@@ -73,7 +74,7 @@ def _map_cells(n=40, grid=(6, 6), dims=12, seed=0):
     rng = np.random.default_rng(seed)
     rows = rng.normal(size=(n, grid[0] * grid[1], dims)).astype(np.float32)
     rows /= np.linalg.norm(rows, axis=2, keepdims=True)
-    return rows, Cells(verify.quantise_rows(rows), grid, 9).projected(dims // 2)
+    return rows, Cells(quantise_rows(rows), grid, 9).projected(dims // 2)
 
 
 def test_projected_cells_keep_their_basis_and_refuse_bad_shapes():

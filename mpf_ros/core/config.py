@@ -153,7 +153,7 @@ class ExtractorConfig:
     resize: str = 'pil-lanczos'
     crop_bottom: int = 0
     #: the block of the bundled network whose output is kept as the verification cells
-    #: (``core/verify.py``), from the CNN methods' own forward pass; -1: none. Only the
+    #: (``core/decide/verify.py``), from the CNN methods' own forward pass; -1: none. Only the
     #: bundled network at a block after it has them: another backbone, or no CNN method,
     #: gives -1.
     verify_block: int = 9
@@ -287,7 +287,7 @@ class EngineConfig:
     applies SeqSLAM's local contrast enhancement to each distance vector; ``normalisation
     = 'robust'`` scales between min(D) and a quantile instead of max(D);
     ``quality_measure = 'sequence'`` scores the margin of the best whole path
-    (``engine.sequence_quality``); ``template_standardise`` z-scores each template's distance
+    (``confidence.sequence_quality``); ``template_standardise`` z-scores each template's distance
     with its running statistics over the query frames, shrunk towards the current frame's
     statistics with a prior worth ``template_prior`` frames; ``step_penalty`` > 0 adds a log cost
     of ``-step_penalty * |d - reference_speed|`` to each in-window transition of d templates per
@@ -297,7 +297,7 @@ class EngineConfig:
     ``stationary_discount = c`` > 0 counts a sequence's evidence by the distinct templates k
     on its path: a path over fewer than ``c * tau`` of them (the robot stood still or crawled
     while the reference moved on) has its confidence scaled down, ``quality ** (k / (c * tau))``
-    (``engine.discount_stationary``); ``stationary_by_evidence`` counts tau there as the
+    (``confidence.discount_stationary``); ``stationary_by_evidence`` counts tau there as the
     frames of evidence the path's frames hold (``view_evidence``: ``min(1, view change)``
     each) instead of every frame, so a camera that stood still, whose frames the filter
     already counts as next to nothing, is not discounted a second time.
@@ -317,14 +317,14 @@ class EngineConfig:
     other path into it pays)
     over another (``step_penalty`` must then be 0); ``stop_view_cost`` > 0 charges the
     stationary states (class 0) up to that log cost per frame when the query's view changed
-    by more than a map step since the last frame (``core/motion.py``: a changing view
+    by more than a map step since the last frame (``core/sequence/motion.py``: a changing view
     cannot come from a camera that stood still; needs the sad method; the 'window' model has
     no stationary states and ignores it); ``view_evidence`` counts each frame as ``min(1,
     view change)`` frames of evidence and fades the memory by as much (a repeated view adds
     nothing new; a blank stretch is crossed on the evidence from before it), and
     ``move_view_cost`` > 0 charges the moving states of a template up to that log cost per
     frame while the view changed by less than a quarter of what the map changes at that
-    template (a still view at a textured place is a stop; both in ``core/motion.py``, both
+    template (a still view at a textured place is a stop; both in ``core/sequence/motion.py``, both
     need the sad method and the 'speed' model), with ``move_view_span`` against what the
     map changes over the state's own step into that template instead (``motion.span_steps``:
     a path that coasts from a textured place into a stretch where the map stood still,
@@ -335,7 +335,7 @@ class EngineConfig:
     on one template); the sequence is the filter's fading memory
     of ``1 - 1 / s_max`` per frame instead of the dynamic-length buffer. ``confidence`` (every
     preset) is the posterior mass within +-``confidence_radius`` templates of the match at
-    ``confidence_temperature`` (``hmm.posterior_confidence``); ``accept_on = 'confidence'``
+    ``confidence_temperature`` (``confidence.posterior_confidence``); ``accept_on = 'confidence'``
     accepts a match when it is ``>= accept_confidence``, ``'quality'`` (paper) when the quality
     is ``<= accept_threshold``; with ``accept_min_evidence`` > 0 either rule accepts only once
     the traverse (since the start or a reset) holds that many frames of evidence (each frame
@@ -343,17 +343,17 @@ class EngineConfig:
     few frames can single out a wrong place that happened to match them all (robust: 10,
     half the memory's ``s_max``); with ``accept_continuity`` a match is accepted only when it
     continues the previous frame's match at the newest state's speed, to within one template
-    (``engine.continues``): a frame at which the estimate jumped (a revision of where the
+    (``confidence.continues``): a frame at which the estimate jumped (a revision of where the
     robot is, or a speed change the path has just taken) is published but not yet accepted.
     ``match_on`` says which template is reported: ``'path'`` the best path's end (the
     paper's), ``'window'`` the template whose +-``confidence_radius`` window holds the most
     posterior mass (the report most likely to be within the radius, so the one whose
     confidence is highest), ``'window-at-stop'`` that only while the best path's
     newest state stands still and the view changed by less than the slowest moving class
-    would change it (``match_by_window``, ``hmm.window_mode``; 'window' needs the 'speed'
+    would change it (``match_by_window``, ``confidence.window_mode``; 'window' needs the 'speed'
     model, 'window-at-stop' does nothing without it).
     With ``hindsight_frames = k`` > 0 every match is checked again k frames later against
-    the best path then (``engine.Hindsight``): the share of the recent matches (an
+    the best path then (``confidence.Hindsight``): the share of the recent matches (an
     exponential average over about ``hindsight_horizon`` of them) that hindsight moved by more
     than ``confidence_radius`` templates scales the score differences of the confidence down,
     as the stationary discount does: a traverse on which the engine often revises itself
@@ -363,7 +363,7 @@ class EngineConfig:
     as a matter of course).
 
     With ``verify`` the engine's path is checked against the map's verification cells
-    (``core/verify.py``: dense CNN cells matched by mutual nearest neighbour, counted by the
+    (``core/decide/verify.py``: dense CNN cells matched by mutual nearest neighbour, counted by the
     one similarity transform that explains most of them, summed over the path's last frames
     and shifted by a few templates): a match whose inlier sum is twice the 99th percentile
     of the decoys seen on this traverse (the same path moved far along the map) and stands out
@@ -529,10 +529,10 @@ PRESETS: dict[str, dict[str, Any]] = {
         'stationary_by_evidence': True,
         'motion_model': 'speed',     # velocity-state HMM: speed changes cost, no speed is preferred
         # a stationary state pays a speed change's cost per frame while the view changes by
-        # more than a map step (core/motion.py): a camera that stood still cannot see that
+        # more than a map step (core/sequence/motion.py): a camera that stood still cannot see that
         'stop_view_cost': 2.0,
         # a frame counts as min(1, view change) frames of evidence: a stop or a blank stretch
-        # adds no new view (core/motion.py) ...
+        # adds no new view (core/sequence/motion.py) ...
         'view_evidence': True,
         # ... and a still view where the map changes is a stop: the moving states pay for it
         'move_view_cost': 2.0,
@@ -541,7 +541,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         'stay_view_cost': 2.0,
         # ... and the moving states' still-view charge is against what the map changes over
         # their own step (a path that coasts into a stretch where the map stood still, the
-        # mapping robot waiting at a station, crossed the change into it: core/motion.py)
+        # mapping robot waiting at a station, crossed the change into it: core/sequence/motion.py)
         'move_view_span': True,
         'accept_on': 'confidence',   # accepted = posterior confidence >= accept_confidence (0.99)
         # the match is the best path's end; 'window-at-stop' (the posterior's best window
@@ -563,7 +563,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         # template): a frame at which the estimate jumped is a revision not yet confirmed
         'accept_continuity': True,
         # a match the geometry of dense CNN cells confirms is accepted whatever its
-        # confidence, and reported where the geometry puts it (core/verify.py, docs/verification.md)
+        # confidence, and reported where the geometry puts it (core/decide/verify.py, docs/verification.md)
         'verify': True,
     },
     # the earlier robust preset: the paper's window over a dynamic-length sequence with a step

@@ -13,15 +13,15 @@ from typing import Mapping
 
 import numpy as np
 
-from mpf_ros.core import motion
+from mpf_ros.core.sequence import motion
 from mpf_ros.core.config import EngineConfig
-from mpf_ros.core.engine import MatchResult, MPFEngine, build_matchers
+from mpf_ros.core.sequence.engine import MatchResult, MPFEngine, build_matchers
 from mpf_ros.core.errors import MapCompatibilityError
-from mpf_ros.core.extractor import Descriptors, FeatureExtractor
-from mpf_ros.core.fast import FastEngine, resolve_search
-from mpf_ros.core.seqslam import SeqSLAMConfig, SeqSLAMEngine
-from mpf_ros.core.store import TemplateStore
-from mpf_ros.core.verify import Verifier
+from mpf_ros.core.describe.extractor import Descriptors, FeatureExtractor
+from mpf_ros.core.sequence.fast import FastEngine, resolve_search
+from mpf_ros.core.sequence.seqslam import SeqSLAMConfig, SeqSLAMEngine
+from mpf_ros.core.map.store import TemplateStore
+from mpf_ros.core.decide.verify import Verifier
 
 log = logging.getLogger('mpf_ros')
 
@@ -43,10 +43,10 @@ class Localizer:
     check_frame_aspect : refuse frames whose aspect ratio is not the map's reference frames'
         (``TemplateStore.check_frame``, raises ``ImageError``); on by default.
     search : ``'exact'`` (every template every frame), ``'fast'`` (a candidate set per frame,
-        ``core/fast.py``) or ``'auto'`` (fast from ``fast.AUTO_FROM`` templates on).
+        ``core/sequence/fast.py``) or ``'auto'`` (fast from ``fast.AUTO_FROM`` templates on).
     fast_options : ``candidates``, ``sample``, ``beam``, ``coarse_dims``, ``wide_candidates``
         (and ``control_variate``) of the fast path, and ``cache_dir``, where it caches the
-        index it derives from the map (``core/fast_cache.py``; none by default).
+        index it derives from the map (``core/map/fast_cache.py``; none by default).
     """
 
     def __init__(self, store: TemplateStore, config: EngineConfig, device: str | None = None,
@@ -105,7 +105,7 @@ class Localizer:
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0, 'verify_ms': 0.0}
 
     def view_cue(self) -> str:
-        """What the view-change motion cue (``core/motion.py``) does on this map, for logs:
+        """What the view-change motion cue (``core/sequence/motion.py``) does on this map, for logs:
         ``'off'``, ``'on (...)'`` or ``'unavailable (reason)'``."""
         cfg = self.config
         if not motion.uses_view(cfg) or not isinstance(self.engine, (MPFEngine, FastEngine)):
@@ -180,7 +180,7 @@ class Localizer:
         return result
 
     def verify(self, result: MatchResult, cells) -> MatchResult:
-        """The engine's result checked by the verifier (``core/verify.py``): a verified match
+        """The engine's result checked by the verifier (``core/decide/verify.py``): a verified match
         is accepted and, unless the engine accepted it already, moved to its verified shift
         (the path with it)."""
         t0 = time.perf_counter()

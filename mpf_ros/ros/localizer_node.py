@@ -14,7 +14,6 @@ Topics: subscribes ``image_topic`` (sensor_msgs/Image or CompressedImage); publi
 from __future__ import annotations
 
 import collections
-import dataclasses
 import math
 import threading
 import time
@@ -25,19 +24,22 @@ import rclpy
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
 from geometry_msgs.msg import PointStamped, PoseWithCovarianceStamped
 from lifecycle_msgs.srv import ChangeState
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import (FloatingPointRange, IntegerRange, ParameterDescriptor,
+                                SetParametersResult)
 from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core import poses as pose_model
-from mpf_ros.core.debug_view import compose, decode_thumbnail
+from mpf_ros.core.map import poses as pose_model
+from mpf_ros.core.describe.debug_view import compose, decode_thumbnail
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
-from mpf_ros.ros.params import BY_NAME, PARAMS, engine_config, fast_options, validate
+from mpf_ros.core.map.fast_cache import default_dir
+from mpf_ros.ros.params import (BY_NAME, INITIALPOSE_PERIOD, PARAMS, REMOVED, compressed,
+                                engine_config, removed_in, validate)
 from mpf_ros.ros.stamp_gaps import StampGaps
 
 try:
@@ -52,10 +54,14 @@ NODE_NAME = 'mpf_localizer'
 class LocalizerNode(LifecycleNode):
     def __init__(self, **kwargs: Any) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        overrides = set(getattr(self, '_parameter_overrides', {}))
+        # what configure refuses: a removed parameter that a parameter file still sets (until
+        # a restart), a value of the wrong type (until the parameter is set again)
+        self._refused = {n: removed_in([n])[0] for n in sorted(overrides) if n in REMOVED}
         for p in PARAMS:
-            self.declare_parameter(p.name, p.default,
-                                   ParameterDescriptor(description=p.description,
-                                                       dynamic_typing=p.dynamic))
+            self._declare(p)
+        for line in self._refused.values():
+            self.get_logger().error(line)
         self.add_on_set_parameters_callback(self._on_set_parameters)
         self._guard_lifecycle_service()
         self._localizer: Localizer | None = None
@@ -104,6 +110,24 @@ class LocalizerNode(LifecycleNode):
 
         service.callback = guarded
 
+    def _declare(self, p) -> None:
+        """Declare ``p`` with its descriptor and range; an override of the wrong type is
+        refused (configure then fails naming it), never a crash at start-up."""
+        d = ParameterDescriptor(description=p.description + (
+            f' One of: {", ".join(p.choices)}.' if p.choices else ''))
+        if p.range is not None and isinstance(p.default, int) and \
+                not isinstance(p.default, bool):
+            d.integer_range = [IntegerRange(from_value=p.range[0], to_value=p.range[1], step=0)]
+        elif p.range is not None and isinstance(p.default, float):
+            d.floating_point_range = [FloatingPointRange(from_value=float(p.range[0]),
+                                                         to_value=float(p.range[1]), step=0.0)]
+        try:
+            self.declare_parameter(p.name, p.default, d)
+        except Exception as err:  # noqa: BLE001 - a bad value in a parameter file
+            self._refused[p.name] = (f'parameter {p.name!r}: expected type {p.type_name} '
+                                     f'(default {p.default!r}): {err}')
+            self.declare_parameter(p.name, p.default, d, ignore_override=True)
+
     def _state(self) -> str:
         return self._state_machine.current_state[1]
 
@@ -116,7 +140,7 @@ class LocalizerNode(LifecycleNode):
             if p.name not in BY_NAME:
                 continue
             values[p.name] = p.value
-            if not BY_NAME[p.name].runtime and self._state() in ('inactive', 'active'):
+            if self._state() in ('inactive', 'active'):
                 return SetParametersResult(
                     successful=False,
                     reason=f'{p.name} is read on configure and cannot change while the node is '
@@ -125,34 +149,25 @@ class LocalizerNode(LifecycleNode):
             validate(values)
         except (MPFError, ValueError, TypeError) as err:
             return SetParametersResult(successful=False, reason=str(err))
-        changed = {p.name for p in params} & {'accept_threshold', 'accept_confidence',
-                                              'accept_min_evidence', 'accept_continuity'}
-        if self._localizer is not None and changed:
-            eng = self._localizer.engine
-            new = engine_config(values)
-            eng.config = dataclasses.replace(eng.config, accept_threshold=new.accept_threshold,
-                                             accept_confidence=new.accept_confidence,
-                                             accept_min_evidence=new.accept_min_evidence,
-                                             accept_continuity=new.accept_continuity)
-            self.get_logger().info(f'accepting matches with {new.acceptance_rule()}')
+        for p in params:
+            self._refused.pop(p.name, None)
         return SetParametersResult(successful=True)
 
     # -- transitions ----------------------------------------------------------------------
     def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
         values = self._values()
         try:
+            if self._refused:
+                raise MPFError('; '.join(self._refused.values()))
             validate(values)
             if not values['map_path']:
                 raise MPFError('map_path is empty: set it to a map built with '
                                '`python -m mpf_ros build-map`')
             t0 = time.perf_counter()
             store = TemplateStore.load(values['map_path'])
-            loc = Localizer(store, engine_config(values), device=values['device'],
-                            hog_storage=values['hog_storage'],
-                            threads=int(values['cnn_threads']),
-                            check_frame_aspect=bool(values['check_frame_aspect']),
-                            search=values['search'],
-                            fast_options=fast_options(values))
+            loc = Localizer(store, engine_config(values, store.methods), device=values['device'],
+                            threads=int(values['cnn_threads']), search=values['search'],
+                            fast_options={'cache_dir': default_dir()})
             pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
             self.get_logger().error(f'configure failed: {err}')
@@ -252,7 +267,7 @@ class LocalizerNode(LifecycleNode):
             self._pose_pub.publish(p)
         if self._initial_pub is not None:
             now = time.monotonic()
-            if now - self._last_initial >= float(self.get_parameter('initialpose_period').value):
+            if now - self._last_initial >= INITIALPOSE_PERIOD:
                 self._last_initial = now
                 self._initial_pub.publish(p)
 
@@ -282,11 +297,11 @@ class LocalizerNode(LifecycleNode):
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         values = self._values()
-        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(values['qos_depth']),
+        qos = QoSProfile(history=HistoryPolicy.KEEP_LAST, depth=int(values['queue_size']),
                          reliability=ReliabilityPolicy.RELIABLE
                          if values['qos_reliability'] == 'reliable'
                          else ReliabilityPolicy.BEST_EFFORT)
-        msg_type = CompressedImage if values['compressed'] else Image
+        msg_type = CompressedImage if compressed(values) else Image
         self._localizer.reset()
         self._reset_counters()
         self._running = True

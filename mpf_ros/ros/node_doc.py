@@ -10,19 +10,19 @@ import re
 import sys
 from pathlib import Path
 
-from mpf_ros.ros.params import PARAMS
+from mpf_ros.ros.params import INITIALPOSE_PERIOD, PARAMS, REMOVED
 
 MSG = Path(__file__).resolve().parents[2] / 'msg_defs' / 'msg' / 'Match.msg'
 
 #: (topic, type, direction, when, what): the node's interface besides its parameters
 TOPICS = (
-    ('image_topic (parameter)', 'sensor_msgs/Image, or sensor_msgs/CompressedImage with '
-     '`compressed: true`', 'subscribed', 'active', 'the camera'),
+    ('image_topic (parameter)', 'sensor_msgs/Image, or sensor_msgs/CompressedImage when the '
+     'name ends in /compressed', 'subscribed', 'active', 'the camera'),
     ('/mpf/match', 'mpf_ros_msgs/Match', 'published', 'one per processed frame',
      'the match, its confidence and whether to trust it (fields below)'),
     ('/mpf/pose', 'geometry_msgs/PoseWithCovarianceStamped', 'published',
      'accepted matches of a map with poses', 'the matched template\'s pose, with a covariance '
-     'from the map\'s spacing (`pose_*` parameters): for robot_localization or Nav2'),
+     'from the map\'s spacing and the confidence: for robot_localization or Nav2'),
     ('/mpf/position', 'geometry_msgs/PointStamped', 'published',
      'accepted matches of a map with x, y', 'the matched template\'s position'),
     ('/mpf/fix', 'sensor_msgs/NavSatFix', 'published', 'accepted matches of a lat/lon map',
@@ -31,7 +31,7 @@ TOPICS = (
      'with `publish_debug_image: true`', 'the query beside the matched template, with the '
      'verdict'),
     ('initialpose_topic (parameter)', 'geometry_msgs/PoseWithCovarianceStamped', 'published',
-     'when set, every `initialpose_period` s', 'the pose again, e.g. on /initialpose for Nav2'),
+     f'when set, at most every {INITIALPOSE_PERIOD:g} s', 'the pose again, e.g. on /initialpose for Nav2'),
     ('/diagnostics', 'diagnostic_msgs/DiagnosticArray', 'published', '1 Hz',
      'frame counters (received, processed, dropped, rejected, lost, accepted), timings, '
      'the newest revision_rate'),
@@ -80,15 +80,22 @@ def markdown() -> str:
     out += ['', '## mpf_ros_msgs/Match', '', '| field | type | meaning |', '|---|---|---|']
     out += [f'| `{n}` | `{t}` | {_cell(c)} |' for t, n, c in message_fields(MSG.read_text())]
     out += ['', '## Parameters', '',
-            'Every parameter with its type and default (`config/localizer.yaml` holds the same '
-            'defaults). "At run time": may be changed with `ros2 param set` while configured '
-            'or active; the others are read on configure.', '',
-            '| parameter | type | default | at run time | meaning |', '|---|---|---|---|---|']
+            'Every parameter the node reads, with its type, default and allowed values '
+            '(`config/localizer.yaml` holds the same defaults). All are read on configure; '
+            'while the node is configured or active a change is refused with the reason. '
+            'Everything else the engine does is fixed by the preset.', '',
+            '| parameter | type | default | allowed | meaning |', '|---|---|---|---|---|']
     for p in PARAMS:
         default = repr(p.default) if isinstance(p.default, str) else str(p.default).lower() \
             if isinstance(p.default, bool) else str(p.default)
-        out.append(f'| `{p.name}` | {_type(p.default)}{" or string" if p.dynamic else ""} | '
-                   f'`{default}` | {"yes" if p.runtime else "no"} | {_cell(p.description)} |')
+        allowed = ', '.join(f'`{c}`' for c in p.choices) if p.choices else \
+            f'{p.range[0]} .. {p.range[1]}' if p.range else ''
+        out.append(f'| `{p.name}` | {p.type_name} | `{default}` | {allowed} | '
+                   f'{_cell(p.description)} |')
+    out += ['', '## Removed parameters', '',
+            'A parameter file that sets one of these fails configure with the message beside '
+            'it (the node does not ignore it).', '', '| parameter | instead |', '|---|---|']
+    out += [f'| `{name}` | {_cell(why)} |' for name, why in sorted(REMOVED.items())]
     return '\n'.join(out) + '\n'
 
 

@@ -25,12 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import EngineConfig, ExtractorConfig, engine_config_from_preset
-from mpf_ros.core.engine import MPFEngine, build_matchers
-from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.imageops import resize, to_grey
-from mpf_ros.core.methods.cnn import argmax_coordinates, pooled_max
-from mpf_ros.core.methods.hog import hog_descriptor
-from mpf_ros.core.methods.sad import sad_descriptor
+from mpf_ros.core.sequence.engine import MPFEngine, build_matchers
+from mpf_ros.core.describe.extractor import FeatureExtractor
+from mpf_ros.core.describe.imageops import resize, to_grey
+from mpf_ros.core.describe.cnn import argmax_coordinates, pooled_max
+from mpf_ros.core.describe.hog import hog_descriptor
+from mpf_ros.core.describe.sad import sad_descriptor
 
 
 def _time(fn, repeat: int, warmup: int = 2) -> float:
@@ -81,7 +81,7 @@ def _setup(args, rng):
     ex = FeatureExtractor(ecfg)
     frame = (rng.random((480, 640, 3)) * 255).astype(np.uint8)
     if args.image:
-        from mpf_ros.core.imageops import load_rgb
+        from mpf_ros.core.describe.imageops import load_rgb
         frame = resize(load_rgb(Path(args.image)), 640, 480, 'area')
     return ecfg, cfg, ex, frame
 
@@ -189,7 +189,7 @@ def provenance() -> dict:
 
 def _default_mode(args, n, cfg, modes) -> str:
     """Which run's figures fill the top-level keys: what ``--search`` picks at this N."""
-    from mpf_ros.core.fast import resolve_search
+    from mpf_ros.core.sequence.fast import resolve_search
     if len(modes) == 1:
         return modes[0]
     return resolve_search('auto', n, cfg)
@@ -198,8 +198,8 @@ def _default_mode(args, n, cfg, modes) -> str:
 def write_synthetic_map(path: Path, n: int, ecfg, ex, codec: str, rng) -> None:
     """A map of ``n`` templates with random descriptors of the real shapes, written as
     ``build-map`` writes one (``codec``), generated directly in its stored form."""
-    from mpf_ros.core.codec import StoredDescriptors
-    from mpf_ros.core.store import DescriptorMap, TemplateStore
+    from mpf_ros.core.map.codec import StoredDescriptors
+    from mpf_ros.core.map.store import DescriptorMap, TemplateStore
     channels = ex.backbone.channels if ex.backbone else 112
     grid = ex.backbone.grid if ex.backbone else (14, 14)
     stored = {}
@@ -233,7 +233,7 @@ def write_synthetic_map(path: Path, n: int, ecfg, ex, codec: str, rng) -> None:
                                            a.shape)
     cells = None
     if ex.cells:  # verification cells as build-map stores them: int8 codes in a map basis
-        from mpf_ros.core.verify import MAP_DIMS, Cells
+        from mpf_ros.core.describe.cells import MAP_DIMS, Cells
         h, w = ex.cells_grid
         basis, _ = np.linalg.qr(rng.standard_normal((ex.backbone.cells_channels, MAP_DIMS)))
         cells = Cells(rng.integers(-127, 128, (n, h * w, MAP_DIMS), dtype=np.int8), (h, w),
@@ -271,7 +271,7 @@ def run_child(args, map_path: Path, n: int, mode: str) -> dict | None:
 def child(args) -> int:
     """One map size and search (``run_child``): load the map as the node does, match."""
     from mpf_ros.core.localizer import Localizer
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     rng = np.random.default_rng(1)
     ecfg, cfg, ex, frame = _setup(args, rng)
     ex.extract(frame)
@@ -356,7 +356,7 @@ def child(args) -> int:
         # for this preset and the paper preset in turn (interleaved rounds, best round each):
         # the one part of a frame where presets differ, timed so that host noise hits both.
         dists = [loc.distances(q) for q in queries]
-        from mpf_ros.core.motion import ViewChange
+        from mpf_ros.core.sequence.motion import ViewChange
         local = ViewChange(store.descriptors['sad'], spans=EngineConfig().v_max).map_steps \
             if 'sad' in store.descriptors else None
         engines = {name: MPFEngine(n, engine_config_from_preset(

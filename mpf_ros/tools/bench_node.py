@@ -27,9 +27,9 @@ import cv2
 import numpy as np
 
 from mpf_ros.core.config import ExtractorConfig
-from mpf_ros.core.demo_route import make_demo_route
-from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.eval.demo_route import make_demo_route
+from mpf_ros.core.describe.extractor import FeatureExtractor
+from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.tools.bench import write_synthetic_map
 
 

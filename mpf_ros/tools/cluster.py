@@ -24,7 +24,7 @@ import numpy as np
 
 from mpf_ros.core.config import ExtractorConfig
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.extractor import Descriptors, FeatureExtractor
+from mpf_ros.core.describe.extractor import Descriptors, FeatureExtractor
 
 log = logging.getLogger('mpf_ros')
 

@@ -15,11 +15,11 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
-from mpf_ros.core.demo_route import make_demo_route
-from mpf_ros.core.extractor import FeatureExtractor
+from mpf_ros.core.eval.demo_route import make_demo_route
+from mpf_ros.core.describe.extractor import FeatureExtractor
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.metrics import GroundTruth, summarise
-from mpf_ros.core.store import build_store
+from mpf_ros.core.eval.metrics import GroundTruth, summarise
+from mpf_ros.core.map.build import build_store
 from mpf_ros.tools.evaluate import pr_score, ranking
 
 log = logging.getLogger('mpf_ros')

@@ -17,9 +17,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mpf_ros.core.errors import ConfigError
 from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
-from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.store import build_store
+from mpf_ros.core.describe.extractor import FeatureExtractor
+from mpf_ros.core.map.build import build_store
 
 log = logging.getLogger('mpf_ros')
 
@@ -36,6 +37,10 @@ def main(args) -> int:
     from mpf_ros.ros.play import play
 
     cfg = engine_config_from_preset(args.preset, methods=args.methods, fusion=args.fusion)
+    if cfg.fusion != engine_config_from_preset(args.preset).fusion:
+        raise ConfigError(f'--fusion {args.fusion} with --ros: the node runs the preset\'s '
+                          f'fusion ({engine_config_from_preset(args.preset).fusion}); leave '
+                          f'--fusion out, or run the demo without --ros')
     work = Path(tempfile.mkdtemp(prefix='mpf_demo_'))
     t0 = time.perf_counter()
     ref_frames, q_frames, gt, names, label = frames_from_args(args)
@@ -55,9 +60,9 @@ def main(args) -> int:
     # a replay wants every frame answered: the writer keeps every image until the node has
     # it (play's guarantee) and the node's reader holds 5 s of frames at 20 Hz, so that a
     # moment in which its executor does not run (a loaded machine) loses nothing; a camera
-    # driver at the defaults (qos_depth 10, queue_size 2) would rather drop stale frames
-    params = {'map_path': map_path, 'image_topic': '/demo/image', 'methods': ','.join(cfg.methods),
-              'fusion': cfg.fusion, 'preset': args.preset, 'queue_size': 100, 'qos_depth': 100}
+    # driver at the default (queue_size 2) would rather drop stale frames
+    params = {'map_path': map_path, 'image_topic': '/demo/image', 'preset': args.preset,
+              'queue_size': 100}
     node_proc = start_localizer(params)
     received: list = []
     arrival: list[float] = []

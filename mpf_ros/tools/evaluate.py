@@ -13,11 +13,11 @@ from typing import Sequence
 import numpy as np
 
 from mpf_ros.core.config import EngineConfig, parse_free_speeds, parse_speeds
-from mpf_ros.core.engine import MatchResult
+from mpf_ros.core.sequence.engine import MatchResult
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.metrics import GroundTruth, read_positions_csv, summarise
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.eval.metrics import GroundTruth, read_positions_csv, summarise
+from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.tools import speed_protocol
 from mpf_ros.tools.traverse import is_store
 
@@ -329,7 +329,7 @@ def frame_breakdown(results: Sequence[MatchResult], gt: GroundTruth, ref: Templa
 def results_breakdown(results: Sequence[MatchResult], gt: GroundTruth, speed, featureless
                       ) -> list[dict]:
     """``speeds.breakdown`` of an engine's results (``evaluate`` and the sweep's cells)."""
-    from mpf_ros.core.speeds import breakdown
+    from mpf_ros.core.eval.speeds import breakdown
     return breakdown([r.template for r in results], [r.localized for r in results],
                      [r.accepted for r in results], gt, speed, featureless)
 
@@ -337,8 +337,8 @@ def results_breakdown(results: Sequence[MatchResult], gt: GroundTruth, speed, fe
 def map_featureless(ref: TemplateStore, gt: GroundTruth) -> np.ndarray | None:
     """``speeds.featureless_frames`` of a run against the map ``ref``: where the map changes
     by less than ``motion.MOVE_FREE`` of its median step; None without the sad method."""
-    from mpf_ros.core.motion import MOVE_FREE, store_local_steps
-    from mpf_ros.core.speeds import featureless_frames
+    from mpf_ros.core.sequence.motion import MOVE_FREE, store_local_steps
+    from mpf_ros.core.eval.speeds import featureless_frames
     local = store_local_steps(ref)
     return None if local is None else featureless_frames(gt, local, MOVE_FREE)
 
@@ -355,7 +355,7 @@ def breakdown_table(rows: list[dict]) -> str:
 
 
 def fast_options(args) -> dict:
-    """The fast path's sizes given on the command line (the defaults of ``core/fast.py``
+    """The fast path's sizes given on the command line (the defaults of ``core/sequence/fast.py``
     otherwise)."""
     return {k: getattr(args, k) for k in ('candidates', 'sample', 'beam', 'coarse_dims',
                                           'wide_candidates')
@@ -388,7 +388,7 @@ def _positive(text: str) -> int:
 def add_search_arguments(p) -> None:
     p.add_argument('--search', choices=['exact', 'fast', 'auto'], default='exact',
                    help='exact: every template every frame (default); fast: a candidate set '
-                   'per frame (core/fast.py); auto: fast from 30000 templates on')
+                   'per frame (core/sequence/fast.py); auto: fast from 30000 templates on')
     p.add_argument('--candidates', type=_positive, help='fast path: templates taken from the '
                    'coarse index per frame (default 256)')
     p.add_argument('--sample', type=_positive, help='fast path: random templates scored '
@@ -507,22 +507,22 @@ def add_engine_arguments(p) -> None:
                    "off the class's speed")
     p.add_argument('--stop-view-cost', type=float, help='log cost per frame of the '
                    "velocity-state model's stationary states while the view changes by more "
-                   'than a map step (robust 2, 0 = off; core/motion.py)')
+                   'than a map step (robust 2, 0 = off; core/sequence/motion.py)')
     p.add_argument('--view-evidence', action=argparse.BooleanOptionalAction, default=None,
                    help='count each frame as min(1, view change) frames of evidence and fade '
-                   "the velocity-state model's memory by as much (robust on; core/motion.py)")
+                   "the velocity-state model's memory by as much (robust on; core/sequence/motion.py)")
     p.add_argument('--move-view-cost', type=float, help='log cost per frame of the moving '
                    'states of a template while the view changed by less than a quarter of '
-                   'what the map changes there (robust 2, 0 = off; core/motion.py)')
+                   'what the map changes there (robust 2, 0 = off; core/sequence/motion.py)')
     p.add_argument('--move-view-span', action=argparse.BooleanOptionalAction, default=None,
                    help="charge a moving state against what the map changes over the state's "
                    'own step into the template, not at the template alone (a path that '
                    'coasts into a stretch where the map stood still is charged too; robust '
-                   'on; core/motion.py)')
+                   'on; core/sequence/motion.py)')
     p.add_argument('--stay-view-cost', type=float, help='log cost per frame of a stationary '
                    'state that was stationary the frame before too while the view changed by '
                    'more than a map step over those two frames (robust 2, 0 = off; '
-                   'core/motion.py)')
+                   'core/sequence/motion.py)')
     p.add_argument('--confidence-temperature', type=float, help='temperature of the posterior '
                    'confidence (default 0.30 in every preset; robust: fitted '
                    'leave-one-dataset-out with the hindsight discount)')
@@ -549,10 +549,10 @@ def add_engine_arguments(p) -> None:
                    "path's speed, to within one template (robust on, paper off)")
     p.add_argument('--hindsight-frames', type=int, metavar='K', help='check every match again '
                    'K frames later against the best path then, and discount the confidence by '
-                   'the share of matches it revised (robust 10, 0 = off; engine.Hindsight)')
+                   'the share of matches it revised (robust 10, 0 = off; confidence.Hindsight)')
     p.add_argument('--verify', action=argparse.BooleanOptionalAction, default=None,
                    help='verify the matches geometrically against the map\'s dense CNN cells '
-                   '(core/verify.py; robust on, paper off). The JSON holds the same run\'s '
+                   '(core/decide/verify.py; robust on, paper off). The JSON holds the same run\'s '
                    'figures without it under "unverified"')
     p.add_argument('--hindsight-horizon', type=float, metavar='MATCHES', help='how many recent '
                    'matches that share is averaged over (exponentially; default 100)')

@@ -15,7 +15,7 @@ Three campaigns, all deterministic for a given ``--seed``:
   overwritten at random offsets. ``TemplateStore.load`` must refuse it with ``MapFormatError``
   or load exactly the original content; a crash or a silently different map is a violation.
 * **ros** (``--ros``): the image cases published to the real localizer node (raw, then
-  compressed after a cleanup/configure with ``compressed:=true``), each stamped with its case
+  compressed ones after a cleanup/configure on the topic's ``/compressed``), each stamped with its case
   number. Violations: the node dies, a /mpf/match answers a case that was refused offline (or
   misses one answered offline), ``frames_failed`` is not 0, or a kind of refusal is not named
   in the node's log.
@@ -355,7 +355,7 @@ def _same_store(a, b) -> bool:
 def map_cases(path: Path, n: int, seed: int = 0) -> list[dict]:
     """Truncations, bit flips and overwritten blocks of the map file at ``path``; one outcome
     dict per case."""
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     rng = np.random.default_rng(seed)
     original = TemplateStore.load(path)
     data = Path(path).read_bytes()
@@ -404,7 +404,7 @@ def map_cases(path: Path, n: int, seed: int = 0) -> list[dict]:
 def run_ros(cases: list[Case], offline: list[dict], map_path: Path, methods: str,
             hz: float = 20.0) -> dict:
     """Publish ``cases`` to the localizer node (raw ones, then compressed ones after a
-    cleanup/configure with ``compressed:=true``) and compare with the offline outcomes."""
+    cleanup/configure on ``/mpf_fuzz/image/compressed``) and compare with the offline outcomes."""
     import os
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     import subprocess
@@ -423,7 +423,7 @@ def run_ros(cases: list[Case], offline: list[dict], map_path: Path, methods: str
     diags: list = []
     report = {'phases': {}}
     proc = start_localizer({'map_path': map_path, 'image_topic': '/mpf_fuzz/image',
-                            'methods': methods, 'queue_size': 100, 'qos_depth': 100},
+                            'queue_size': 100},
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         with spinning_node('mpf_fuzz') as node:
@@ -436,16 +436,17 @@ def run_ros(cases: list[Case], offline: list[dict], map_path: Path, methods: str
                              reliability=ReliabilityPolicy.RELIABLE)
             for compressed in (False, True):
                 phase = 'compressed' if compressed else 'raw'
+                topic = '/mpf_fuzz/image' + ('/compressed' if compressed else '')
                 if compressed:
                     client.change('deactivate')
                     client.change('cleanup')
-                    ok, reason = client.set_parameter('compressed', True)
+                    ok, reason = client.set_parameter('image_topic', topic)
                     if not ok:
-                        raise RuntimeError(f'compressed:=true refused: {reason}')
+                        raise RuntimeError(f'image_topic:={topic} refused: {reason}')
                 if not (client.change('configure') and client.change('activate')):
                     raise RuntimeError(f'the node did not configure/activate ({phase})')
                 msg_type = CompressedImage if compressed else Image
-                pub = node.create_publisher(msg_type, '/mpf_fuzz/image', qos)
+                pub = node.create_publisher(msg_type, topic, qos)
                 if not wait_for_subscribers(pub, 1, 30.0, 1.0):
                     raise TimeoutError('the node did not subscribe within 30 s')
                 diags.clear()
@@ -528,9 +529,9 @@ def demo_map(methods: tuple[str, ...], work: Path, n: int = 30):
     """A small map of the demo route (and its query frames) for fuzzing."""
     import dataclasses
     from mpf_ros.core.config import ExtractorConfig
-    from mpf_ros.core.demo_route import make_demo_route
-    from mpf_ros.core.extractor import FeatureExtractor
-    from mpf_ros.core.store import build_store
+    from mpf_ros.core.eval.demo_route import make_demo_route
+    from mpf_ros.core.describe.extractor import FeatureExtractor
+    from mpf_ros.core.map.build import build_store
     route = make_demo_route(max(60, n))
     ex = FeatureExtractor(dataclasses.replace(ExtractorConfig(), methods=methods))
     store = build_store(route.reference[:n], ex, [f'ref{i:03d}' for i in range(n)],
@@ -545,7 +546,7 @@ def fuzz(n_images: int = 2000, n_maps: int = 600, seed: int = 0,
          ros_cases: int = 200, work: Path | None = None) -> dict:
     from mpf_ros.core.config import engine_config_from_preset
     from mpf_ros.core.localizer import Localizer
-    from mpf_ros.core.store import TemplateStore
+    from mpf_ros.core.map.store import TemplateStore
     tmp = None
     if work is None:
         tmp = tempfile.TemporaryDirectory(prefix='mpf_fuzz_')

@@ -57,9 +57,9 @@ def demo_inputs(work: Path, methods: tuple[str, ...]) -> tuple[Path, Path, Path,
     import cv2
     from mpf_ros.bags import make_bag
     from mpf_ros.core.config import ExtractorConfig
-    from mpf_ros.core.demo_route import make_demo_route
-    from mpf_ros.core.extractor import FeatureExtractor
-    from mpf_ros.core.store import build_store
+    from mpf_ros.core.eval.demo_route import make_demo_route
+    from mpf_ros.core.describe.extractor import FeatureExtractor
+    from mpf_ros.core.map.build import build_store
     route = make_demo_route(240)
     ex = FeatureExtractor(dataclasses.replace(ExtractorConfig(), methods=methods))
     for label, lo, hi in (('A', 0, 160), ('B', 40, 240)):
@@ -137,7 +137,7 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
     os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
     from mpf_ros_msgs.msg import Match
 
-    from mpf_ros.core.store import header_of
+    from mpf_ros.core.map.store import header_of
     from mpf_ros.ros.client import LifecycleClient
     from mpf_ros.ros.launch import spinning_node, start_localizer, stop_localizer
     from mpf_ros.ros.play import wait_for_subscribers
@@ -159,7 +159,7 @@ def soak(minutes: float, hz: float = 20.0, cycle_seconds: float = 5.0,
     with Reader(Path(bag)) as reader:  # the bag's image topic (refused clearly if ambiguous)
         topic = image_connections(reader, topic)[0].topic
     proc = start_localizer({'map_path': maps['A'], 'image_topic': topic,
-                            'methods': ','.join(methods), 'preset': preset, 'queue_size': 2,
+                            'preset': preset, 'queue_size': 2,
                             'pipeline': bool(pipeline)},
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []

@@ -1,4 +1,4 @@
-"""Apply the speed and stop protocol (``mpf_ros.core.speeds``) to a reference / query pair of
+"""Apply the speed and stop protocol (``mpf_ros.core.eval.speeds``) to a reference / query pair of
 descriptor stores: ``evaluate`` and ``ablation`` share it."""
 
 from __future__ import annotations
@@ -10,11 +10,11 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core.imageops import sensor_noise, viewpoint_shift
-from mpf_ros.core.metrics import GroundTruth
-from mpf_ros.core.speeds import (QuerySchedule, check_stride, profile, query_stride,
+from mpf_ros.core.describe.imageops import sensor_noise, viewpoint_shift
+from mpf_ros.core.eval.metrics import GroundTruth
+from mpf_ros.core.eval.speeds import (QuerySchedule, check_stride, profile, query_stride,
                                  reference_stride_ground_truth, schedule_ground_truth)
-from mpf_ros.core.store import TemplateStore
+from mpf_ros.core.map.store import TemplateStore
 
 log = logging.getLogger('mpf_ros')
 
@@ -24,7 +24,7 @@ STOP_NOISE = 3.0
 
 
 def add_arguments(p) -> None:
-    from mpf_ros.core.speeds import PROFILES
+    from mpf_ros.core.eval.speeds import PROFILES
     p.add_argument('--query-stride', type=int, default=1, help='use every K-th query frame '
                    '(a robot K times faster than during mapping, or a camera at 1/K the rate); '
                    "'matches' frames are then indices into the strided traverse")
@@ -38,7 +38,7 @@ def add_arguments(p) -> None:
                    '(a robot that does not stop where the mapping run stopped)')
     p.add_argument('--speed-profile', choices=sorted(PROFILES), help='a named, deterministic '
                    'speed profile mixing strides 1-3, half speed and stops (frames repeated '
-                   'with sensor noise); see mpf_ros/core/speeds.py')
+                   'with sensor noise); see mpf_ros/core/eval/speeds.py')
     p.add_argument('--stop-noise', type=float, default=STOP_NOISE, metavar='GREY_LEVELS',
                    help='the sensor noise of the frames a profile repeats (a stopped camera): '
                    'independent Gaussian pixel noise of this many grey levels at the stored '
@@ -75,19 +75,19 @@ def query_transform(args):
 
 def validate(args) -> None:
     """Refuse bad protocol values (with the reason) before any work is done."""
-    from mpf_ros.core.speeds import PROFILES
+    from mpf_ros.core.eval.speeds import PROFILES
     qs = check_stride('--query-stride', args.query_stride)
     check_stride('--reference-stride', args.reference_stride)
     qmc = getattr(args, 'query_min_change', None)
     if qmc is not None:
-        from mpf_ros.core.poses import KeyframeByChange
+        from mpf_ros.core.map.poses import KeyframeByChange
         KeyframeByChange(qmc)
         if qs != 1 or getattr(args, 'speed_profile', None):
             raise MPFError('--query-min-change sets the query frames itself: give it without '
                            '--query-stride and --speed-profile')
     mc = getattr(args, 'reference_min_change', None)
     if mc is not None:
-        from mpf_ros.core.poses import KeyframeByChange
+        from mpf_ros.core.map.poses import KeyframeByChange
         KeyframeByChange(mc)  # the range check
         if args.reference_stride != 1:
             raise MPFError('--reference-min-change and --reference-stride both thin the map: '
@@ -112,7 +112,7 @@ def schedule_for(args, n_query: int, query: TemplateStore | None = None) -> Quer
     validate(args)
     qmc = getattr(args, 'query_min_change', None)
     if qmc is not None:
-        from mpf_ros.core.poses import KeyframeByChange
+        from mpf_ros.core.map.poses import KeyframeByChange
         if query is None or 'sad' not in query.descriptors:
             raise MPFError('--query-min-change measures change on the SAD thumbnails: add sad '
                            'to --methods')
@@ -157,8 +157,8 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
         ref = ref.subset(slice(None, None, k_ref))
     min_change = getattr(args, 'reference_min_change', None)
     if min_change is not None:
-        from mpf_ros.core.poses import KeyframeByChange
-        from mpf_ros.core.speeds import keyframe_ground_truth
+        from mpf_ros.core.map.poses import KeyframeByChange
+        from mpf_ros.core.eval.speeds import keyframe_ground_truth
         if 'sad' not in ref.descriptors:
             raise MPFError('--reference-min-change measures change on the SAD thumbnails: add '
                            'sad to --methods')
@@ -183,7 +183,7 @@ def apply(ref: TemplateStore, query: TemplateStore, gt: GroundTruth, args,
                     schedule.name)
         return ref, out, gt
     if extractor is None:
-        from mpf_ros.core.extractor import FeatureExtractor
+        from mpf_ros.core.describe.extractor import FeatureExtractor
         extractor = FeatureExtractor(dataclasses.replace(query.extractor,
                                                          methods=tuple(query.methods)))
     frames = load_frames(Path(query_source), schedule.source[repeats], topic,

@@ -15,9 +15,10 @@ import numpy as np
 
 from mpf_ros.core.config import ExtractorConfig
 from mpf_ros.core.errors import MapFormatError, MPFError
-from mpf_ros.core.extractor import FeatureExtractor
-from mpf_ros.core.imageops import list_images, load_rgb
-from mpf_ros.core.store import TemplateStore, build_store, read_metadata_csv
+from mpf_ros.core.describe.extractor import FeatureExtractor
+from mpf_ros.core.describe.imageops import list_images, load_rgb
+from mpf_ros.core.map.build import build_store, read_metadata_csv
+from mpf_ros.core.map.store import TemplateStore
 
 log = logging.getLogger('mpf_ros')
 
@@ -71,8 +72,8 @@ def iter_frames(source: Path, topic: str | None = None, stamp_source: str = 'hea
 
 
 def _sad_thumbnail(rgb: np.ndarray, config: ExtractorConfig) -> np.ndarray:
-    from mpf_ros.core.imageops import resize, to_grey
-    from mpf_ros.core.methods.sad import sad_descriptor
+    from mpf_ros.core.describe.imageops import resize, to_grey
+    from mpf_ros.core.describe.sad import sad_descriptor
     small = resize(to_grey(rgb), config.sad.width, config.sad.height, config.resize)
     return sad_descriptor(small, config.sad)
 
@@ -87,7 +88,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     """A map of every frame of ``source``, or of its keyframes.
 
     ``pose_topic`` (bags): each image's pose interpolated from that topic at the image's
-    stamp (``core.poses.interpolate``); images without a pose are dropped and counted.
+    stamp (``core.map.poses.interpolate``); images without a pose are dropped and counted.
     ``min_spacing`` (metres; needs poses from the bag or ``metadata``): keep a frame only once
     the robot moved that far from the last kept one. ``min_change`` (grey levels): keep a
     frame only when it differs that much from the last kept one (``KeyframeByChange``).
@@ -100,7 +101,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     is matched as projects them, as a query the map's basis does).
     """
     from collections import Counter
-    from mpf_ros.core.poses import KeyframeByChange, PoseError, interpolate, \
+    from mpf_ros.core.map.poses import KeyframeByChange, PoseError, interpolate, \
         keyframes_by_distance
     if stamp_source not in ('header', 'bag'):
         raise MPFError(f"--stamp-source: expected 'header' or 'bag', got {stamp_source!r}")

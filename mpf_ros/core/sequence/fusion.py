@@ -13,7 +13,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpf_ros.core.config import CODE_RULE_PRIORITY
-from mpf_ros.core.hmm import column_quality, max_outside_among
+from mpf_ros.core.sequence.hmm import column_quality, max_outside_among
 
 
 def _templates(columns: np.ndarray, index: np.ndarray | None) -> np.ndarray:

@@ -6,13 +6,13 @@ from typing import Any
 
 import numpy as np
 
-from mpf_ros.core.backbones import Backbone, load_backbone
+from mpf_ros.core.describe.backbones import Backbone, load_backbone
 from mpf_ros.core.config import ExtractorConfig
-from mpf_ros.core.imageops import check_rgb, resize, to_grey
-from mpf_ros.core.methods.cnn import argmax_coordinates, pooled_max
-from mpf_ros.core.methods.hog import hog_descriptor
-from mpf_ros.core.methods.sad import sad_descriptor
-from mpf_ros.core.verify import unit_cells
+from mpf_ros.core.describe.imageops import check_rgb, resize, to_grey
+from mpf_ros.core.describe.cnn import argmax_coordinates, pooled_max
+from mpf_ros.core.describe.hog import hog_descriptor
+from mpf_ros.core.describe.sad import sad_descriptor
+from mpf_ros.core.describe.cells import unit_cells
 
 Descriptors = dict[str, np.ndarray]
 

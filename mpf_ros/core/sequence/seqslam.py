@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mpf_ros.core.engine import LOCALIZED, NOT_LOCALIZED, MatchResult
-from mpf_ros.core.hmm import local_contrast, ratio_at
+from mpf_ros.core.sequence.engine import LOCALIZED, NOT_LOCALIZED, MatchResult
+from mpf_ros.core.sequence.hmm import local_contrast, ratio_at
 
 
 @dataclass(frozen=True)

@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mpf_ros.core.store import _sha
+from mpf_ros.core.map.store import _sha
 
 #: Bump when what ``FastEngine`` derives from a map changes.
 CACHE_VERSION = 2

@@ -217,7 +217,6 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
     return path, scores
 
 
-
 def add_frame(model, cur: np.ndarray, emission: np.ndarray, weight: float, stop_cost: float,
               move_cost: np.ndarray | None) -> None:
     """The part of a velocity-state filter step after the transitions, in place on the
@@ -561,45 +560,3 @@ class SpeedFilter:
             path[i - 1], state[i - 1] = best
         self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])
-
-
-def window_mode(final: np.ndarray, r_window: int, temperature: float,
-                evidence: float = 1.0, idx: np.ndarray | None = None, n: int | None = None,
-                rest: float = 0.0) -> int:
-    """The template whose ``[k - R, k + R]`` window holds the most posterior mass
-    (``posterior_confidence``'s posterior): the report most likely to be within R templates
-    of the robot, so the one of highest confidence. Ties go to the smallest index.
-
-    ``idx``: the sorted templates ``final`` scores, of ``n`` (the fast path's active set;
-    None: all of them), the others in a window counted at ``rest`` times the best's
-    weight each; returns the position in ``idx``."""
-    z = np.exp((final - final.max()) * (evidence / temperature))
-    cum = np.concatenate(([0.0], np.cumsum(z)))
-    if idx is None:
-        idx, n = np.arange(final.shape[0]), final.shape[0]
-    lo, hi = np.maximum(0, idx - r_window), np.minimum(n, idx + r_window + 1)
-    a, b = np.searchsorted(idx, lo), np.searchsorted(idx, hi)
-    mass = cum[b] - cum[a] + rest * ((hi - lo) - (b - a))
-    return int(np.argmax(mass))
-
-
-def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
-                         evidence: float = 1.0) -> float:
-    """Posterior probability that the robot is within +-R templates of ``match``.
-
-    ``final`` are the best accumulated log scores of every template at the newest frame (a
-    max-marginal of the sequence). Read as log-likelihoods at ``temperature`` T, the
-    posterior of template k is ``exp(final_k / T) / sum_j exp(final_j / T)``; the confidence is
-    its mass in ``[match - R, match + R]``, in [0, 1]. ``evidence`` in (0, 1] scales the
-    scores' differences (a sequence that counts as fewer independent frames, see
-    ``engine.discount_stationary``). The summed log observations are not true
-    log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
-    with leave-one-dataset-out (docs/algorithm.md), so that the confidence is calibrated.
-    """
-    z = (final - final[match]) * (evidence / temperature)
-    np.exp(z, out=z)
-    lo, hi = max(0, match - r_window), min(final.shape[0], match + r_window + 1)
-    total = float(z.sum())
-    if not np.isfinite(total) or total <= 0.0:
-        return 0.0
-    return float(min(1.0, z[lo:hi].sum() / total))

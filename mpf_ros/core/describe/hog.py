@@ -79,7 +79,7 @@ class HOGMatcher:
     def __init__(self, templates, storage: str = 'int8', chunk: int = 2048) -> None:
         """``templates``: ``(N, 6156)`` array, or stored descriptors read by ``chunks()``
         (``codec.StoredDescriptors``): then no float32 copy of the whole map is made."""
-        from mpf_ros.core.codec import StoredDescriptors
+        from mpf_ros.core.map.codec import StoredDescriptors
         if hasattr(templates, 'chunks') and templates.shape[0] * templates.shape[1] * 4 <= \
                 WHOLE_BYTES:
             templates = templates.array()  # small enough: decoded at once, as before

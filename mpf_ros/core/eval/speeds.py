@@ -24,7 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpf_ros.core.errors import ConfigError
-from mpf_ros.core.metrics import GroundTruth
+from mpf_ros.core.eval.metrics import GroundTruth
 
 #: Named profiles: ``(speed in query frames per output frame, number of output frames)``
 #: segments, cycled until the query traverse ends.

@@ -11,7 +11,7 @@ memory-mapped) written with ``allow_pickle=False`` and read the same way. Member
   ``frame_size`` (width, height of the reference frames; optional, absent in older maps), and
   for each other member its shape, dtype and SHA-256.
 * ``desc_<method>[_<part>]``: the descriptors, stored as the header's ``codec`` says
-  (``core/codec.py``): ``raw`` as extracted (sad ``(N, 2048)`` uint8, hog ``(N, 6156)`` float32,
+  (``core/map/codec.py``): ``raw`` as extracted (sad ``(N, 2048)`` uint8, hog ``(N, 6156)`` float32,
   cnn ``(N, 5C)`` float32, raw and unstandardised, cnnd ``(N, C, 2)`` int16; version 1 maps hold
   only these), ``q4`` (hog: ``desc_hog_q4``, ``desc_hog_scale``, ``desc_hog_levels``), ``f16``
   (cnn: ``desc_cnn_f16``), ``u8`` (cnnd: ``desc_cnnd_u8``).
@@ -23,7 +23,7 @@ memory-mapped) written with ``allow_pickle=False`` and read the same way. Member
   int64 (optional): a small picture of each template for the debug image.
 * ``verify_codes`` ``(N, h * w, D)`` int8 and ``verify_basis`` ``(C, D)`` float32 (optional;
   the header's ``verification`` gives ``block`` and ``grid``): the dense cells that geometric
-  verification matches (``core/verify.py``), projected onto the map's own leading directions.
+  verification matches (``core/decide/verify.py``), projected onto the map's own leading directions.
   A query traverse's descriptor file holds them in all ``C`` channels, without a basis.
 
 Writes go to a temporary file in the same folder, are fsynced, then renamed over the target, so
@@ -32,7 +32,6 @@ a crash never leaves a partial file under the map's name.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import io
@@ -45,14 +44,14 @@ import zipfile
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any, Mapping, Sequence
 
 import numpy as np
 
-from mpf_ros.core.codec import CODECS, ENCODINGS, StoredDescriptors, can_encode, encode
+from mpf_ros.core.map.codec import CODECS, ENCODINGS, StoredDescriptors, can_encode, encode
 from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
 from mpf_ros.core.errors import ImageError, MapCompatibilityError, MapFormatError
-from mpf_ros.core.verify import MAP_DIMS, Cells
+from mpf_ros.core.describe.cells import Cells
 
 FORMAT_NAME = 'mpf_ros.template_store'
 FORMAT_VERSION = 3
@@ -384,7 +383,7 @@ class TemplateStore:
     def save(self, path: Path, codec: str | None = None) -> None:
         """Write atomically (temp file + fsync + rename). ``codec``: ``'compact'`` (about
         6.5 KB a template) or ``'lossless'`` (descriptors as extracted, about 31 KB); the
-        store's own ``codec`` when None (``core/codec.py``)."""
+        store's own ``codec`` when None (``core/map/codec.py``)."""
         codec = self.codec if codec is None else codec
         if codec not in CODECS:
             raise MapFormatError(f'codec: expected one of {CODECS}, got {codec!r}')
@@ -598,118 +597,6 @@ def pack_thumbnails(parts: Sequence[bytes]) -> tuple[np.ndarray, np.ndarray]:
     offsets[1:] = np.cumsum([len(p) for p in parts])
     data = np.frombuffer(b''.join(parts), dtype=np.uint8).copy()
     return data, offsets
-
-
-def read_metadata_csv(path: Path, names: Sequence[str]) -> tuple[np.ndarray, np.ndarray | None,
-                                                                  str]:
-    """Per-frame metadata: columns ``timestamp``, and ``x,y`` or ``lat,lon`` (all optional).
-
-    Rows match frames by a ``name``/``filename`` column when present, else by order.
-    Returns ``(timestamps (N,), positions (N, 2) or None, position_kind)``.
-    """
-    with open(path, newline='') as f:
-        rows = list(csv.DictReader(f))
-    if not rows:
-        raise MapFormatError(f'{path}: metadata CSV has no rows')
-    cols = {c.strip().lower(): c for c in rows[0].keys()}
-    key = cols.get('name') or cols.get('filename')
-    if key:
-        by_name = {Path(r[key]).name: r for r in rows}
-        try:
-            ordered = [by_name[Path(n).name] for n in names]
-        except KeyError as err:
-            raise MapFormatError(f'{path}: no metadata row for image {err}') from err
-    else:
-        if len(rows) != len(names):
-            raise MapFormatError(f'{path}: {len(rows)} metadata rows for {len(names)} images')
-        ordered = rows
-    n = len(names)
-    ts = np.full(n, np.nan)
-    if 'timestamp' in cols:
-        ts = np.array([float(r[cols['timestamp']]) for r in ordered])
-    kind = 'xy' if 'x' in cols and 'y' in cols else 'latlon' if 'lat' in cols and 'lon' in cols \
-        else ''
-    pos = None
-    if kind:
-        a, b = ('x', 'y') if kind == 'xy' else ('lat', 'lon')
-        pos = np.array([[float(r[cols[a]]), float(r[cols[b]])] for r in ordered])
-    return ts, pos, kind
-
-
-def build_store(frames: Iterable[np.ndarray], extractor, names: Sequence[str],
-                timestamps: np.ndarray | None = None, positions: np.ndarray | None = None,
-                position_kind: str = '', source: str = '', progress=None,
-                yaw: np.ndarray | None = None, frame_ids: Sequence[str] | None = None,
-                thumbnails: bool = False, verify_dims: int | None = MAP_DIMS) -> TemplateStore:
-    """Extract every frame of a reference traverse into a ``TemplateStore`` (with
-    ``thumbnails``, a small JPEG of each frame too, for the node's debug image).
-
-    ``names`` may be a list that the ``frames`` iterator fills while it runs (a keyframe
-    filter decides which frames become templates only as it reads them); it is read after
-    the last frame.
-
-    When the extractor gives verification cells, they are kept: projected onto the map's
-    own ``verify_dims`` leading directions (a map), or with ``verify_dims=None`` in all the
-    network's channels (a query traverse, matched against another map's directions)."""
-    per_method: dict[str, list[np.ndarray]] = {m: [] for m in extractor.config.methods}
-    thumbs: list[bytes] = []
-    cells: list[np.ndarray] = []
-    frame_size = None
-    t0 = time.perf_counter()
-    # extractors with an ``extract_stream`` (the cluster one) extract many frames at a time,
-    # elsewhere, and hand them back in order
-    stream = extractor.extract_stream(frames) if hasattr(extractor, 'extract_stream') else \
-        ((rgb, extractor.extract(rgb)) for rgb in frames)
-    for i, (rgb, desc) in enumerate(stream):
-        h, w = np.asarray(rgb).shape[:2]
-        if frame_size is None:
-            frame_size = (int(w), int(h))
-        elif abs((w / h) / (frame_size[0] / frame_size[1]) - 1.0) > ASPECT_TOLERANCE:
-            names_i = names[i] if i < len(names) else f'#{i}'
-            raise MapFormatError(
-                f'frame {names_i} is {w}x{h} but the traverse started with '
-                f'{frame_size[0]}x{frame_size[1]} frames: one map needs one camera geometry')
-        for m in per_method:
-            per_method[m].append(desc[m])
-        if 'cells' in desc:
-            cells.append(desc['cells'])
-        if thumbnails:
-            thumbs.append(make_thumbnail(np.asarray(rgb)))
-        if progress is not None:
-            progress(i + 1)
-    spent = time.perf_counter() - t0
-    n = len(per_method[extractor.config.methods[0]])
-    if n != len(names):
-        raise MapFormatError(f'{n} frames but {len(names)} names')
-    store = TemplateStore(
-        extractor=extractor.config, network=extractor.network_identity(),
-        descriptors={m: np.stack(v) for m, v in per_method.items()}, names=list(names),
-        timestamps=np.full(n, np.nan) if timestamps is None else np.asarray(timestamps, float),
-        positions=positions, position_kind=position_kind, source=source,
-        # a timing would make two builds of the same input differ: not in reproducible ones
-        stats={} if os.environ.get('SOURCE_DATE_EPOCH') else
-        {'extract_ms_mean': 1000.0 * spent / max(n, 1)}, frame_size=frame_size,
-        yaw=None if yaw is None else np.asarray(yaw, float),
-        frame_ids=None if frame_ids is None else [str(f) for f in frame_ids],
-        thumbnails=pack_thumbnails(thumbs) if thumbnails else None,
-        verification=_cells_of(cells, extractor, n, verify_dims))
-    store.validate()
-    return store
-
-
-def _cells_of(cells: list[np.ndarray], extractor, n: int, dims: int | None) -> Cells | None:
-    """The verification data of a traverse from each frame's unit cells (None when the
-    extractor gave none, or not for every frame)."""
-    if n == 0 or len(cells) != n:
-        return None
-    from mpf_ros.core.verify import quantise_rows
-    rows = np.stack(cells)
-    grid = getattr(extractor, 'cells_grid', None)
-    if grid is None:
-        side = int(round(np.sqrt(rows.shape[1])))
-        grid = (side, rows.shape[1] // side)
-    raw = Cells(quantise_rows(rows), grid, extractor.config.verify_block)
-    return raw if dims is None else raw.projected(dims)
 
 
 def header_of(path: Path) -> dict[str, Any]:
