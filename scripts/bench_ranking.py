@@ -87,12 +87,12 @@ def main() -> int:
     for name, loc in variants.items():
         eng = loc.fast
         q = eng.rows.prepare(desc)
-        feats = [c.query_feature(q, desc) for c in eng._ranking.indices]
+        feats = [c.query_feature(q, desc) for c in eng.ranking.indices]
         per = []
         for _ in range(args.rounds * 2):
             flush.sum()
             t0 = time.perf_counter()
-            eng._ranking.scores(feats)
+            eng.ranking.scores(feats)
             per.append(time.perf_counter() - t0)
         alone[name] = float(np.median(per)) * 1e3
     a, b = (np.array(times[n]) for n in names)

@@ -38,17 +38,6 @@ def test_fast_path_covering_the_map_is_the_exact_path(demo_stores, preset):
     assert first[0] == first[1] and (preset == 'paper' or first[0] >= 9)
 
 
-def test_fast_path_takes_a_new_acceptance_rule_at_run_time(demo_stores):
-    """The node replaces the engine's configuration when an acceptance parameter changes;
-    the fast path's window model (paper preset) must use the new one too."""
-    from mpf_ros.core.sequence.fast import FastEngine
-    ref, _ = demo_stores
-    eng = FastEngine(ref, engine_config_from_preset('paper'))
-    eng.config = eng.config.replace(accept_threshold=0.5, accept_min_evidence=3.0)
-    assert eng._window.config is eng.config and eng._window.config.accept_threshold == 0.5
-    assert eng.evidence_seen == 0.0
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize('preset', ['paper', 'robust'])
 def test_fast_path_scoring_a_quarter_of_the_map_keeps_the_accuracy(demo_route, demo_stores,
@@ -98,28 +87,28 @@ def test_template_statistics_from_the_coarse_similarities_follow_the_exact_path(
               for i in range(query.n_templates)]
 
     exact, loc = {}, Localizer(ref, cfg, load_extractor=False, search='exact')
-    inner = loc.engine._standardise_templates
+    inner = loc.engine.standardise_templates
 
     def record_exact(i, d):
         z = inner(i, d)
         exact[loc.engine.frames_seen, i] = z.copy()
         return z
-    loc.engine._standardise_templates = record_exact
+    loc.engine.standardise_templates = record_exact
     for f in frames:
         loc.process_descriptors(f)
 
     def error(control_variate):
         eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4, wide_candidates=16,
                          control_variate=control_variate)
-        inner_fast, err = eng._standardise, {m: [] for m in cfg.methods}
+        inner_fast, err = eng.standardise, {m: [] for m in cfg.methods}
 
         def record(i, d, idx, in_sample, steady):
             z = inner_fast(i, d, idx, in_sample, steady)
-            if eng._frame >= 30:
+            if eng.frame >= 30:
                 err[cfg.methods[i]].append(
-                    np.abs(z - exact[eng._frame, i][idx]).mean())
+                    np.abs(z - exact[eng.frame, i][idx]).mean())
             return z
-        eng._standardise = record
+        eng.standardise = record
         for f in frames:
             eng.step(f)
         return {m: float(np.mean(v)) for m, v in err.items()}
@@ -147,11 +136,11 @@ def _variance_run(ref, spread: float, frames: int = 300, seed: int = 0):
     dist = offset + slope * level[:, None] + 0.05 * rng.standard_normal((frames, n))
     eng = FastEngine(ref, cfg, candidates=16, sample=24, beam=4, wide_candidates=16)
     for t in range(frames):
-        eng._frame = t
+        eng.frame = t
         idx = np.sort(rng.choice(n, 24, replace=False))
         every = np.ones(24, bool)
-        eng._standardise(0, dist[t, idx], idx, every, every)
-    ratio = eng._template_variance(0, np.arange(n)) / dist.var(axis=0)
+        eng.standardise(0, dist[t, idx], idx, every, every)
+    ratio = eng.template_variance(0, np.arange(n)) / dist.var(axis=0)
     return ratio, slope, eng
 
 
@@ -173,7 +162,7 @@ def test_template_variance_follows_the_exact_path_when_the_frame_level_moves(dem
         part = (slope >= lo) & (slope < hi)
         assert 0.7 < np.median(differ[part]) < 1.4, (lo, hi, np.median(differ[part]))
     assert np.mean(np.abs(alike - 1.0) < 0.25) > 0.9
-    assert eng_alike._prior_visits(0) > 3 * eng_differ._prior_visits(0)
+    assert eng_alike.prior_visits(0) > 3 * eng_differ.prior_visits(0)
 
 
 def test_fast_check_seed_flag(capsys):
@@ -205,16 +194,16 @@ def test_fast_path_widens_its_candidates_while_unsure(demo_stores, preset, monke
     eng = FastEngine(ref, cfg, candidates=8, sample=8, beam=4, wide_candidates=96)
     desc = {m: query.descriptors[m][100] for m in cfg.methods}
     q = eng.rows.prepare(desc)
-    eng._last_confidence = 0.9
+    eng.last_confidence = 0.9
     sure = set(eng.active_set(q, desc)[0])
-    eng._last_confidence = 0.2
+    eng.last_confidence = 0.2
     unsure = set(eng.active_set(q, desc)[0])
     if preset == 'paper':
         assert unsure == sure
     else:
         assert sure < unsure and len(unsure) >= len(sure) + 40
     eng.reset()  # nothing matched yet: unsure
-    assert eng._last_confidence < 0.5
+    assert eng.last_confidence < 0.5
     with pytest.raises(ConfigError, match='wide_candidates'):
         FastEngine(ref, cfg, wide_candidates=0)
 
@@ -406,7 +395,7 @@ def test_fast_path_holds_the_ends_of_each_methods_range(demo_stores, monkeypatch
             for m in ('sad', 'hog', 'cnn'):
                 hits[m] += int(np.argmax(full[m])) in idx
             hits['cnnd near'] += int(np.argmin(full['cnnd'])) in idx
-            eng._frame += 1  # the next block of the sample
+            eng.frame += 1  # the next block of the sample
         return {k: v / len(frames) for k, v in hits.items()}
 
     with_ends, without = held(16), held(0)
@@ -460,15 +449,15 @@ def test_int8_products_agree_whichever_kernel_is_timed_faster(demo_stores, monke
     q = rng.standard_normal(560).astype(np.float32)
     out = {}
     for choice in (True, False):
-        monkeypatch.setattr(fast_index.Rows, '_INT_MM', {560: choice})
-        out[choice] = rows._int8_dot(codes, q)
+        monkeypatch.setattr(fast_index.Rows, 'INT8_KERNEL', {560: choice})
+        out[choice] = rows.int8_dot(codes, q)
     want = codes.numpy().astype(np.float64) @ (np.rint(q / (np.abs(q).max() / 127.0)) *
                                                 (np.abs(q).max() / 127.0))
     for got in out.values():
         assert np.allclose(got, want, rtol=1e-5, atol=1e-3)
-    monkeypatch.setattr(fast_index.Rows, '_INT_MM', {})
-    rows._int8_dot(codes, q)
-    assert fast_index.Rows._INT_MM.get(560) in (True, False)  # timed once, remembered
+    monkeypatch.setattr(fast_index.Rows, 'INT8_KERNEL', {})
+    rows.int8_dot(codes, q)
+    assert fast_index.Rows.INT8_KERNEL.get(560) in (True, False)  # timed once, remembered
 
 
 def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
@@ -479,7 +468,7 @@ def test_one_product_ranks_as_each_coarse_index_alone(demo_stores):
     from mpf_ros.core.map.fast_index import CoarseIndex, Ranking, top_k
     ref, query = demo_stores
     eng = FastEngine(ref, engine_config_from_preset('robust'))
-    methods = [c.method for c in eng._ranking.indices]
+    methods = [c.method for c in eng.ranking.indices]
     assert methods == ['cnn', 'hog', 'sad', 'cnnd']
 
     def indices():

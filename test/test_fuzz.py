@@ -76,7 +76,7 @@ def test_decompression_bombs_are_refused_before_decoding():
     with pytest.raises(ImageError, match='400 MP is larger than the 50 MP'):
         compressed_to_rgb(SimpleNamespace(format='png', data=png))
     frame = np.full((60, 80, 3), 120, np.uint8)
-    jpeg = fuzz._jpeg_with_size(cv2.imencode('.jpg', frame)[1].tobytes(), 65000, 65000)
+    jpeg = fuzz.jpeg_with_size(cv2.imencode('.jpg', frame)[1].tobytes(), 65000, 65000)
     with pytest.raises(ImageError, match='larger than'):
         compressed_to_rgb(SimpleNamespace(format='jpeg', data=jpeg))
     big = SimpleNamespace(height=10000, width=10000, encoding='mono8', is_bigendian=0,

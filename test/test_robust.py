@@ -163,7 +163,7 @@ def test_stationary_discount_lowers_confidence_only_while_standing_still():
 
 
 def test_reference_speed_moves_the_step_penalty_centre():
-    from mpf_ros.core.sequence.hmm import viterbi
+    from mpf_ros.core.sequence.hmm import step_costs, viterbi
     rng = np.random.default_rng(11)
     n, tau, v_max = 60, 10, 5
     e = np.log(rng.uniform(0.3, 0.5, (tau, n)))
@@ -173,11 +173,11 @@ def test_reference_speed_moves_the_step_penalty_centre():
     e[np.arange(tau), once] = np.maximum(e[np.arange(tau), once], np.log(0.8))
     one = engine_config_from_preset('robust-window')
     two = engine_config_from_preset('robust-window', reference_speed=2.0)
-    path1, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, one)._step_cost)
-    path2, _ = viterbi(e, v_max, 0.001, step_cost=MPFEngine(n, two)._step_cost)
+    path1, _ = viterbi(e, v_max, 0.001, step_cost=step_costs(one))
+    path2, _ = viterbi(e, v_max, 0.001, step_cost=step_costs(two))
     np.testing.assert_array_equal(path1, once)    # centred on 1: the 2x path pays 0.5 a frame
     np.testing.assert_array_equal(path2, twice)   # centred on 2: it is the free one
-    np.testing.assert_allclose(MPFEngine(n, two)._step_cost,
+    np.testing.assert_allclose(step_costs(two),
                                -0.5 * np.abs(np.arange(v_max + 1) - 2.0))
     with pytest.raises(ValueError, match='reference_speed'):
         engine_config_from_preset('robust-window', reference_speed=0.0)
@@ -247,23 +247,19 @@ def test_window_mode_is_the_best_window_of_the_posterior():
 def test_fast_path_window_mode_counts_the_templates_it_did_not_score():
     """The fast path's window over the active templates (sorted) and, for each template
     of the window outside them, the weight the sample's templates stand for."""
-    from types import SimpleNamespace
-
-    from mpf_ros.core.sequence.fast import FastEngine
-    from mpf_ros.core.decide.confidence import window_mode
+    from mpf_ros.core.decide.confidence import sparse_window_mode, window_mode
     rng = np.random.default_rng(8)
     cfg = engine_config_from_preset('robust')
+    r, t = cfg.confidence_radius, cfg.confidence_temperature
     n = 50
     f = rng.normal(0, 2, n)
-    eng = SimpleNamespace(config=cfg, n=n)
-    eng._rest_weight = lambda z, n_active: FastEngine._rest_weight(eng, z, n_active)
     everything = np.arange(n)
-    pos = FastEngine._window_mode(eng, f, everything, np.zeros(n, bool), 1.0)
-    assert pos == window_mode(f, cfg.confidence_radius, cfg.confidence_temperature)
+    pos = sparse_window_mode(f, everything, np.zeros(n, bool), 1.0, n, r, t)
+    assert pos == window_mode(f, r, t)
     idx = np.sort(rng.choice(n, 20, replace=False))
     pure = np.zeros(20, bool)
     pure[::4] = True
-    pos = FastEngine._window_mode(eng, f[idx], idx, pure, 1.0)
+    pos = sparse_window_mode(f[idx], idx, pure, 1.0, n, r, t)
     z = np.exp((f[idx] - f[idx].max()) / cfg.confidence_temperature)
     dense = np.full(n, z[pure].mean())
     dense[idx] = z

@@ -220,7 +220,7 @@ def test_the_fast_classes_are_entered_only_from_their_neighbours():
     prev[[i for i in range(f.n_states) if sp[i] == 1.0], 10] = 0.0
     f.reset()
     f.step(prev.max(axis=0))
-    f._scores[0][:] = prev
+    f.scores[0][:] = prev
     cur = f.step(np.zeros(50))
     assert cur[:, 15].max() < cur[:, 13].max() - 1.0
 

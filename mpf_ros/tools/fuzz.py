@@ -99,7 +99,7 @@ def _png_bomb(w: int, h: int) -> bytes:
         chunk(b'IDAT', zlib.compress(b'\0' * 4096)) + chunk(b'IEND', b'')
 
 
-def _jpeg_with_size(jpeg: bytes, w: int, h: int) -> bytes:
+def jpeg_with_size(jpeg: bytes, w: int, h: int) -> bytes:
     """``jpeg`` with its frame header rewritten to declare ``w`` x ``h``."""
     buf = bytearray(jpeg)
     i = 2
@@ -257,7 +257,7 @@ def image_cases(frames: list[np.ndarray], n: int, seed: int = 0) -> list[Case]:
             data = _png_bomb(w, h)
             fmt = 'png'
         else:
-            data = _jpeg_with_size(encoded[0][1], min(w, 65535), min(h, 65535))
+            data = jpeg_with_size(encoded[0][1], min(w, 65535), min(h, 65535))
             fmt = 'jpeg'
         return Case('decompression bomb', True, {'format': fmt, 'data': data}, REFUSE)
 

@@ -209,3 +209,39 @@ def discount_stationary(quality: float, path, c: float) -> float:
     if len(path) == 0 or not 0.0 < quality < 1.0:
         return quality
     return float(quality ** evidence_share(path, c))
+
+
+def rest_weight(z_pure: np.ndarray, n_active: int, n: int) -> float:
+    """The fast path's posterior weight of each of the ``n - n_active`` templates outside its
+    active set: the mean of the sampled templates outside the candidates and beam,
+    ``z_pure`` (0 when every template is active)."""
+    if n > n_active and z_pure.size:
+        return float(z_pure.mean())
+    return 0.0
+
+
+def sparse_window_mode(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, evidence: float,
+                       n: int, radius: int, temperature: float) -> int:
+    """``window_mode`` over all ``n`` templates from the scores ``final`` of the sorted
+    active ones ``idx`` (``pure``: those sampled only): the position in ``idx`` of the
+    template whose +-``radius`` window holds the most mass, every template outside the set
+    at ``rest_weight``."""
+    scale = evidence / temperature
+    rest = rest_weight(np.exp((final[pure] - final.max()) * scale), idx.shape[0], n)
+    return window_mode(final, radius, temperature, evidence, idx, n, rest)
+
+
+def sparse_posterior_confidence(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, pos: int,
+                                evidence: float, n: int, radius: int,
+                                temperature: float) -> float:
+    """``posterior_confidence`` over all ``n`` templates of the match at position ``pos`` of
+    the active set ``idx``: the active templates exactly, the others as the sampled
+    templates outside the candidates and beam (``pure``) stand for them."""
+    z = np.exp((final - final[pos]) * (evidence / temperature))
+    match = int(idx[pos])
+    near = (idx >= match - radius) & (idx <= match + radius)
+    rest = rest_weight(z[pure], idx.shape[0], n)
+    total = float(z.sum()) + (n - idx.shape[0]) * rest
+    if not np.isfinite(total) or total <= 0.0:
+        return 0.0
+    return float(min(1.0, z[near].sum() / total))

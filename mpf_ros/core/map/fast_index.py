@@ -173,9 +173,9 @@ class Rows:
     # than float blocks where the CPU has AVX-512 VNNI and 7x slower where it has only AVX2
     # (measured: 19.6 against 2.7 ms for 900 x 6156 on a 2-core AMD EPYC VM), so each width
     # is timed once on the first rows it meets and the faster kernel kept
-    _INT_MM: dict[int, bool] = {}
+    INT8_KERNEL: dict[int, bool] = {}
 
-    def _int8_dot(self, rows, qf: np.ndarray) -> np.ndarray:
+    def int8_dot(self, rows, qf: np.ndarray) -> np.ndarray:
         """``rows (n, D) int8 @ qf (D,) float`` as float32. The query is quantised to int8
         too (one scale) and multiplied either with torch's int8 matrix product
         (``_int_mm``) or as float blocks of rows that stay in cache, whichever ``_kernel``
@@ -210,14 +210,14 @@ class Rows:
         """Whether ``_int_mm`` is the faster kernel for rows of this width (timed once per
         width, best of three each, on the rows at hand; False where it does not run)."""
         width = int(rows.shape[1])
-        known = Rows._INT_MM.get(width)
+        known = Rows.INT8_KERNEL.get(width)
         if known is not None:
             return known
         import time
         try:
             self._int_mm(rows, q8)
         except (RuntimeError, AttributeError):
-            Rows._INT_MM[width] = False
+            Rows.INT8_KERNEL[width] = False
             return False
         best = {}
         for name, fn in (('mm', self._int_mm), ('blocks', self._float_blocks)):
@@ -227,8 +227,8 @@ class Rows:
                 fn(rows, q8)
                 times.append(time.perf_counter() - t0)
             best[name] = min(times)
-        Rows._INT_MM[width] = best['mm'] < best['blocks']
-        return Rows._INT_MM[width]
+        Rows.INT8_KERNEL[width] = best['mm'] < best['blocks']
+        return Rows.INT8_KERNEL[width]
 
     def distances(self, q: dict, idx: np.ndarray) -> dict[str, np.ndarray]:
         out = {}
@@ -257,12 +257,12 @@ class Rows:
                            torch.mv(odd, torch.from_numpy(qo))).numpy() * self._hog_scale[idx]
                 else:
                     rows = torch.index_select(self._hog_t, 0, torch.from_numpy(idx))
-                    cos = self._int8_dot(rows, q['hog']) * self._hog_scale[idx]
+                    cos = self.int8_dot(rows, q['hog']) * self._hog_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnn':
                 # torch, not NumPy's BLAS: a second thread pool would slow the CNN forward
                 rows = torch_from(self._cnn_codes[idx])
-                cos = self._int8_dot(rows, q['cnn']) * self._cnn_scale[idx]
+                cos = self.int8_dot(rows, q['cnn']) * self._cnn_scale[idx]
                 out[m] = 1.0 - cos.astype(np.float64)
             elif m == 'cnnd':
                 cells = self._cnnd_cells[idx].astype(np.int32) + self._cnnd_offsets
@@ -561,3 +561,20 @@ def top_rows(table, k: int, largest: bool = True) -> np.ndarray:
 def torch_from(a: np.ndarray):
     import torch
     return torch.from_numpy(np.ascontiguousarray(a))
+
+
+def state_part(state: dict | None, prefix: str) -> dict | None:
+    """The arrays of ``state`` under ``prefix`` (prefix removed), ``None`` without state."""
+    if state is None:
+        return None
+    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
+
+
+def members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``np.isin(idx, values)`` for a sorted, duplicate-free ``idx``: one binary search per
+    value instead of a sort of both (the active set is rebuilt every frame)."""
+    mask = np.zeros(idx.shape[0], bool)
+    if idx.shape[0] and values.shape[0]:
+        pos = np.minimum(np.searchsorted(idx, values), idx.shape[0] - 1)
+        mask[pos[idx[pos] == values]] = True
+    return mask

@@ -19,7 +19,7 @@ from mpf_ros.core.decide.confidence import (continues, discounted, hindsight_evi
                                           sequence_quality, window_mode)
 from mpf_ros.core.sequence.hmm import (SpeedFilter, column_quality, local_contrast,
                                        normalise_observation, normalise_robust, ratio_at,
-                                       viterbi)
+                                       step_costs, viterbi)
 from mpf_ros.core.describe.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.describe.hog import HOGMatcher
 from mpf_ros.core.describe.sad import SADMatcher
@@ -161,9 +161,7 @@ class MPFEngine:
         self._keep = np.zeros((config.s_max, len(self.methods)))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._col_quality = np.ones(config.s_max)
-        # beyond the paper: a log cost of -step_penalty * |d - v_ref| per in-window step d
-        self._step_cost = None if config.step_penalty == 0 else \
-            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self._step_cost = step_costs(config)
         self._hindsight = new_hindsight(config)
         self._filter = None
         if config.motion_model == 'speed':
@@ -215,7 +213,7 @@ class MPFEngine:
             if d.shape != (self.n,):
                 raise ValueError(f'{m}: expected {self.n} distances, got shape {d.shape}')
             if cfg.template_standardise:
-                d = self._standardise_templates(i, d)
+                d = self.standardise_templates(i, d)
             if cfg.contrast_window:
                 d = local_contrast(d, cfg.contrast_window)
             if cfg.normalisation == 'robust':
@@ -229,7 +227,7 @@ class MPFEngine:
             emission = keep @ np.log(obs)
         return emission, keep
 
-    def _standardise_templates(self, i: int, d: np.ndarray) -> np.ndarray:
+    def standardise_templates(self, i: int, d: np.ndarray) -> np.ndarray:
         """Z-score each template's distance with its running mean and std over the query
         frames so far (current included): a template close to everything (a blank frame, a
         generic view) stops attracting matches. 0 where the std is still 0."""

@@ -1,59 +1,14 @@
 """The fast path for large maps: exact scores over a small set of templates per frame.
 
-The exact path computes every method's distance to all N templates for every frame, and runs
-the sequence model over all N. At 100 000 templates that is 600 MB of descriptors read per
-frame. The fast path reads a few hundred templates' descriptors instead:
-
-1. **Which templates** (``active`` set, sorted template indices), the union of
-   * the ``candidates`` templates closest to the frame in coarse indices, one per
-     descriptor (CNN, HOG, SAD: each projected on its first ``coarse_dims`` principal
-     components, fitted on the map) and one for their sum, a share each
-     (``wide_candidates`` of them while the velocity-state filter is unsure: the previous
-     frame's confidence below ``WIDEN_BELOW``); every index (CNN-D's too, below) is ranked in
-     one int8 product a frame (``Ranking``);
-   * the places the sequence model already follows: the successors ``k .. k + v_max`` of
-     the ``beam`` best templates of the previous frame (where the robot can be now);
-   * a random ``sample`` of the map, a new block of a fixed random order every frame (so
-     every template is visited every N / sample frames): the statistics over all N
-     templates that the exact path takes from every template (each method's range for the
-     observation, the frame's mean and variance for template standardisation, the rival
-     mass in the confidence) are estimated from it;
-   * with eq. 2's min-max normalisation (both presets; ``normalisation='robust'`` scales by
-     the sample's quantile and needs no maximum), the ends of each method's range over all N
-     (eq. 2 scales by the maximum, and the minimum is each method's own best): the ``EXTREMES`` templates each coarse index puts
-     farthest from this frame, and CNN-D's nearest and farthest by its own coarse index
-     (CNN-D's distance is linear in a template's one-hot cells, so a low-rank product ranks
-     it); the ``FAR`` templates farthest from the last frame per method (the farthest
-     templates stay the farthest); and the ``HUBS`` templates closest to every query on
-     average (``FastEngine._note_hubs``). With the paper's floor at half of each range, a
-     maximum estimated from a few hundred templates moves the floor across much of the
-     map (Nordland: SAD's, the CNN's and CNN-D's maximum over the set was more than 1 % of
-     the range short in 31 %, 52 % and 42 % of the frames without the ends, 2 %, 6 % and
-     23 % with them).
-2. **Exact distances** of every method to the active templates only (rows gathered from the
-   memory-mapped map; HOG from an int8 copy in memory, 6 KB a template).
-3. **The same observation, fusion and sequence model** over the active set: the velocity-state
-   filter (``motion_model='speed'``, the robust preset) runs on the active states only; a
-   state outside them is worth the jump from the best state, which is what the exact
-   filter gives a template no path leads to. The paper's window model (``'window'``) gets
-   the full emission column with every template outside the active set at the floor
-   ``log eps`` per method (the value the paper's ``O_thresh`` gives every template below half
-   of the range), so its Viterbi, dynamic start and quality run as on the exact path.
-
-Template standardisation needs each template's mean and variance over all query frames, but a
-template is scored only in some frames. Its statistics are taken from the frames it was scored
-in for reasons that do not depend on the frame (the sample's visits, and every frame while it
-is a hub: a template close to every query), as offsets from those frames' statistics over the
-map; not from the frames where it was a candidate, which would bias them towards the frames
-where it looked like the query (and make the right template look ordinary exactly where it
-should stand out). Its mean is corrected with its coarse similarity, which the ranking gives
-for every template every frame (a control variate: the part of the distance that the coarse
-similarity predicts is averaged over all frames, only the rest over the visits).
-``FastEngine._standardise`` has the formulas.
-
-Everything else (normalisation, fusion rules, confidence, quality, acceptance) is the exact
-path's, computed over the active set. docs/algorithm.md (the map) says when it is used and
-what it costs in accuracy.
+Per frame: (1) an active set of templates, the union of the coarse indices' candidates
+(``core/map/fast_index.py``), the successors of the sequence model's live states, a random
+sample of the map (the statistics over all N are estimated from it) and the ends of each
+method's range; (2) exact distances to the active templates only; (3) the exact path's
+observation, fusion and sequence model over them (``core/sequence/sparse.py``), the
+templates outside the set standing in at what the exact path would give them. Template
+standardisation takes each template's statistics from the frames it was sampled in, not the
+frames it was a candidate in (``FastEngine.standardise``). docs/algorithm.md (the map) has
+the whole method, when it is used and what it costs in accuracy.
 """
 
 from __future__ import annotations
@@ -68,10 +23,11 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.errors import ConfigError
 from mpf_ros.core.map.fast_index import (COARSE_DIMS, HOG_INT8_BUDGET, CoarseIndex, Ranking,
-                                         Rows, top_k, top_rows, torch_from)
+                                         Rows, members, state_part, top_k, top_rows,
+                                         torch_from)
 from mpf_ros.core.sequence import motion
 from mpf_ros.core.decide.confidence import (discounted, hindsight_evidence, new_hindsight,
-                                          window_mode)
+                                          sparse_posterior_confidence, sparse_window_mode)
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, localized_result
 from mpf_ros.core.sequence.fusion import RULES
 from mpf_ros.core.sequence.hmm import max_outside_among
@@ -98,7 +54,7 @@ EXTREMES = 16
 #: ``search='auto'`` uses the fast path from this many templates on (below it the exact path
 #: is fast enough: 25 ms matching at N = 20 000 on the development VM).
 AUTO_FROM = 30000
-#: Cap on the pooled variance's worth as a template's prior (``FastEngine._prior_visits``):
+#: Cap on the pooled variance's worth as a template's prior (``FastEngine.prior_visits``):
 #: templates whose variances are all alike would otherwise borrow without bound.
 MAX_PRIOR_VISITS = 1e4
 
@@ -146,7 +102,7 @@ class FastEngine:
             if config.motion_model == 'speed' else self.candidates
         t0 = time.perf_counter()
         state, key = self._cached_state(store, cache_dir, coarse_dims)
-        self.rows = Rows(store, self.methods, state=_part(state, 'rows.'))
+        self.rows = Rows(store, self.methods, state=state_part(state, 'rows.'))
         # one coarse index per descriptor the methods use (CNN-D shares the CNN's): each
         # method's own nearest templates are in the set, as its own best template is what
         # the fusion rule and the observation's range are taken from
@@ -155,7 +111,7 @@ class FastEngine:
         build = key is not None and state is None  # fitted here and cached afterwards
 
         def index(m: str) -> CoarseIndex:
-            part = _part(state, f'coarse.{m}.')
+            part = state_part(state, f'coarse.{m}.')
             if part is not None and not {'mean', 'axes', 'codes', 'scale'} <= set(part):
                 part = None  # an incomplete cached part: fitted again
             return CoarseIndex(store, self.rows, m, coarse_dims, state=part, keep_state=build)
@@ -180,7 +136,7 @@ class FastEngine:
         _log.info('fast path index: %s', self.cache_status)
         # every coarse index ranked in one product a frame (CNN-D's last)
         ranked = self.coarse + ([self.cnnd_index] if self.cnnd_index else [])
-        self._ranking = Ranking(ranked, bool(one_product)) if ranked else None
+        self.ranking = Ranking(ranked, bool(one_product)) if ranked else None
         self._table = None  # the rankings' (k + 1, N) buffer (active_set)
         for m in store.descriptors:  # the passes above read the whole map once
             store.stored(m).release()
@@ -190,25 +146,25 @@ class FastEngine:
         self.sample = np.sort(self._perm[:self._sample_size])
         m = len(self.methods)
         self._view = motion.for_store(store, config)
-        self._window = None
+        self.window = None
         if config.motion_model == 'speed':
             self._filter = SparseFilter(n, config)
         else:
             self._filter = None
-            self._window = SparseWindow(n, config)
+            self.window = SparseWindow(n, config)
         self._keep = np.zeros((config.s_max, m))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
         self._ts = config.template_standardise
         if self._ts:
             # per method and template: over the frames it was sampled in, the sums of
-            # d - mu_f, d and d^2, and their count (see _standardise)
+            # d - mu_f, d and d^2, and their count (see standardise)
             self._sums = np.zeros((4, m, n))
         self.reset()
         self.last_active = 0
 
     def reset(self) -> None:
-        self._frame = -1
+        self.frame = -1
         self._count = 0
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         self.confidence_evidence = 1.0  # as MPFEngine.confidence_evidence
@@ -220,13 +176,13 @@ class FastEngine:
         self._far = np.empty(0, np.int64)
         self._hubs = np.empty(0, np.int64)
         self._coarse_now = {}
-        self._last_confidence = 0.0
+        self.last_confidence = 0.0
         self._hub_sum = np.zeros(self.n)
         self._hub_count = np.zeros(self.n)
         if self._filter is not None:
             self._filter.reset()
-        if self._window is not None:
-            self._window.reset()
+        if self.window is not None:
+            self.window.reset()
         if self._view is not None:
             self._view.reset()
         if self._ts:
@@ -239,7 +195,7 @@ class FastEngine:
             self._tau = np.zeros((len(self.methods), 2))
             # per method: sums over all frames of each template's coarse similarity, and over
             # its visits of that minus the frame's mean (rows 0, 1); the sums of the frame
-            # means and of the regression's cross products (``_standardise``)
+            # means and of the regression's cross products (``standardise``)
             self._cv = np.zeros((len(self.methods), 2, self.n))
             self._cvt = np.zeros((len(self.methods), 3))
 
@@ -262,23 +218,12 @@ class FastEngine:
 
     @property
     def frames_seen(self) -> int:
-        return self._frame + 1
+        return self.frame + 1
 
     @property
     def evidence_seen(self) -> float:
         """Frames of evidence since the reset (``MPFEngine.evidence_seen``)."""
-        return self._window.evidence_seen if self._window is not None else self._evidence_seen
-
-    @property
-    def config(self) -> EngineConfig:
-        return self._config
-
-    @config.setter
-    def config(self, value: EngineConfig) -> None:
-        # the node changes the acceptance at run time: the sparse window model reads it too
-        self._config = value
-        if getattr(self, '_window', None) is not None:
-            self._window.config = value
+        return self.window.evidence_seen if self.window is not None else self._evidence_seen
 
     # -- which templates -------------------------------------------------------------------
     def active_set(self, q, desc) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -287,14 +232,14 @@ class FastEngine:
         # each method's own nearest templates, and the nearest by all of them together (the
         # sum of the methods' standardised similarities: what the fused emission rewards)
         # more of them while the filter is unsure (WIDE_CANDIDATES)
-        wanted = self.candidates if self._last_confidence >= WIDEN_BELOW else \
+        wanted = self.candidates if self.last_confidence >= WIDEN_BELOW else \
             self.wide_candidates
         per = max(1, wanted // (len(self.coarse) + 1))
-        everything = [] if self._ranking is None else self._ranking.scores(
-            [c.query_feature(q, desc) for c in self._ranking.indices])
+        everything = [] if self.ranking is None else self.ranking.scores(
+            [c.query_feature(q, desc) for c in self.ranking.indices])
         scores = everything[:len(self.coarse)]
         # kept for template standardisation: a template's coarse similarity is known every
-        # frame, its exact distance only in the frames it is scored in (``_standardise``)
+        # frame, its exact distance only in the frames it is scored in (``standardise``)
         self._coarse_now = {c.method: x for c, x in zip(self.coarse, scores)}
         scores = [x for x in scores if x is not None]
         # the ends of each method's range over all N (eq. 2's maximum, and CNN-D's minimum):
@@ -330,21 +275,21 @@ class FastEngine:
         # the sample walks through a fixed random order of the map, a new block every frame:
         # an unbiased sample each frame, and every template visited every N / sample frames
         s, n = self._sample_size, self.n
-        start = ((self._frame + 1) * s) % n
+        start = ((self.frame + 1) * s) % n
         block = self._perm[start:start + s]
         if block.shape[0] < s:
             block = np.concatenate([block, self._perm[:s - block.shape[0]]])
         self.sample = np.sort(block)
         others = np.concatenate([top, self._tracked, self._far, self._hubs] + ends)
         idx = np.unique(np.concatenate([self.sample, others]))
-        in_sample = _members(idx, self.sample)
-        pure = in_sample & ~_members(idx, others)
+        in_sample = members(idx, self.sample)
+        pure = in_sample & ~members(idx, others)
         return idx, in_sample, pure
 
     # -- observation -----------------------------------------------------------------------
-    def _standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray,
+    def standardise(self, i: int, d: np.ndarray, idx: np.ndarray, in_sample: np.ndarray,
                      steady: np.ndarray):
-        """Template standardisation (``MPFEngine._standardise_templates``) from the frames a
+        """Template standardisation (``MPFEngine.standardise_templates``) from the frames a
         template was in the *sample* (not the frames it was a candidate in: those are the
         frames where it looked like the query, a biased view of its statistics).
 
@@ -354,7 +299,7 @@ class FastEngine:
         residual is 0). Its variance over the frames is its visits' own variance, shrunk
         towards the pooled variance of all templates' visits by a prior whose worth in
         visits is estimated from how much the templates' variances differ
-        (``_template_variance``, ``_prior_visits``; no shrinking when every template is
+        (``template_variance``, ``prior_visits``; no shrinking when every template is
         sampled every frame: then both are the exact ones). Not ``E_all[mu^2] +
         E_vis[d^2 - mu^2] - mean^2``: that holds the frame means' variance over all frames
         against the template's covariance with them over its few visits, which cancel for
@@ -371,7 +316,7 @@ class FastEngine:
         term exact, the second shrunk by the prior as before. Exact again when every template
         is sampled every frame. The variance has no control variate (one on ``c^2`` was
         measured and made the fast path worse)."""
-        t = self._frame + 1
+        t = self.frame + 1
         ds = d[in_sample]
         mu, var = float(ds.mean()), float(ds.var())
         self._t1[i] += mu
@@ -419,29 +364,29 @@ class FastEngine:
         else:
             mean_c = mean
         self._note_spread(i, idx[in_sample])
-        m2 = t * self._template_variance(i, idx)
+        m2 = t * self.template_variance(i, idx)
         w0 = self.config.template_prior
         mean_eff = (t * mean_c + w0 * mu) / (t + w0)
         var_eff = (m2 + w0 * var) / (t + w0)
         std = np.sqrt(var_eff)
         return np.where(std > 1e-12, (d - mean_eff) / np.where(std > 1e-12, std, 1.0), 0.0)
 
-    def _template_variance(self, i: int, idx: np.ndarray) -> np.ndarray:
+    def template_variance(self, i: int, idx: np.ndarray) -> np.ndarray:
         """Each template's variance over the frames (method ``i``, templates ``idx``): its
-        visits' own, with a prior worth ``_prior_visits`` visits (times ``1 - sample / N``:
+        visits' own, with a prior worth ``prior_visits`` visits (times ``1 - sample / N``:
         none when every template is sampled every frame, exact) of the pooled variance of
         all templates' visits (before any template has two visits: the frames' variance
         over the map)."""
         s = self._sums[:, i]
         n_vis = s[2, idx]
         pool, df = self._pool[i]
-        pooled = pool / df if df > 0 else self._t3[i] / (self._frame + 1)
-        w = self._prior_visits(i) * (1.0 - self._sample_size / self.n)
+        pooled = pool / df if df > 0 else self._t3[i] / (self.frame + 1)
+        w = self.prior_visits(i) * (1.0 - self._sample_size / self.n)
         weight = n_vis + w
         return np.where(weight > 0, (_squared_deviations(s[:, idx]) + w * pooled)
                         / np.where(weight > 0, weight, 1.0), pooled)
 
-    def _prior_visits(self, i: int) -> float:
+    def prior_visits(self, i: int) -> float:
         """The worth, in visits, of the pooled variance as a prior for one template's
         (empirical Bayes, as for moderated variances): ``2 / tau^2``, with ``tau^2`` the
         spread of the log variances across templates beyond what their visits' sampling
@@ -454,7 +399,7 @@ class FastEngine:
         return float(min(MAX_PRIOR_VISITS, 2.0 / max(total / frames, 2.0 / MAX_PRIOR_VISITS)))
 
     def _note_spread(self, i: int, sample: np.ndarray) -> None:
-        """Add this frame's estimate of ``tau^2`` for method ``i`` (``_prior_visits``) from
+        """Add this frame's estimate of ``tau^2`` for method ``i`` (``prior_visits``) from
         the sampled templates with at least 3 visits: the variance of their log visit
         variances minus the mean sampling variance of a log chi-square variance with
         ``n - 1`` degrees of freedom (``trigamma((n - 1) / 2)``). Needs 10 such templates."""
@@ -503,11 +448,11 @@ class FastEngine:
         q = self.rows.prepare(desc)
         idx, in_sample, pure = self.active_set(q, desc)
         self.last_active = int(idx.shape[0])
-        self._frame += 1
+        self.frame += 1
         dist = self.rows.distances(q, idx)
         # templates scored for reasons that do not depend on this frame (the sample, the
         # hubs chosen before it): their distances are fair samples of their statistics
-        steady = in_sample | _members(idx, self._hubs)
+        steady = in_sample | members(idx, self._hubs)
         obs = np.empty((len(self.methods), idx.shape[0]))
         far = []
         closeness = np.zeros(int(in_sample.sum()))
@@ -516,7 +461,7 @@ class FastEngine:
             ds = d[in_sample]
             closeness += (ds.mean() - ds) / (ds.std() + 1e-12)
             if self._ts:
-                d = self._standardise(i, d, idx, in_sample, steady)
+                d = self.standardise(i, d, idx, in_sample, steady)
             obs[i] = self._normalise(d, in_sample)
             x = min(FAR, d.shape[0])
             far.append(idx[np.argpartition(-d, x - 1)[:x]])
@@ -532,17 +477,17 @@ class FastEngine:
             emission = keep @ np.log(obs)
             floor = float(keep.sum()) * math.log(cfg.eps)
         self._note_hubs(idx[in_sample], closeness)
-        if self._window is not None:
+        if self.window is not None:
             # a template outside the active set: a typical template of this frame (the
             # median emission of the sample's templates outside the candidates and beam)
             typical = emission[pure] if pure.any() else emission[in_sample]
             col = SparseColumn(idx, emission, float(np.median(typical)) if typical.size
                                else floor, self.n)
-            result = self._window.push(col, keep)
-            self.confidence_evidence = self._window.confidence_evidence
-            self._track_from(self._window.final if result.localized else col)
+            result = self.window.push(col, keep)
+            self.confidence_evidence = self.window.confidence_evidence
+            self._track_from(self.window.final if result.localized else col)
             return result
-        slot = self._frame % cfg.s_max
+        slot = self.frame % cfg.s_max
         self._keep[slot] = keep
         weight = motion.evidence_weight(view_change) if cfg.view_evidence else 1.0
         self._evidence_seen += weight
@@ -559,10 +504,10 @@ class FastEngine:
         self._track(idx, final)
         if self._count < cfg.s_min:
             self._previous = None
-            return MatchResult(frame=self._frame, status=NOT_LOCALIZED)
+            return MatchResult(frame=self.frame, status=NOT_LOCALIZED)
         pos = int(np.argmax(final))
         path, speeds = self._filter.backtrack(pos, self._count)
-        order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
+        order = [(self.frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         if cfg.match_by_window(float(speeds[-1]), view_change):
             _, evidence = discounted(cfg, path, 1.0, self._weights[order], float(speeds[-1]))
             best = self._window_mode(final, idx, pure, evidence)
@@ -575,47 +520,25 @@ class FastEngine:
         quality, evidence = discounted(cfg, path, quality, self._weights[order],
                                        float(speeds[-1]))
         conf_evidence, rate = hindsight_evidence(
-            self._hindsight, self._frame, match, path, evidence,
+            self._hindsight, self.frame, match, path, evidence,
             cfg.past_gate(self._evidence_seen))
         self.confidence_evidence = conf_evidence
-        confidence = self._last_confidence = self._confidence(final, idx, pure, pos,
+        confidence = self.last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
         previous, self._previous = self._previous, match
-        return localized_result(cfg, self._frame, match, quality, confidence, path,
+        return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
                                 revision_rate=rate)
 
-    def _rest_weight(self, z_pure: np.ndarray, n_active: int) -> float:
-        """The posterior weight of each template outside the active set (of ``n_active``):
-        the mean of the sample's templates outside the candidates and beam, ``z_pure`` (0
-        when every template is active)."""
-        if self.n > n_active and z_pure.size:
-            return float(z_pure.mean())
-        return 0.0
-
     def _window_mode(self, final, idx, pure, evidence) -> int:
-        """``confidence.window_mode`` over all N, among the active templates (sorted ``idx``): the
-        position in ``idx`` of the template whose +-R window holds the most mass, the
-        templates outside the active set at ``_rest_weight`` each."""
         cfg = self.config
-        scale = evidence / cfg.confidence_temperature
-        rest = self._rest_weight(np.exp((final[pure] - final.max()) * scale), idx.shape[0])
-        return window_mode(final, cfg.confidence_radius, cfg.confidence_temperature,
-                           evidence, idx, self.n, rest)
+        return sparse_window_mode(final, idx, pure, evidence, self.n, cfg.confidence_radius,
+                                  cfg.confidence_temperature)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
-        """``confidence.posterior_confidence`` over all N: the active templates exactly, the
-        others as the sample's templates outside the candidates and beam stand for them."""
         cfg = self.config
-        z = np.exp((final - final[pos]) * (evidence / cfg.confidence_temperature))
-        match = int(idx[pos])
-        r = cfg.confidence_radius
-        near = (idx >= match - r) & (idx <= match + r)
-        rest = self._rest_weight(z[pure], idx.shape[0])
-        total = float(z.sum()) + (self.n - idx.shape[0]) * rest
-        if not np.isfinite(total) or total <= 0.0:
-            return 0.0
-        return float(min(1.0, z[near].sum() / total))
+        return sparse_posterior_confidence(final, idx, pure, pos, evidence, self.n,
+                                           cfg.confidence_radius, cfg.confidence_temperature)
 
     def _note_hubs(self, idx: np.ndarray, closeness: np.ndarray) -> None:
         """Hubs: templates that are closer than the map's average to every query (a generic
@@ -630,7 +553,7 @@ class FastEngine:
         every ``HUB_EVERY`` frames (an O(N) pass)."""
         self._hub_sum[idx] += closeness
         self._hub_count[idx] += 1.0
-        if self._frame % HUB_EVERY == 0:
+        if self.frame % HUB_EVERY == 0:
             excess = self._hub_sum / (self._hub_count + 4.0)
             h = min(HUBS, self.n)
             top = np.argpartition(-excess, h - 1)[:h] if h < self.n else np.arange(self.n)
@@ -664,23 +587,6 @@ def _squared_deviations(s: np.ndarray) -> np.ndarray:
     """Sum of squared deviations from their mean of each template's visits, from its rows
     of ``FastEngine._sums`` (sum, count, sum of squares in rows 1-3); 0 without visits."""
     return np.maximum(s[3] - s[1] * s[1] / np.maximum(s[2], 1.0), 0.0)
-
-
-def _part(state: dict | None, prefix: str) -> dict | None:
-    """The arrays of ``state`` under ``prefix`` (prefix removed), ``None`` without state."""
-    if state is None:
-        return None
-    return {k[len(prefix):]: v for k, v in state.items() if k.startswith(prefix)}
-
-
-def _members(idx: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """``np.isin(idx, values)`` for a sorted, duplicate-free ``idx``: one binary search per
-    value instead of a sort of both (the active set is rebuilt every frame)."""
-    mask = np.zeros(idx.shape[0], bool)
-    if idx.shape[0] and values.shape[0]:
-        pos = np.minimum(np.searchsorted(idx, values), idx.shape[0] - 1)
-        mask[pos[idx[pos] == values]] = True
-    return mask
 
 
 def resolve_search(search: str, n_templates: int, config: EngineConfig) -> str:

@@ -100,6 +100,14 @@ def ratio_at(e: np.ndarray, k: int, r_window: int) -> float:
     return float(e[k] / outside)
 
 
+def step_costs(config) -> np.ndarray | None:
+    """The window model's log cost of each in-window step ``d = 0 .. v_max`` (beyond the
+    paper): ``-step_penalty * |d - reference_speed|``; None without a step penalty."""
+    if config.step_penalty == 0:
+        return None
+    return -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+
+
 def viterbi_step(prev: np.ndarray, v_max: int, log_eps: float,
                  out: tuple[np.ndarray, np.ndarray] | None = None
                  ) -> tuple[np.ndarray, np.ndarray]:
@@ -479,7 +487,7 @@ class SpeedFilter:
     def reset(self) -> None:
         self.t = -1
         h, s = self.history, len(self.states)
-        self._scores = np.empty((h, s, self.n))
+        self.scores = np.empty((h, s, self.n))
         self._jump = np.zeros((h, 2), dtype=np.int64)  # argmax (state, template) per frame
         self._stay = np.zeros(h)  # the stay cost of each frame's step (backtracking)
         self._kept = np.empty((s, self.n))
@@ -503,12 +511,12 @@ class SpeedFilter:
         self.t += 1
         h = self.history
         self._stay[self.t % h] = stay_cost
-        cur = self._scores[self.t % h]
+        cur = self.scores[self.t % h]
         if self.t == 0:
             np.subtract(emission[None, :], self.start_cost[:, None], out=cur)
             self._note_best(cur)
             return cur
-        prev = self._scores[(self.t - 1) % h]
+        prev = self.scores[(self.t - 1) % h]
         kept = self.entered(prev, out=self._kept, stay_cost=stay_cost)
         for i, (_, step, _) in enumerate(self.states):
             shifted_max(cur[i], kept[i], step, self._jitter_steps[i], -self.jitter_cost,
@@ -525,7 +533,7 @@ class SpeedFilter:
 
     def final(self) -> np.ndarray:
         """Best score of each template over the speed states at the newest frame ``(N,)``."""
-        return self._scores[self.t % self.history].max(axis=0)
+        return self.scores[self.t % self.history].max(axis=0)
 
     def backtrack(self, match: int, length: int) -> tuple[np.ndarray, np.ndarray]:
         """``(path, speed)`` over the last ``length`` frames (oldest first) ending at template
@@ -534,12 +542,12 @@ class SpeedFilter:
         length = max(1, min(length, self.t + 1, h))
         path = np.empty(length, dtype=np.int64)
         state = np.empty(length, dtype=np.int64)
-        cur = self._scores[self.t % h]
+        cur = self.scores[self.t % h]
         path[-1], state[-1] = match, int(np.argmax(cur[:, match]))
         mu = self.change_cost
         for back in range(1, length):
             i = length - back
-            prev = self._scores[(self.t - back) % h]
+            prev = self.scores[(self.t - back) % h]
             k, s = int(path[i]), int(state[i])
             best_v, best = -np.inf, (k, s)
             p = self.states[s][2]

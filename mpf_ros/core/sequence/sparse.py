@@ -10,7 +10,7 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.decide.confidence import discounted, hindsight_evidence, new_hindsight
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, MPFEngine, localized_result
-from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame
+from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame, step_costs
 
 class SparseFilter:
     """``hmm.SpeedFilter`` over the active templates of each frame only (see module doc)."""
@@ -270,8 +270,7 @@ class SparseWindow:
 
     def __init__(self, n: int, config: EngineConfig) -> None:
         self.n, self.config = n, config
-        self._step_cost = None if config.step_penalty == 0 else \
-            -config.step_penalty * np.abs(np.arange(config.v_max + 1) - config.reference_speed)
+        self._step_cost = step_costs(config)
         self._hindsight = new_hindsight(config)
         self.reset()
 
