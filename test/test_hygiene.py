@@ -96,5 +96,37 @@ def test_the_circle_finder_finds_a_circle_and_only_one():
 
 def test_no_two_modules_of_the_package_import_each_other_in_a_circle():
     graph = package_imports()
-    assert 'mpf_ros.core.sequence.engine' in graph and 'mpf_ros.core.sequence.hmm' in graph['mpf_ros.core.sequence.engine']
+    assert 'mpf_ros.core.sequence.hmm' in graph['mpf_ros.core.sequence.engine']
     assert cycles(graph) == []
+
+
+#: "No source file over about 600 lines": the longest today is 617 (the node).
+MAX_LINES = 650
+
+
+def test_no_source_file_is_over_about_600_lines():
+    root = Path(__file__).resolve().parents[1]
+    files = sorted((root / 'mpf_ros').rglob('*.py')) + sorted((root / 'experiments').glob('*.py'))
+    assert len(files) > 50
+    long = {str(f.relative_to(root)): n for f in files
+            if (n := len(f.read_text().splitlines())) > MAX_LINES}
+    assert long == {}
+
+
+ROS_MODULES = ('rclpy', 'rosbags', 'sensor_msgs', 'geometry_msgs', 'std_msgs', 'mpf_ros_msgs',
+               'builtin_interfaces', 'launch', 'ament_index_python', 'mpf_ros.ros', 'mpf_ros.bags')
+
+
+def test_the_core_imports_no_ros():
+    core = sorted((PACKAGE / 'core').rglob('*.py'))
+    assert len(core) > 20
+    found = {}
+    for path in core:
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = [node.module or ''] if isinstance(node, ast.ImportFrom) else \
+                [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            bad = [n for n in names if n.split('.')[0] in ROS_MODULES or n.startswith(
+                ('mpf_ros.ros', 'mpf_ros.bags'))]
+            if bad:
+                found.setdefault(path.name, []).extend(bad)
+    assert found == {}

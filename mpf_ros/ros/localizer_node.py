@@ -32,10 +32,9 @@ from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image, NavSatFix
 
 from mpf_ros.core.errors import MPFError
-from mpf_ros.core.map import poses as pose_model
-from mpf_ros.core.describe.debug_view import compose, decode_thumbnail
 from mpf_ros.core.localizer import Localizer
 from mpf_ros.core.map.store import TemplateStore
+from mpf_ros.ros.outputs import debug_image, pose_message, pose_outputs
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
 from mpf_ros.core.map.fast_cache import default_dir
 from mpf_ros.ros.params import (BY_NAME, INITIALPOSE_PERIOD, PARAMS, REMOVED, compressed,
@@ -217,52 +216,17 @@ class LocalizerNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _prepare_poses(self, store: TemplateStore, values: dict) -> dict | None:
-        """Per-template spacing and heading spread for /mpf/pose, or None when the map has no
-        x, y positions (then /mpf/pose is off, with the reason logged; an explicit
-        initialpose_topic on such a map fails configure)."""
-        if not store.has_poses:
-            what = {'latlon': 'lat/lon positions (published on /mpf/fix instead)'}.get(
-                store.position_kind, 'no positions')
-            if values['initialpose_topic']:
-                raise MPFError(f'initialpose_topic {values["initialpose_topic"]!r} needs a map '
-                               'with x, y poses (build-map --pose-topic, or --metadata with '
-                               f'x,y); {values["map_path"]} has {what}')
-            if values['publish_pose']:
-                self.get_logger().warning(f'/mpf/pose is not published: the map has {what}; '
-                                          'expected x, y poses (build-map --pose-topic TOPIC)')
-            return None
-        n = store.n_templates
-        spacing = pose_model.template_spacing(store.positions, 'xy')
-        spread = np.full(n, np.nan) if store.yaw is None else \
-            pose_model.heading_spread(store.yaw)
-        recorded = store.frame_ids[0] if store.frame_ids else 'unknown'
-        self.get_logger().info(
-            f'poses: {n} templates, median spacing {np.nanmedian(spacing):.2f} m, heading '
-            f'{"yes" if store.yaw is not None else "no (yaw variance 1e6)"}, recorded in frame '
-            f'{recorded!r}, published in map_frame {values["map_frame"]!r}')
-        return {'spacing': spacing, 'yaw_spread': spread}
+        model, message = pose_outputs(store, values)
+        if message:
+            (self.get_logger().info if model is not None else self.get_logger().warning)(message)
+        return model
 
     def _publish_pose(self, msg, result) -> None:
-        model, store = self._pose_model, self._store
-        i = result.template
-        x, y = store.positions[i]
-        if not np.isfinite([x, y]).all():
+        p = pose_message(self._store, self._pose_model, result, msg.header.stamp,
+                         str(self.get_parameter('map_frame').value),
+                         int(self._localizer.config.confidence_radius))
+        if p is None:
             return
-        p = PoseWithCovarianceStamped()
-        p.header.stamp = msg.header.stamp
-        p.header.frame_id = str(self.get_parameter('map_frame').value)
-        p.pose.pose.position.x, p.pose.pose.position.y = float(x), float(y)
-        yaw = float(store.yaw[i]) if store.yaw is not None else float('nan')
-        if math.isfinite(yaw):
-            p.pose.pose.orientation.z = math.sin(yaw / 2.0)
-            p.pose.pose.orientation.w = math.cos(yaw / 2.0)
-        else:
-            p.pose.pose.orientation.w = 1.0
-        cov = pose_model.pose_covariance(
-            float(model['spacing'][i]), float(result.confidence),
-            int(self._localizer.config.confidence_radius),
-            float(model['yaw_spread'][i]) if math.isfinite(yaw) else float('nan'))
-        p.pose.covariance = [float(v) for v in cov.ravel()]
         if self._pose_pub is not None:
             self._pose_pub.publish(p)
         if self._initial_pub is not None:
@@ -272,28 +236,7 @@ class LocalizerNode(LifecycleNode):
                 self._initial_pub.publish(p)
 
     def _publish_debug(self, msg, rgb, result) -> None:
-        store = self._store
-        if result.localized:
-            thumb = decode_thumbnail(store.thumbnail_bytes(result.template))
-            lines = [f'frame {result.frame}  ->  template {result.template} '
-                     f'({store.names[result.template]})',
-                     f'quality {result.quality:.3f}  confidence {result.confidence:.3f}  '
-                     f'speed {result.speed:.2f}  '
-                     + (f'revised {result.revision_rate:.0%}  '
-                        if math.isfinite(result.revision_rate) else '')
-                     + f'{"ACCEPTED" if result.accepted else "not accepted"}']
-            accepted = bool(result.accepted)
-        else:
-            thumb, accepted = None, None
-            lines = [f'frame {result.frame}: not localized yet (sequence of '
-                     f'{result.sequence_length} frames)']
-        img = compose(rgb, thumb, lines, accepted)
-        out = Image()
-        out.header = msg.header
-        out.height, out.width = int(img.shape[0]), int(img.shape[1])
-        out.encoding, out.is_bigendian, out.step = 'rgb8', 0, int(img.shape[1] * 3)
-        out.data = img.tobytes()
-        self._debug_pub.publish(out)
+        self._debug_pub.publish(debug_image(self._store, msg.header, rgb, result))
 
     def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
         values = self._values()

@@ -443,28 +443,29 @@ def add_arguments(p) -> None:
     p.add_argument('--map-codec', choices=['lossless', 'compact'], default='lossless',
                    help='how the reference map is stored: lossless (default here: the '
                    'descriptors as extracted) or compact (what build-map writes by default)')
+    g = p.add_argument_group('research settings', 'override one value of the preset, for studies and ablations (experiments/); the node does not read them: its engine is the preset\'s')
     for name, typ in (('--r-window', int), ('--s-min', int), ('--s-max', int), ('--q-t', float),
                       ('--v-max', int), ('--accept-threshold', float)):
-        p.add_argument(name, type=typ)
-    p.add_argument('--dynamic-rule', choices=['drop', 'abs'])
-    p.add_argument('--o-thresh', type=float, help='observation floor threshold (paper 0.5)')
-    p.add_argument('--contrast-window', type=int, help='local contrast enhancement window')
-    p.add_argument('--normalisation', choices=['minmax', 'robust'])
-    p.add_argument('--quality-measure', choices=['path', 'sequence'])
-    p.add_argument('--template-standardise', action=argparse.BooleanOptionalAction, default=None,
+        g.add_argument(name, type=typ)
+    g.add_argument('--dynamic-rule', choices=['drop', 'abs'])
+    g.add_argument('--o-thresh', type=float, help='observation floor threshold (paper 0.5)')
+    g.add_argument('--contrast-window', type=int, help='local contrast enhancement window')
+    g.add_argument('--normalisation', choices=['minmax', 'robust'])
+    g.add_argument('--quality-measure', choices=['path', 'sequence'])
+    g.add_argument('--template-standardise', action=argparse.BooleanOptionalAction, default=None,
                    help='z-score each template over the query frames so far')
-    p.add_argument('--template-prior', type=float, help='prior of the template statistics, '
+    g.add_argument('--template-prior', type=float, help='prior of the template statistics, '
                    'in frames')
-    p.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
+    g.add_argument('--step-penalty', type=float, help='log cost per template/frame away from '
                    'the reference speed (paper 0)')
-    p.add_argument('--reference-speed', type=float, help='templates per query frame at the usual '
+    g.add_argument('--reference-speed', type=float, help='templates per query frame at the usual '
                    'speed: the unit of the speed classes (robust), or the centre of the step '
                    'penalty (robust-window); default 1')
-    p.add_argument('--stationary-discount', type=float, help='trust a sequence by its '
+    g.add_argument('--stationary-discount', type=float, help='trust a sequence by its '
                    'distinct templates: a path over fewer than this x tau of them is '
                    'discounted (0 = off, paper; robust 0.5)')
-    p.add_argument('--quality-source', choices=['emission', 'viterbi'])
-    add_engine_arguments(p)
+    g.add_argument('--quality-source', choices=['emission', 'viterbi'])
+    add_engine_arguments(g)
 
 
 def free_list(text: str) -> tuple[float, ...]:
