@@ -43,14 +43,14 @@ from pathlib import Path
 from mpf_ros.core.config import ExtractorConfig
 from mpf_ros.core.eval.demo_route import make_demo_route
 from mpf_ros.core.describe.extractor import FeatureExtractor
-from mpf_ros.core.map.store import build_store
+from mpf_ros.core.map.build import build_store
 r = make_demo_route(60)
 ex = FeatureExtractor(dataclasses.replace(ExtractorConfig(), methods=('sad', 'hog')))
 build_store(r.reference[:30], ex, [f'r{i}' for i in range(30)]).save(Path(sys.argv[1]) / 'map.npz')
 PY
 export ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST ROS_DOMAIN_ID=${ROS_DOMAIN_ID:-77}
 timeout 60 "$WS/install/mpf_ros/lib/mpf_ros/localizer" --ros-args -p map_path:="$WS/map.npz" \
-  -p methods:=sad,hog -p autostart:=true >"$WS/node.log" 2>&1 &
+  -p autostart:=true >"$WS/node.log" 2>&1 &
 pid=$!
 for _ in $(seq 120); do grep -q 'active: listening' "$WS/node.log" && break; sleep 0.5; done
 kill $pid 2>/dev/null || true; wait $pid 2>/dev/null || true

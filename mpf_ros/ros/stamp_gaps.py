@@ -2,7 +2,7 @@
 imports: the node feeds it, the tests run it without rclpy).
 
 What the node can count by itself (its own queue's drops, images the rmw reports lost) is not
-everything a stream can lose: a reader of depth ``qos_depth`` whose callbacks fall behind has
+everything a stream can lose: a reader of depth ``queue_size`` whose callbacks fall behind has
 the oldest unread image replaced by DDS without any event, a driver skips frames under load,
 a network link drops them. All of these show in the stamps only: the gap between two
 consecutive images is then a multiple of the camera's period. ``StampGaps`` keeps the median
