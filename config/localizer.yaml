@@ -8,7 +8,9 @@ mpf_localizer:
     preset: 'robust'
     # Where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'
-    # Threads of the CNN forward pass. 1 leaves the other cores to the camera driver, DDS and the robot's own processes (the steadiest latency on 2 cores); 0 = torch's default (all cores).
+    # What runs the CNN: auto (the fastest installed: onnxruntime, else torch; the log says which), torch, onnxruntime or openvino (an ONNX export of the bundled network, made on first use and cached by hash; docs/algorithm.md). A runtime that is not installed falls back to torch, logged.
+    cnn_backend: 'auto'
+    # Intra-op threads of the CNN's runtime. 1 leaves the other cores to the camera driver, DDS and the robot's own processes (the steadiest latency on 2 cores); 0 = the runtime's default (all cores).
     cnn_threads: 1
     # exact (every template, every frame) | fast (a candidate set per frame, for large maps; docs/algorithm.md, the map) | auto (fast from 30000 templates on).
     search: 'auto'

@@ -15,7 +15,8 @@ def _build_map(args) -> int:
     import dataclasses
     from mpf_ros.core.describe.cells import MAP_DIMS
     ecfg = extractor_config(args.methods, layer=args.layer, device=args.device,
-                            resize=args.resize, crop_bottom=args.crop_bottom)
+                            resize=args.resize, crop_bottom=args.crop_bottom,
+                            runtime=args.cnn_backend)
     if args.no_verification:
         ecfg = dataclasses.replace(ecfg, verify_block=-1)
     store = build_from_source(Path(args.source), ecfg, metadata=args.metadata, topic=args.topic,
@@ -79,6 +80,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument('--topic', help='image topic when the source is a bag')
     p.add_argument('--layer', type=int, help='EfficientNet-Lite0 block for CNN/CNN-D')
     p.add_argument('--device', choices=['cpu', 'cuda'])
+    p.add_argument('--cnn-backend', choices=['auto', 'torch', 'onnxruntime', 'openvino'],
+                   help='what runs the bundled CNN (default auto: the fastest installed)')
     p.add_argument('--resize', choices=['pil-lanczos', 'area'])
     p.add_argument('--crop-bottom', type=int)
     p.add_argument('--preset', default='robust', help='accepted for symmetry with evaluate')

@@ -31,6 +31,43 @@ def test_hog_matches_scikit_image():
     np.testing.assert_allclose(ours, ref, atol=1e-5)
 
 
+def _dataset_greys(per_folder: int = 6):
+    """A few frames of every development traverse, grey at HOG's 640 x 320 (as the
+    extractor makes them)."""
+    from conftest import DATA
+    from mpf_ros.core.config import ExtractorConfig
+    from mpf_ros.core.describe.imageops import load_rgb, resize, to_grey
+    cfg = ExtractorConfig()
+    folders = sorted(p for p in DATA.glob('*/*') if p.is_dir())
+    assert len(folders) >= 6, f'expected the development traverses under {DATA}'
+    for folder in folders:
+        files = sorted(folder.glob('*.png')) + sorted(folder.glob('*.jpg'))
+        for f in files[::max(1, len(files) // per_folder)][:per_folder]:
+            yield f, resize(to_grey(load_rgb(f)), cfg.hog.width, cfg.hog.height, cfg.resize)
+
+
+def test_hog_by_table_is_the_formula_within_one_rounding():
+    """uint8 frames take the lookup-table gradients; the formula on the same intensities
+    (divided by 255 first, as before) puts every pixel in the same orientation bin, and its
+    magnitude within the roundings of dividing the two pixels by 255 (each at most 2^-25 of
+    an intensity <= 1: 6e-8) and of the square root; the descriptors then differ by at most 1e-5
+    (1.8e-6 seen, on a Corridor frame)."""
+    from mpf_ros.core.describe.hog import gradients_by_formula, gradients_by_table
+    worst, n = 0.0, 0
+    for path, grey in _dataset_greys():
+        assert grey.dtype == np.uint8
+        scaled = grey.astype(np.float32) * np.float32(1 / 255)
+        mag_t, bins_t = gradients_by_table(grey, 9)
+        mag_f, bins_f = gradients_by_formula(scaled, 9)
+        moving = mag_f > 0
+        assert np.array_equal(bins_t[moving], bins_f[moving]), path
+        np.testing.assert_allclose(mag_t, mag_f, rtol=1e-6, atol=2e-7)
+        d = np.abs(hog_descriptor(grey, HOGConfig()) - hog_descriptor(scaled, HOGConfig()))
+        worst = max(worst, float(d.max()))
+        n += 1
+    assert n >= 30 and 0 < worst <= 1e-5  # two different computations, one descriptor
+
+
 def test_cnn_pooling_with_odd_side_overlaps_middle():
     f = np.zeros((2, 3, 3), np.float32)
     f[0, 1, 1] = 5.0  # the centre belongs to all four quadrants

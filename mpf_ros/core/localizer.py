@@ -39,7 +39,10 @@ class Localizer:
     hog_storage : ``'int8'`` (fast, default) or ``'float32'`` (exact) HOG matching.
     load_extractor : build the feature extractor (the CNN) now; with False it is built on the
         first ``process`` call (descriptor-only use, as ``evaluate`` on stored descriptors).
-    threads : torch intra-op threads for the CNN (None or 0: torch's default).
+    threads : intra-op threads of the CNN's runtime (None: the map's; 0: the runtime's
+        default).
+    runtime : what runs the CNN, ``'auto'`` (the fastest installed), ``'torch'``,
+        ``'onnxruntime'`` or ``'openvino'`` (``core/describe/runtime.py``; None: auto).
     check_frame_aspect : refuse frames whose aspect ratio is not the map's reference frames'
         (``TemplateStore.check_frame``, raises ``ImageError``); on by default.
     search : ``'exact'`` (every template every frame), ``'fast'`` (a candidate set per frame,
@@ -53,7 +56,8 @@ class Localizer:
                  extractor: FeatureExtractor | None = None, baseline: str | None = None,
                  hog_storage: str = 'int8', load_extractor: bool = True,
                  threads: int | None = None, check_frame_aspect: bool = True,
-                 search: str = 'exact', fast_options: Mapping | None = None) -> None:
+                 search: str = 'exact', fast_options: Mapping | None = None,
+                 runtime: str | None = None) -> None:
         self.store = store
         self.check_frame_aspect = check_frame_aspect
         self.config = config
@@ -65,6 +69,7 @@ class Localizer:
         self.methods = methods
         self._device = device
         self._threads = threads
+        self._runtime = runtime
         self.extractor = None
         if extractor is not None or load_extractor:
             self.load_extractor(extractor)
@@ -134,6 +139,8 @@ class Localizer:
                 cnn = dataclasses.replace(cnn, device=self._device)
             if self._threads is not None:
                 cnn = dataclasses.replace(cnn, threads=self._threads)
+            if self._runtime is not None:
+                cnn = dataclasses.replace(cnn, runtime=self._runtime)
             ecfg = dataclasses.replace(ecfg, cnn=cnn)
             extractor = FeatureExtractor(ecfg)
         self.store.check_compatible(extractor.config, extractor.network_identity() or None,

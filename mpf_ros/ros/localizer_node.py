@@ -166,6 +166,7 @@ class LocalizerNode(LifecycleNode):
             store = TemplateStore.load(values['map_path'])
             loc = Localizer(store, engine_config(values, store.methods), device=values['device'],
                             threads=int(values['cnn_threads']), search=values['search'],
+                            runtime=values['cnn_backend'],
                             fast_options={'cache_dir': default_dir()})
             pose_model_ = self._prepare_poses(store, values)
         except Exception as err:  # noqa: BLE001 - report any load failure, stay alive
@@ -196,7 +197,10 @@ class LocalizerNode(LifecycleNode):
         self._queue = collections.deque(maxlen=int(values['queue_size']))
         self.get_logger().info(
             f'configured: map {values["map_path"]} ({store.n_templates} templates, methods '
-            f'{",".join(loc.methods)}, network {store.network.get("identity", "-")}), fusion '
+            f'{",".join(loc.methods)}, network {store.network.get("identity", "-")}'
+            + (f' on {loc.extractor.backbone.runtime} (cnn_backend {values["cnn_backend"]})'
+               if loc.extractor is not None and loc.extractor.backbone is not None else '')
+            + f'), fusion '
             f'{loc.config.fusion}, {store.codec} map, {loc.search} search'
             + (f' (about {loc.fast.candidates} candidates, {loc.fast.sample.shape[0]} sampled '
                f'templates a frame)' if loc.fast is not None else '')

@@ -12,7 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from mpf_ros.core.config import EngineConfig, engine_config_from_preset
+from mpf_ros.core.config import CNN_RUNTIMES, EngineConfig, engine_config_from_preset
 from mpf_ros.core.errors import ConfigError
 
 #: The node's presets (evaluate also has robust-window, for comparison only).
@@ -61,9 +61,14 @@ PARAMS: tuple[Param, ...] = (
           choices=PRESETS),
     Param('device', 'cpu', 'Where the CNN runs (cuda needs a CUDA build of torch).',
           choices=('cpu', 'cuda')),
-    Param('cnn_threads', 1, 'Threads of the CNN forward pass. 1 leaves the other cores to the '
-          'camera driver, DDS and the robot\'s own processes (the steadiest latency on 2 '
-          'cores); 0 = torch\'s default (all cores).', range=(0, 256)),
+    Param('cnn_backend', 'auto', 'What runs the CNN: auto (the fastest installed: '
+          'onnxruntime, else torch; the log says which), torch, onnxruntime or openvino (an '
+          'ONNX export of the bundled network, made on first use and cached by hash; '
+          'docs/algorithm.md). A runtime that is not installed falls back to torch, logged.',
+          choices=CNN_RUNTIMES),
+    Param('cnn_threads', 1, 'Intra-op threads of the CNN\'s runtime. 1 leaves the other cores '
+          'to the camera driver, DDS and the robot\'s own processes (the steadiest latency on '
+          '2 cores); 0 = the runtime\'s default (all cores).', range=(0, 256)),
     Param('search', 'auto', 'exact (every template, every frame) | fast (a candidate set per '
           'frame, for large maps; docs/algorithm.md, the map) | auto (fast from 30000 '
           'templates on).', choices=('exact', 'fast', 'auto')),

@@ -12,7 +12,7 @@ from typing import Sequence
 
 import numpy as np
 
-from mpf_ros.core.config import EngineConfig, parse_free_speeds, parse_speeds
+from mpf_ros.core.config import CNN_RUNTIMES, EngineConfig, parse_free_speeds, parse_speeds
 from mpf_ros.core.sequence.engine import MatchResult
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
@@ -206,7 +206,7 @@ def traverses(args, cfg: EngineConfig):
     from mpf_ros.tools.traverse import extractor_config, load_or_build
     ecfg = extractor_config(cfg.methods if args.baseline is None else ('sad',),
                             layer=args.layer, device=args.device, resize=args.resize,
-                            crop_bottom=args.crop_bottom)
+                            crop_bottom=args.crop_bottom, runtime=args.cnn_backend)
     cache = Path(args.cache) if args.cache else None
     ref = load_or_build(Path(args.reference), ecfg, None, cache, args.topic, 'reference')
     transform, variant = speed_protocol.query_transform(args)
@@ -435,6 +435,9 @@ def add_arguments(p) -> None:
     p.add_argument('--topic', help='image topic when a traverse is a bag')
     p.add_argument('--cache', help='folder to cache extracted descriptors in')
     p.add_argument('--device', choices=['cpu', 'cuda'], help='CNN device')
+    p.add_argument('--cnn-backend', choices=CNN_RUNTIMES, help='what runs the bundled CNN: '
+                   'auto (default: the fastest installed), torch, onnxruntime or openvino; '
+                   'the descriptor cache does not tell them apart (the same network)')
     p.add_argument('--layer', type=int, help='EfficientNet-Lite0 block for CNN/CNN-D')
     p.add_argument('--resize', choices=['pil-lanczos', 'area'])
     p.add_argument('--crop-bottom', type=int, help='rows removed from the bottom of each frame')

@@ -252,12 +252,13 @@ def load_or_build(source: Path, config: ExtractorConfig, extractor: FeatureExtra
 
 def extractor_config(methods=None, layer: int | None = None, backbone: str | None = None,
                      model_path: str | None = None, device: str | None = None,
-                     resize: str | None = None, crop_bottom: int | None = None
-                     ) -> ExtractorConfig:
+                     resize: str | None = None, crop_bottom: int | None = None,
+                     runtime: str | None = None) -> ExtractorConfig:
     cfg = ExtractorConfig() if methods is None else ExtractorConfig(methods=methods)
     cnn = cfg.cnn
     changes = {k: v for k, v in (('layer', layer), ('backbone', backbone),
-                                 ('model_path', model_path), ('device', device)) if v is not None}
+                                 ('model_path', model_path), ('device', device),
+                                 ('runtime', runtime)) if v is not None}
     if changes:
         cnn = dataclasses.replace(cnn, **changes)
     top = {k: v for k, v in (('resize', resize), ('crop_bottom', crop_bottom)) if v is not None}

@@ -11,16 +11,47 @@ scikit-image; this vectorised version is about ten times faster.
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from mpf_ros.core.config import HOGConfig
 
 
-def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
-    """``grey``: ``(cfg.height, cfg.width)`` uint8 or float -> ``(cfg.length,)`` float32."""
+@functools.lru_cache(maxsize=4)
+def _gradient_tables(bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(orientation bin, magnitude)`` of every central difference ``(dy, dx)`` of a uint8
+    image, ``dy, dx`` in -255..255, flattened over ``(dy + 255) * 511 + dx + 255``: the
+    orientation in float64 (``arctan2``, folded into [0, 180)), the magnitude
+    ``sqrt(dx^2 + dy^2) / 255`` rounded once to float32. A ratio of two integers below 256 is
+    never within 1e-5 of a bin edge (20k degrees: tangents that are irrational), so the bin is
+    the one the float32 formula gives; the magnitude differs from it by at most one float32
+    rounding (its differences were of pixels already divided by 255)."""
+    d = np.arange(-255, 256, dtype=np.float64)
+    dy, dx = np.meshgrid(d, d, indexing='ij')
+    ori = np.degrees(np.arctan2(dy, dx)) % 180.0
+    b = np.minimum((ori * (bins / 180.0)).astype(np.int32), bins - 1)
+    mag = (np.sqrt(dx * dx + dy * dy) / 255.0).astype(np.float32)
+    b.flags.writeable = mag.flags.writeable = False
+    return b.ravel(), mag.ravel()
+
+
+def gradients_by_table(grey: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(magnitude, orientation bin)`` of a uint8 image by table lookup (``_gradient_tables``):
+    the central differences are exact integers, so two gathers replace ``arctan2`` (which
+    took 6 of the 11 ms of a 640x320 HOG on the development VM; the whole descriptor now
+    takes about 3)."""
+    g = grey.astype(np.int32)
+    idx = np.full(g.shape, 255 * 511 + 255, np.int32)  # dy = dx = 0 (the border)
+    idx[1:-1, :] = (g[2:, :] - g[:-2, :] + 255) * 511 + 255
+    idx[:, 1:-1] += g[:, 2:] - g[:, :-2]
+    table_bins, table_mag = _gradient_tables(bins)
+    return np.take(table_mag, idx), np.take(table_bins, idx)
+
+
+def gradients_by_formula(grey: np.ndarray, bins: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(magnitude, orientation bin)`` of a float image, by formula."""
     img = grey.astype(np.float32)
-    if grey.dtype == np.uint8:
-        img *= np.float32(1.0 / 255.0)
     g_row = np.zeros_like(img)
     g_col = np.zeros_like(img)
     g_row[1:-1, :] = img[2:, :] - img[:-2, :]
@@ -28,15 +59,23 @@ def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
     # numpy, not cv2.magnitude: OpenCV's result changes in the last bit with the number of
     # threads of the process (its SIMD chunks move), which made a map built with one torch
     # thread count differ from the same map built with another (found by the cluster build).
-    # sqrt(x*x + y*y) is correctly rounded per element, so chunking cannot change it; it costs
-    # 0.2 ms at 640x320 where np.hypot costs 1.2 ms (cv2.magnitude 0.07 ms).
     mag = np.sqrt(g_col * g_col + g_row * g_row)
     ori = np.arctan2(g_row, g_col)
     ori *= np.float32(180.0 / np.pi)
     ori[ori < 0] += np.float32(180.0)
     ori[ori >= 180.0] -= np.float32(180.0)
-    bins = (ori * np.float32(cfg.bins / 180.0)).astype(np.int32)
-    np.minimum(bins, cfg.bins - 1, out=bins)
+    b = (ori * np.float32(bins / 180.0)).astype(np.int32)
+    np.minimum(b, bins - 1, out=b)
+    return mag, b
+
+
+def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
+    """``grey``: ``(cfg.height, cfg.width)`` uint8 (intensities scaled to [0, 1]) or float ->
+    ``(cfg.length,)`` float32."""
+    if grey.dtype == np.uint8:
+        mag, bins = gradients_by_table(grey, cfg.bins)
+    else:
+        mag, bins = gradients_by_formula(grey, cfg.bins)
 
     n_cr, n_cc = cfg.height // cfg.cell, cfg.width // cfg.cell
     h, w = n_cr * cfg.cell, n_cc * cfg.cell
