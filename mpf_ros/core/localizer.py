@@ -20,6 +20,7 @@ from mpf_ros.core.errors import MapCompatibilityError
 from mpf_ros.core.describe.extractor import Descriptors, FeatureExtractor
 from mpf_ros.core.sequence.fast import FastEngine, resolve_search
 from mpf_ros.core.sequence.seqslam import SeqSLAMConfig, SeqSLAMEngine
+from mpf_ros.core.describe.runtime import resolve as resolve_runtime
 from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.core.decide.verify import Verifier
 
@@ -70,6 +71,10 @@ class Localizer:
         self._device = device
         self._threads = threads
         self._runtime = runtime
+        #: what multiplies HOG and CNN: torch's kernels when the CNN runs on torch (one thread
+        #: pool), else ONNX Runtime's and NumPy's, so that the process never imports torch
+        self.products = 'torch' if runtime_of(store.extractor.cnn, runtime, device) == 'torch' \
+            else 'onnxruntime'
         self.extractor = None
         if extractor is not None or load_extractor:
             self.load_extractor(extractor)
@@ -79,7 +84,8 @@ class Localizer:
             self.matchers = {}
             self.fast = self.engine = FastEngine(store, config, **dict(fast_options or {}))
         else:
-            self.matchers = build_matchers(store, methods, store.cnnd_grid, hog_storage)
+            self.matchers = build_matchers(store, methods, store.cnnd_grid, hog_storage,
+                                           self.products)
         if self.fast is not None:
             pass
         elif baseline == 'seqslam':
@@ -224,3 +230,14 @@ class Localizer:
     def process(self, rgb: np.ndarray) -> MatchResult:
         """One RGB frame ``(H, W, 3)`` uint8 -> its ``MatchResult``."""
         return self.process_descriptors(self.describe(rgb))
+
+
+def runtime_of(cnn, runtime: str | None, device: str | None) -> str:
+    """The runtime the CNN of a map's ``cnn`` config will run on, given the ``runtime`` and
+    ``device`` asked for (None: the map's): ``torch`` for a user's TorchScript file, the
+    resolved one for the bundled network."""
+    if cnn.backbone == 'torchscript':
+        return 'torch'
+    if cnn.backbone == 'onnx':
+        return 'onnxruntime'
+    return resolve_runtime(runtime or cnn.runtime, device or cnn.device)

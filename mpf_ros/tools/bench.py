@@ -14,6 +14,7 @@ loads it. Queries follow a route through the map (consecutive templates with sen
 from __future__ import annotations
 
 import argparse
+import collections
 import dataclasses
 import json
 import os
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 from mpf_ros.core.config import EngineConfig, ExtractorConfig, engine_config_from_preset
-from mpf_ros.core.sequence.engine import MPFEngine, build_matchers
+from mpf_ros.core.sequence.engine import MPFEngine
 from mpf_ros.core.describe.extractor import FeatureExtractor
 from mpf_ros.core.describe.imageops import resize, to_grey
 from mpf_ros.core.describe.cnn import argmax_coordinates, pooled_max
@@ -107,16 +108,33 @@ def main(args) -> int:
         ext['cnn_pool_and_argmax'] = _time(lambda: (pooled_max(fmap), argmax_coordinates(fmap)),
                                            r)
     ext['all_four'] = _time(lambda: ex.extract(frame), r)
+    by_backend = extraction_by_backend(ecfg, frame, grey, r) if ecfg.uses_cnn else {}
+    contended = contention(lambda: ex.extract(frame), 1, max(3, r // 3),
+                           label='extraction (all four)', key='all_four') \
+        if args.contention and ecfg.uses_cnn else None
 
     out = {'machine': {'cpu': platform.processor() or platform.machine(),
                        'cores': os.cpu_count(), 'python': platform.python_version()},
            'methods': list(cfg.methods), 'fusion': cfg.fusion, 'hog_storage': args.hog_storage,
            'preset': args.preset, 'map_codec': args.map_codec, 'search': args.search,
-           'extraction_ms': ext, 'matching_ms': {}, 'engine_ms': {}, 'engine_ms_by_preset': {},
+           'extraction_ms': ext, 'cnn_backend': getattr(ex.backbone, 'runtime', None),
+           'extraction_ms_by_backend': by_backend,
+           'matching_ms': {}, 'engine_ms': {}, 'engine_ms_by_preset': {},
            'end_to_end_ms': {}, 'peak_rss_mb': {},
            'matcher_memory_mb': {}, 'map_bytes_per_template': {}, 'search_used': {},
            'by_search': {}}
     print('extraction (640x480 rgb8, ms): ' + ', '.join(f'{k} {v:.2f}' for k, v in ext.items()))
+    for name, figures in by_backend.items():
+        print(f'  {name:12s}: ' + ', '.join(f'{k} {v:.2f}' for k, v in figures.items()))
+    if 'torch' in by_backend and len(by_backend) > 1:
+        base = by_backend['torch']
+        for name, figures in by_backend.items():
+            if name != 'torch':
+                print(f'  {name} over torch: cnn_forward '
+                      f'{figures["cnn_forward"] / base["cnn_forward"]:.2f}x, all_four '
+                      f'{figures["all_four"] / base["all_four"]:.2f}x')
+    if contended is not None:
+        out['extraction_contention'] = contended
     modes = ['exact', 'fast'] if args.search == 'both' else [args.search]
     import tempfile
     for n in args.n:
@@ -428,8 +446,41 @@ def _synthetic_query(channels: int, grid, rng) -> dict:
                               rng.integers(0, grid[1], channels)], axis=1).astype(np.int16)}
 
 
-def contention(step, busy: int, reps: int, rounds: int = 3) -> dict:
-    """End-to-end time alone and beside ``busy`` processes that each keep a core busy, in
+def extraction_by_backend(ecfg, frame, grey, repeat: int, rounds: int = 3) -> dict:
+    """``{runtime: {sad, hog, cnn_forward, all_four}}`` ms for every runtime of the bundled
+    CNN that is installed, timed in alternating rounds (the median of each), so that the
+    host's noise hits every runtime alike. HOG's formula path (``hog_by_formula``: the
+    gradients by arctan2, what the uint8 lookup replaced) is timed beside it."""
+    from mpf_ros.core.describe import runtime
+    from mpf_ros.core.describe.hog import gradients_by_formula
+    extractors = {}
+    for name in ('torch', 'onnxruntime', 'openvino'):
+        if not runtime.installed(name):
+            continue
+        ex = FeatureExtractor(dataclasses.replace(
+            ecfg, cnn=dataclasses.replace(ecfg.cnn, runtime=name)))
+        if getattr(ex.backbone, 'runtime', None) == name:  # not a fall-back to torch
+            extractors[name] = ex
+    small = resize(grey, 64, 32, ecfg.resize)
+    mid = resize(grey, 640, 320, ecfg.resize)
+    scaled = mid.astype(np.float32) * np.float32(1 / 255)
+    per = max(3, repeat // rounds)
+    samples = {name: collections.defaultdict(list) for name in extractors}
+    for _ in range(rounds):
+        for name, ex in extractors.items():
+            got = samples[name]
+            got['sad'].append(_time(lambda: sad_descriptor(small, ecfg.sad), per))
+            got['hog'].append(_time(lambda: hog_descriptor(mid, ecfg.hog), per))
+            got['hog_by_formula'].append(_time(lambda: gradients_by_formula(scaled, 9), per))
+            got['cnn_forward'].append(_time(lambda: ex.backbone.feature_map(frame), per))
+            got['all_four'].append(_time(lambda: ex.extract(frame), per))
+    return {name: {k: float(np.median(v)) for k, v in got.items()}
+            for name, got in samples.items()}
+
+
+def contention(step, busy: int, reps: int, rounds: int = 3, label: str = 'end to end',
+               key: str = 'end_to_end') -> dict:
+    """Time of ``step`` alone and beside ``busy`` processes that each keep a core busy, in
     alternating rounds (best of each), so that host noise hits both sides."""
     import subprocess
     import sys
@@ -445,10 +496,10 @@ def contention(step, busy: int, reps: int, rounds: int = 3) -> dict:
             for proc in procs:
                 proc.kill()
                 proc.wait()
-    print(f'contention: end to end {alone:.2f} ms alone, {loaded:.2f} ms beside {busy} busy '
+    print(f'contention: {label} {alone:.2f} ms alone, {loaded:.2f} ms beside {busy} busy '
           f'process(es): {loaded / alone:.2f}x', flush=True)
-    return {'busy_processes': busy, 'end_to_end_ms_alone': alone,
-            'end_to_end_ms_busy': loaded, 'ratio': loaded / alone}
+    return {'busy_processes': busy, f'{key}_ms_alone': alone, f'{key}_ms_busy': loaded,
+            'ratio': loaded / alone}
 
 
 def add_arguments(p) -> None:

@@ -32,14 +32,18 @@ class RunOutput:
     active: float | None = None  # fast path: mean templates scored a frame
     unverified: list | None = None  # the engine's own results, before verification
     verify_ms: float | None = None  # verification's mean milliseconds a frame
+    products: str | None = None  # what multiplied HOG and CNN (Localizer.products)
 
 
 def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineConfig,
                        baseline: str | None = None, hog_storage: str = 'int8',
-                       search: str = 'exact', fast_options=None) -> RunOutput:
-    """Stream every query frame's stored descriptors through a ``Localizer``."""
+                       search: str = 'exact', fast_options=None,
+                       runtime: str | None = None) -> RunOutput:
+    """Stream every query frame's stored descriptors through a ``Localizer`` (``runtime``:
+    the CNN runtime whose products it matches with, as the node would; None: auto)."""
     loc = Localizer(ref, config, baseline=baseline, hog_storage=hog_storage,
-                    load_extractor=False, search=search, fast_options=fast_options)
+                    load_extractor=False, search=search, fast_options=fast_options,
+                    runtime=runtime)
     ref.check_compatible(query.extractor, query.network or None, loc.methods,
                          query.frame_size)
     results = []
@@ -63,7 +67,7 @@ def run_on_descriptors(ref: TemplateStore, query: TemplateStore, config: EngineC
     return RunOutput(results, match_ms, float(query.stats.get('extract_ms_mean', float('nan'))),
                      float(np.mean(active)) if active else None,
                      unverified if cells is not None else None,
-                     float(np.mean(verify_ms)) if verify_ms else None)
+                     float(np.mean(verify_ms)) if verify_ms else None, loc.products)
 
 
 def load_ground_truth(args, ref: TemplateStore, query: TemplateStore) -> GroundTruth:
@@ -256,7 +260,7 @@ def main(args) -> int:
         hindsight_horizon=args.hindsight_horizon, verify=args.verify)
     ref, query, gt, schedule = traverses(args, cfg)
     out = run_on_descriptors(ref, query, cfg, args.baseline, args.hog_storage, args.search,
-                             fast_options(args))
+                             fast_options(args), args.cnn_backend)
     score = args.pr_score or ('quality' if args.baseline else pr_score(cfg))
     summary = report(out.results, gt, args.recall, score)
     label = 'seqslam' if args.baseline else \
@@ -275,6 +279,7 @@ def main(args) -> int:
         'fusion': cfg.fusion, 'baseline': args.baseline, 'preset': args.preset,
         'engine': cfg.to_dict(), 'extractor': ref.extractor.to_dict(),
         'network': ref.network, 'hog_storage': args.hog_storage,
+        'cnn_backend': args.cnn_backend or 'auto', 'products': out.products,
         'search': args.search, 'fast_options': fast_options(args), 'map_codec': args.map_codec,
         'matching_ms_per_frame': out.match_ms, 'extraction_ms_per_frame': out.extract_ms,
         'ms_per_frame': out.match_ms + (out.extract_ms if np.isfinite(out.extract_ms) else 0.0),

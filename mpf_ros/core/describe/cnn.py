@@ -67,8 +67,10 @@ class CNNMatcher:
 
     name = 'cnn'
 
-    def __init__(self, templates, chunk: int = 8192) -> None:
-        """``templates``: ``(N, 5C)`` array, or stored descriptors read by ``chunks()``."""
+    def __init__(self, templates, chunk: int = 8192, products: str = 'torch') -> None:
+        """``templates``: ``(N, 5C)`` array, or stored descriptors read by ``chunks()``.
+        ``products``: ``'torch'`` (torch.mv, in the CNN's own thread pool when the CNN runs on
+        torch) or ``'onnxruntime'`` (NumPy on one BLAS thread: no torch in the process)."""
         if hasattr(templates, 'chunks') and templates.shape[0] * templates.shape[1] * 8 <= \
                 64 * 2 ** 20:
             templates = templates.array()  # small enough: at once, bit for bit as before
@@ -89,11 +91,15 @@ class CNNMatcher:
             for s, rows in templates.chunks(chunk):
                 self.templates[s:s + len(rows)] = _unit_rows(
                     _standardise(rows.astype(np.float64), mean, std))
-        # The product runs in torch, whose thread pool the CNN already uses: NumPy's BLAS
-        # would start a second pool whose spinning threads slow the next CNN forward 3x.
-        import torch
-        self._torch = torch
-        self._t = torch.from_numpy(self.templates)
+        self.products = products
+        if products == 'torch':
+            # the product runs in torch, whose thread pool the CNN already uses: NumPy's BLAS
+            # would start a second pool whose spinning threads slow the next CNN forward 3x
+            import torch
+            self._torch = torch
+            self._t = torch.from_numpy(self.templates)
+        elif products != 'onnxruntime':
+            raise ValueError(f"products: expected 'torch' or 'onnxruntime', got {products!r}")
         self.reset()
 
     def reset(self) -> None:
@@ -112,7 +118,12 @@ class CNNMatcher:
         self._m2 += delta * (x - self._mean)
         std = np.sqrt(np.maximum(self._m2, 0.0) / self._count)
         q = _unit_rows(_standardise(x, self._mean, std)).astype(np.float32)
-        cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
+        if self.products == 'torch':
+            cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
+        else:
+            from mpf_ros.core.describe.hog import one_blas_thread
+            with one_blas_thread():
+                cos = self.templates @ q
         return 1.0 - cos.astype(np.float64)
 
 

@@ -104,21 +104,79 @@ def hog_descriptor(grey: np.ndarray, cfg: HOGConfig) -> np.ndarray:
 WHOLE_BYTES = 128 * 2 ** 20
 
 
+def _unit_rows(rows) -> np.ndarray:
+    t = np.asarray(rows, dtype=np.float32)
+    norms = np.linalg.norm(t, axis=1, keepdims=True)
+    return np.ascontiguousarray(np.where(norms > 0, t / np.where(norms > 0, norms, 1), 0.0),
+                                dtype=np.float32)
+
+
+def quantise_templates(rows) -> tuple[np.ndarray, np.ndarray]:
+    """``(codes, scales)`` of unit template rows: int8 codes ``rint(x / scale)`` with one
+    scale per row (``peak / 127``), what ``torch.quantize_per_channel`` makes of them."""
+    unit = _unit_rows(rows)
+    peak = np.abs(unit).max(axis=1)
+    scales = np.where(peak > 0, peak / 127.0, 1.0)
+    codes = np.clip(np.rint(unit.astype(np.float64) / scales[:, None]), -128, 127)
+    return codes.astype(np.int8), scales
+
+
+def quantise_query(q: np.ndarray) -> tuple[np.ndarray, np.float32]:
+    """A unit HOG query (non-negative) as uint8 codes over 0..127 and their scale, as FBGEMM's
+    dynamic quantisation with a reduced range does it (``max / 127``, zero point 0, the
+    values multiplied by the inverse scale and rounded half to even)."""
+    scale = np.float32(float(q.max()) / 127.0) if q.max() > 0 else np.float32(0.1)
+    codes = np.clip(np.rint(q * (np.float32(1.0) / scale)), 0, 127).astype(np.uint8)
+    return codes, scale
+
+
+class _OnnxInt8Product:
+    """``codes`` ``(N, D)`` int8 times a uint8 query ``(D,)``: exact int32 sums by ONNX
+    Runtime's MatMulInteger (MLAS, VNNI where the CPU has it) on one thread."""
+
+    def __init__(self, codes: np.ndarray) -> None:
+        import onnxruntime as ort
+        from onnx import TensorProto, helper, numpy_helper
+        n, d = codes.shape
+        graph = helper.make_graph(
+            [helper.make_node('MatMulInteger', ['q', 'w'], ['acc'])], 'hog_int8',
+            [helper.make_tensor_value_info('q', TensorProto.UINT8, [1, d])],
+            [helper.make_tensor_value_info('acc', TensorProto.INT32, [1, n])],
+            [numpy_helper.from_array(np.ascontiguousarray(codes.T), 'w')])
+        model = helper.make_model(graph, opset_imports=[helper.make_opsetid('', 13)])
+        model.ir_version = min(model.ir_version, 9)
+        opts = ort.SessionOptions()
+        opts.intra_op_num_threads = opts.inter_op_num_threads = 1
+        self._session = ort.InferenceSession(model.SerializeToString(), opts,
+                                             providers=['CPUExecutionProvider'])
+        del model, graph
+
+    def __call__(self, q_codes: np.ndarray) -> np.ndarray:
+        return self._session.run(None, {'q': q_codes[None]})[0][0]
+
+
 class HOGMatcher:
     """Cosine distance from one HOG descriptor to all N templates.
 
     ``storage='float32'`` is exact (one float32 matrix-vector product). ``storage='int8'``
     (the default) stores the unit-normalised templates as int8 with one scale per row and
-    multiplies with PyTorch's FBGEMM dynamic-quantised linear kernel (AVX-512 VNNI where the
-    CPU has it): 4x less memory traffic, cosine within about 3e-4 of the exact value.
+    multiplies a dynamically quantised query with them: 4x less memory traffic, cosine
+    within about 3e-4 of the exact value. ``products`` says what multiplies: ``'torch'``
+    (FBGEMM's dynamic-quantised linear kernel, and torch.mv for float32: the CNN's own thread
+    pool when the CNN runs on torch) or ``'onnxruntime'`` (MLAS's MatMulInteger on the same
+    codes, the same quantisation of the query, and NumPy for float32: no torch in the
+    process).
     """
 
     name = 'hog'
 
-    def __init__(self, templates, storage: str = 'int8', chunk: int = 2048) -> None:
+    def __init__(self, templates, storage: str = 'int8', chunk: int = 2048,
+                 products: str = 'torch') -> None:
         """``templates``: ``(N, 6156)`` array, or stored descriptors read by ``chunks()``
         (``codec.StoredDescriptors``): then no float32 copy of the whole map is made."""
         from mpf_ros.core.map.codec import StoredDescriptors
+        if products not in ('torch', 'onnxruntime'):
+            raise ValueError(f"products: expected 'torch' or 'onnxruntime', got {products!r}")
         if hasattr(templates, 'chunks') and templates.shape[0] * templates.shape[1] * 4 <= \
                 WHOLE_BYTES:
             templates = templates.array()  # small enough: decoded at once, as before
@@ -128,19 +186,17 @@ class HOGMatcher:
                                           np.shape(templates))
             chunk = max(templates.shape[0], 1)
         self.storage = storage
+        self.products = products
         self._n = templates.shape[0]
+        if products == 'onnxruntime':
+            self._init_onnxruntime(templates, storage, chunk)
+            return
         import torch  # one thread pool with the CNN (see CNNMatcher)
         self._torch = torch
-
-        def unit_rows(rows):
-            t = np.asarray(rows, dtype=np.float32)
-            norms = np.linalg.norm(t, axis=1, keepdims=True)
-            return np.ascontiguousarray(np.where(norms > 0, t / np.where(norms > 0, norms, 1),
-                                                 0.0), dtype=np.float32)
         if storage == 'int8' and whole:
             import warnings
 
-            unit = unit_rows(templates.array())
+            unit = _unit_rows(templates.array())
             peak = np.abs(unit).max(axis=1)
             scales = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
             with warnings.catch_warnings():
@@ -155,7 +211,7 @@ class HOGMatcher:
             # one packed weight per chunk of rows: never more than one chunk unpacked
             self._chunks = []
             for s, rows in templates.chunks(chunk):
-                unit = unit_rows(rows)
+                unit = _unit_rows(rows)
                 peak = np.abs(unit).max(axis=1)
                 sc = torch.from_numpy(np.where(peak > 0, peak / 127.0, 1.0)).double()
                 with warnings.catch_warnings():
@@ -168,8 +224,21 @@ class HOGMatcher:
         else:
             unit = np.empty(templates.shape, np.float32)
             for s, rows in templates.chunks(chunk):
-                unit[s:s + len(rows)] = unit_rows(rows)
+                unit[s:s + len(rows)] = _unit_rows(rows)
             self._t = torch.from_numpy(unit)
+
+    def _init_onnxruntime(self, templates, storage: str, chunk: int) -> None:
+        if storage == 'int8':
+            codes = np.empty(templates.shape, np.int8)
+            scales = np.empty(templates.shape[0], np.float64)
+            for s, rows in templates.chunks(chunk):
+                codes[s:s + len(rows)], scales[s:s + len(rows)] = quantise_templates(rows)
+            self._scales = scales.astype(np.float32)
+            self._product = _OnnxInt8Product(codes)
+        else:
+            self._unit = np.empty(templates.shape, np.float32)
+            for s, rows in templates.chunks(chunk):
+                self._unit[s:s + len(rows)] = _unit_rows(rows)
 
     def reset(self) -> None:
         """HOG keeps no per-traverse state."""
@@ -181,7 +250,14 @@ class HOGMatcher:
         if qn == 0:
             return np.ones(self._n)
         q = q / np.float32(qn)
-        if self.storage == 'int8':
+        if self.products == 'onnxruntime':
+            if self.storage == 'int8':
+                codes, scale = quantise_query(q)
+                cos = self._product(codes).astype(np.float32) * (scale * self._scales)
+            else:
+                with one_blas_thread():
+                    cos = self._unit @ q
+        elif self.storage == 'int8':
             x = self._torch.from_numpy(q)[None]
             lin = self._torch.ops.quantized.linear_dynamic
             if hasattr(self, '_chunks'):
@@ -191,3 +267,16 @@ class HOGMatcher:
         else:
             cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
         return 1.0 - cos.astype(np.float64)
+
+
+_BLAS = None
+
+
+def one_blas_thread():
+    """A context in which NumPy's BLAS runs on one thread (``threadpoolctl``): its pool of
+    spinning threads would otherwise compete with the CNN's runtime for the cores."""
+    global _BLAS
+    if _BLAS is None:
+        from threadpoolctl import ThreadpoolController
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=1, user_api='blas')

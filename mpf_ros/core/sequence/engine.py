@@ -89,8 +89,11 @@ class MatchResult:
 
 
 def build_matchers(descriptors, methods: Iterable[str],
-                   cnnd_grid: tuple[int, int] | None = None, hog_storage: str = 'int8'):
+                   cnnd_grid: tuple[int, int] | None = None, hog_storage: str = 'int8',
+                   products: str = 'torch'):
     """Distance functions over the reference descriptors, one per method (in ``methods`` order).
+    ``products``: what multiplies HOG and CNN (``HOGMatcher``): ``'torch'`` or
+    ``'onnxruntime'`` (no torch in the process).
 
     ``descriptors``: a mapping of ``(N, ...)`` arrays, or a ``TemplateStore`` (then HOG and
     CNN are read from the map a chunk of rows at a time, never decoded whole: a compact map
@@ -113,9 +116,9 @@ def build_matchers(descriptors, methods: Iterable[str],
         if m == 'sad':
             out[m] = SADMatcher(t)
         elif m == 'hog':
-            out[m] = HOGMatcher(t, hog_storage)
+            out[m] = HOGMatcher(t, hog_storage, products=products)
         elif m == 'cnn':
-            out[m] = CNNMatcher(t)
+            out[m] = CNNMatcher(t, products=products)
         elif m == 'cnnd':
             if cnnd_grid is None:
                 raise MapCompatibilityError('cnnd needs the feature-map grid size of the map')
