@@ -98,8 +98,12 @@ def _measure(args, map_path: Path, n: int) -> int:
         params['search'] = args.search
     if args.pipeline:
         params['pipeline'] = True
+    if args.cnn_backend:
+        params['cnn_backend'] = args.cnn_backend
+    t_start = time.monotonic()
     proc = start_localizer(params, stdout=subprocess.DEVNULL)
-    rss_loaded = peak = float('nan')
+    rss_loaded = peak = float("nan")
+    torch_loaded, t_up, t_active = None, t_start, t_start
     lat, diags = [], []
     with spinning_node('mpf_bench_node') as node:
         def on_match(m) -> None:
@@ -111,10 +115,14 @@ def _measure(args, map_path: Path, n: int) -> int:
         pub = node.create_publisher(Image, '/bench/image', 10)
         client = LifecycleClient(node)
         try:
-            if not (client.wait(60) and client.change('configure') and
-                    client.change('activate')):
+            if not client.wait(60):
+                raise RuntimeError('the localizer did not come up')
+            t_up = time.monotonic()
+            if not (client.change('configure') and client.change('activate')):
                 raise RuntimeError('could not configure/activate the localizer')
+            t_active = time.monotonic()
             rss_loaded = _status_mb(proc.pid, 'VmRSS')
+            torch_loaded = _maps_torch(proc.pid)
             wait_for_subscribers(pub, 1, timeout=30.0, settle=1.0)
             msg = Image(height=480, width=640, encoding='rgb8', step=640 * 3)
             msg.header.frame_id = 'camera'
@@ -146,17 +154,30 @@ def _measure(args, map_path: Path, n: int) -> int:
            'search': args.search or 'auto (the node default)',
            'map': str(args.map) if args.map is not None else f'synthetic, {args.map_codec}',
            'node_rss_mb_loaded': rss_loaded, 'node_peak_rss_mb': peak,
-           'pipeline': bool(args.pipeline)}
+           'startup_s': t_up - t_start, 'configure_activate_s': t_active - t_up,
+           'cnn_backend': args.cnn_backend or 'auto (the node default)',
+           'torch_loaded': torch_loaded, 'pipeline': bool(args.pipeline)}
     print(f'{args.frames} frames 640x480 rgb8 at {args.hz:g} Hz, map N={n}: '
           f'{len(lat)} answered ({out["frames_dropped"]} dropped by design, queue '
           f'{args.queue_size}; {out["frames_missing_by_stamp"]} missing by the stamps); '
           f'stamp -> /mpf/match latency median {out["latency_ms_median"]:.1f}'
           f' ms, p95 {out["latency_ms_p95"]:.1f} ms; throughput {out["throughput_hz"]:.1f} Hz; '
-          f'node RSS {rss_loaded:.0f} MB with the map loaded, peak {peak:.0f} MB')
+          f'node RSS {rss_loaded:.0f} MB with the map loaded, peak {peak:.0f} MB; up in '
+          f'{out["startup_s"]:.1f} s, configured and active {out["configure_activate_s"]:.1f} s '
+          f'later; torch {"loaded" if torch_loaded else "not loaded"}')
     if args.json:
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
+
+
+def _maps_torch(pid: int) -> bool | None:
+    """Whether process ``pid`` has torch's library mapped (None when it cannot be read)."""
+    try:
+        with open(f'/proc/{pid}/maps') as f:
+            return any('libtorch' in line for line in f)
+    except OSError:
+        return None
 
 
 def add_arguments(p) -> None:
@@ -171,6 +192,8 @@ def add_arguments(p) -> None:
     p.add_argument('--hz', type=float, default=20.0)
     p.add_argument('--frames', type=int, default=400)
     p.add_argument('--queue-size', type=int, default=2)
+    p.add_argument('--cnn-backend', choices=['auto', 'torch', 'onnxruntime', 'openvino'],
+                   help="the node's cnn_backend (default: the node's, auto)")
     p.add_argument('--dds-profile', help="Fast DDS XML profile for the node and this process: "
                    "'shipped' (config/fastdds_localhost.xml) or a path; default: Fast DDS's own "
                    "defaults (or FASTRTPS_DEFAULT_PROFILES_FILE if set)")
