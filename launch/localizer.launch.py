@@ -16,18 +16,20 @@ from launch_ros.actions import Node
 from launch_ros.parameter_descriptions import ParameterValue
 from launch_ros.substitutions import FindPackageShare
 
+from mpf_ros.ros.params import BY_NAME  # the node's one parameter table
+
 
 def generate_launch_description() -> LaunchDescription:
     default_params = PathJoinSubstitution([FindPackageShare('mpf_ros'), 'config',
                                            'localizer.yaml'])
     return LaunchDescription([
-        DeclareLaunchArgument('map_path', description='template store (.npz) from build-map'),
-        DeclareLaunchArgument('image_topic', default_value='/camera/image_raw',
-                              description='sensor_msgs/Image topic to localize from'),
+        DeclareLaunchArgument('map_path', description=BY_NAME['map_path'].description),
+        DeclareLaunchArgument('image_topic', default_value=BY_NAME['image_topic'].default,
+                              description=BY_NAME['image_topic'].description),
         DeclareLaunchArgument('params_file', default_value=default_params,
                               description='ROS 2 parameter file for the node'),
-        DeclareLaunchArgument('autostart', default_value='true',
-                              description='configure and activate at start-up'),
+        DeclareLaunchArgument('autostart', default_value='true',  # the node's own is false
+                              description=BY_NAME['autostart'].description),
         Node(
             package='mpf_ros', executable='localizer', name='mpf_localizer', output='screen',
             parameters=[

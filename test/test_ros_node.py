@@ -241,6 +241,10 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
         assert not ok and 'preset: expected one of robust, paper' in reason
         assert client.set_parameter('queue_size', 20) == (True, '')
         assert client.change('configure') and client.state() == 'inactive'
+        # the CNN on ONNX Runtime (cnn_backend auto; its export cached by the data fixture's
+        # extractor): torch is never loaded into the node
+        assert Path(f'/proc/{proc.pid}/maps').is_file()
+        assert 'libtorch' not in Path(f'/proc/{proc.pid}/maps').read_text()
         # read on configure: refused while configured, with what to do instead
         ok, reason = client.set_parameter('pipeline', True)
         assert not ok and 'cleanup' in reason
@@ -252,6 +256,7 @@ def test_parameters_out_of_range_are_refused_with_a_reason(ros_env, data):
         client.close()
         out = _stop(proc)
     assert "configure failed: parameter 'queue_size': expected type integer" in out
+    assert 'on onnxruntime (cnn_backend auto)' in out
     assert 'accepting matches with quality <= 0.1' in out  # the paper preset's rule
 
 

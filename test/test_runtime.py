@@ -129,3 +129,29 @@ def test_onnxruntime_gives_torchs_descriptors_on_real_frames(monkeypatch, tmp_pa
         n += 1
     assert n >= 18 and cfg.methods == ('sad', 'hog', 'cnn', 'cnnd')
     assert same >= 0.99 * channels
+
+
+@pytest.mark.slow
+def test_bench_reports_each_method_per_backend_side_by_side(tmp_path):
+    """``bench --json``: today's keys, and ``extraction_ms_by_backend`` with sad, hog,
+    cnn_forward and all_four for torch and onnxruntime, timed in the same run, and the
+    extraction beside one busy process."""
+    import subprocess
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    out = subprocess.run([sys.executable, '-m', 'mpf_ros', 'bench', '--n', '200', '--repeat', '6',
+                          '--search', 'exact', '--threads', '1', '--contention', '1',
+                          '--json', str(tmp_path / 'b.json')],
+                         cwd=root, capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stderr[-3000:]
+    rep = json.loads((tmp_path / 'b.json').read_text())
+    assert {'sad', 'hog', 'cnn_forward', 'all_four'} <= set(rep['extraction_ms'])
+    assert rep['cnn_backend'] == 'onnxruntime'
+    by = rep['extraction_ms_by_backend']
+    assert {'torch', 'onnxruntime'} <= set(by)
+    for figures in by.values():
+        assert {'sad', 'hog', 'cnn_forward', 'all_four'} <= set(figures)
+        assert all(v > 0 for v in figures.values())
+    assert rep['extraction_contention']['busy_processes'] == 1
+    assert rep['extraction_contention']['all_four_ms_busy'] > 0
+    assert 'onnxruntime over torch: cnn_forward' in out.stdout

@@ -449,10 +449,10 @@ def _synthetic_query(channels: int, grid, rng) -> dict:
 def extraction_by_backend(ecfg, frame, grey, repeat: int, rounds: int = 3) -> dict:
     """``{runtime: {sad, hog, cnn_forward, all_four}}`` ms for every runtime of the bundled
     CNN that is installed, timed in alternating rounds (the median of each), so that the
-    host's noise hits every runtime alike. HOG's formula path (``hog_by_formula``: the
-    gradients by arctan2, what the uint8 lookup replaced) is timed beside it."""
+    host's noise hits every runtime alike; SAD and HOG with their resizing, as in
+    ``extraction_ms``. HOG's formula path (``hog_by_formula``: the same descriptor with the
+    gradients by arctan2, what the uint8 table replaced) is timed beside it."""
     from mpf_ros.core.describe import runtime
-    from mpf_ros.core.describe.hog import gradients_by_formula
     extractors = {}
     for name in ('torch', 'onnxruntime', 'openvino'):
         if not runtime.installed(name):
@@ -461,17 +461,19 @@ def extraction_by_backend(ecfg, frame, grey, repeat: int, rounds: int = 3) -> di
             ecfg, cnn=dataclasses.replace(ecfg.cnn, runtime=name)))
         if getattr(ex.backbone, 'runtime', None) == name:  # not a fall-back to torch
             extractors[name] = ex
-    small = resize(grey, 64, 32, ecfg.resize)
-    mid = resize(grey, 640, 320, ecfg.resize)
-    scaled = mid.astype(np.float32) * np.float32(1 / 255)
     per = max(3, repeat // rounds)
     samples = {name: collections.defaultdict(list) for name in extractors}
     for _ in range(rounds):
         for name, ex in extractors.items():
             got = samples[name]
-            got['sad'].append(_time(lambda: sad_descriptor(small, ecfg.sad), per))
-            got['hog'].append(_time(lambda: hog_descriptor(mid, ecfg.hog), per))
-            got['hog_by_formula'].append(_time(lambda: gradients_by_formula(scaled, 9), per))
+            got['sad'].append(_time(lambda: sad_descriptor(
+                resize(grey, 64, 32, ecfg.resize), ecfg.sad), per))
+            got['hog'].append(_time(lambda: hog_descriptor(
+                resize(grey, 640, 320, ecfg.resize), ecfg.hog), per))
+            # the float path: the same descriptor by arctan2, what the uint8 table replaced
+            got['hog_by_formula'].append(_time(lambda: hog_descriptor(
+                resize(grey, 640, 320, ecfg.resize).astype(np.float32) * np.float32(1 / 255),
+                ecfg.hog), per))
             got['cnn_forward'].append(_time(lambda: ex.backbone.feature_map(frame), per))
             got['all_four'].append(_time(lambda: ex.extract(frame), per))
     return {name: {k: float(np.median(v)) for k, v in got.items()}
