@@ -19,6 +19,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -166,6 +167,8 @@ def _measure(args, map_path: Path, n: int) -> int:
           f'{out["startup_s"]:.1f} s, configured and active {out["configure_activate_s"]:.1f} s '
           f'later; torch {"loaded" if torch_loaded else "not loaded"}')
     if args.json:
+        from mpf_ros.tools.provenance import provenance
+        out.update(provenance('python -m mpf_ros ' + ' '.join(sys.argv[1:])))
         Path(args.json).write_text(json.dumps(out, indent=1))
     return 0
 
