@@ -446,7 +446,7 @@ def _synthetic_query(channels: int, grid, rng) -> dict:
                               rng.integers(0, grid[1], channels)], axis=1).astype(np.int16)}
 
 
-def extraction_by_backend(ecfg, frame, grey, repeat: int, rounds: int = 3) -> dict:
+def extraction_by_backend(ecfg, frame, grey, repeat: int, rounds: int = 5) -> dict:
     """``{runtime: {sad, hog, cnn_forward, all_four}}`` ms for every runtime of the bundled
     CNN that is installed, timed in alternating rounds (the median of each), so that the
     host's noise hits every runtime alike; SAD and HOG with their resizing, as in
