@@ -16,7 +16,11 @@ TITLES = {'trust/protocol.json': 'The robust preset on the development data, ver
           'confidence/study.json': 'Self-calibrating acceptance statistics, leave-one-dataset-out',
           'descriptors/study.json': 'Better CNN descriptors, leave-one-dataset-out',
           'motion/stiffness.json': 'The velocity-state model\'s stiffness, leave-one-dataset-out',
-          'ablation/robust.json': 'Remove-one ablation of the robust preset (verification on)'}
+          'ablation/robust.json': 'Remove-one ablation of the robust preset (verification on)',
+          'extraction/equivalence.json': 'The CNN on torch and on ONNX Runtime: the same results?',
+          'bench/robust_4000_by_backend_threads1.json': 'Extraction per CNN runtime (one thread)',
+          'bench/node_1000_cnn_backend_auto.json': 'The node with the CNN on ONNX Runtime',
+          'bench/node_1000_cnn_backend_torch.json': 'The node with the CNN on torch'}
 
 
 def study_table(d: dict) -> str:
@@ -39,6 +43,61 @@ GROUPS = (('stride 1', lambda r: not r.get('profile') and r['stride'] == 1 and n
           ('speed profiles', lambda r: bool(r.get('profile'))))
 NAMES = {'gardens_point': 'Gardens Point day/night', 'corridor': 'Corridor',
          'nordland_64x32': 'Nordland summer/winter'}
+
+
+def backend_table(d: dict) -> str | None:
+    """bench's extraction per CNN runtime (ms, one run, alternating rounds)."""
+    by = d.get('extraction_ms_by_backend')
+    if not by:
+        return None
+    keys = ('sad', 'hog', 'hog_by_formula', 'cnn_forward', 'all_four')
+    out = ['| runtime | ' + ' | '.join(keys) + ' |', '|---' * (len(keys) + 1) + '|']
+    out += [f'| {name} | ' + ' | '.join(f'{f[k]:.2f}' for k in keys) + ' |'
+            for name, f in by.items()]
+    if 'torch' in by and 'onnxruntime' in by:
+        t, o = by['torch'], by['onnxruntime']
+        before = t['all_four'] + t['hog_by_formula'] - t['hog']
+        out.append(f"\nonnxruntime over torch: CNN forward {o['cnn_forward'] / t['cnn_forward']:.2f}x, "
+                   f"all four {o['all_four'] / t['all_four']:.2f}x ({o['all_four'] / before:.2f}x "
+                   f"torch with HOG by arctan2, as before the table lookup).")
+    c = d.get('extraction_contention')
+    if c:
+        out.append(f"Beside {c['busy_processes']} busy process: all four {c['all_four_ms_busy']:.2f} "
+                   f"ms against {c['all_four_ms_alone']:.2f} alone ({c['ratio']:.2f}x).")
+    return '\n'.join(out)
+
+
+def node_table(d: dict) -> str | None:
+    """bench-node's node process: memory, start-up, latency, torch loaded or not."""
+    if 'node_peak_rss_mb' not in d or 'torch_loaded' not in d:
+        return None
+    return ('| cnn_backend | torch loaded | RSS with the map (MB) | peak RSS (MB) | '
+            'configure + activate (s) | latency median / p95 (ms) |\n|---|---|---|---|---|---|\n'
+            f"| {d['cnn_backend']} | {d['torch_loaded']} | {d['node_rss_mb_loaded']:.0f} | "
+            f"{d['node_peak_rss_mb']:.0f} | {d['configure_activate_s']:.1f} | "
+            f"{d['latency_ms_median']:.1f} / {d['latency_ms_p95']:.1f} |")
+
+
+def equivalence_table(d: dict) -> str | None:
+    """experiments.backend_equivalence: each run's figures under both runtimes."""
+    if 'descriptors' not in d or 'rows' not in d:
+        return None
+    a, b = d['backends'][0], d['backends'][-1]
+    out = [f'| dataset | direction | preset | R@1 {a} / {b} | precision {a} / {b} | '
+           f'recall {a} / {b} | frames that differ |', '|---|---|---|---|---|---|---|']
+    for r in d['rows']:
+        diff = '; '.join(f"{f['frame']}: template {f['template'][0]} / {f['template'][1]}, "
+                         f"accepted {f['accepted'][0]} / {f['accepted'][1]}"
+                         for f in r['differing_frames']) or 'none'
+        out.append(f"| {r['dataset']} | {r['direction']} | {r['preset']} | "
+                   + ' | '.join(f"{r[a][k]:.4f} / {r[b][k]:.4f}" for k in
+                                ('recall_at_1', 'precision_at_threshold', 'recall_at_threshold'))
+                   + f' | {diff} |')
+    low = min(v['cnn_cosine_min'] for v in d['descriptors'].values())
+    cells = min(v['cnnd_same_cell_share_min'] for v in d['descriptors'].values())
+    out.append(f'\nCNN descriptors of every frame: cosine {a} / {b} at least {low:.10f}; '
+               f'CNN-D: at least {cells:.3f} of the channels in the same cell on every frame.')
+    return '\n'.join(out)
 
 
 def _span(values) -> str:
@@ -83,7 +142,8 @@ def main() -> int:
     for path in sorted((ROOT / 'results').rglob('*.json')):
         rel = path.relative_to(ROOT / 'results').as_posix()
         d = json.loads(path.read_text())
-        table = d.get('table') or (study_table(d) if 'leave_one_dataset_out' in d else None)
+        table = d.get('table') or (study_table(d) if 'leave_one_dataset_out' in d else None) \
+            or backend_table(d) or node_table(d) or equivalence_table(d)
         if not table:
             continue
         out += [f'## {TITLES.get(rel, rel)}', '',
