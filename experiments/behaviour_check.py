@@ -29,7 +29,8 @@ FIGURES = ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p', 'n_queries', 'query
            'precision_at_threshold', 'recall_at_threshold', 'n_accepted')
 
 
-def run_all(out: Path, datasets: list[str], presets: list[str], timeout: float) -> None:
+def run_all(out: Path, datasets: list[str], presets: list[str], timeout: float,
+            extra: list[str] = ()) -> None:
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     for ds in datasets:
@@ -41,7 +42,7 @@ def run_all(out: Path, datasets: list[str], presets: list[str], timeout: float) 
                 cmd = [sys.executable, '-m', 'mpf_ros', 'evaluate',
                        '--reference', str(DATA / ds / ref), '--query', str(DATA / ds / query),
                        '--gt', str(DATA / ds / 'ground_truth.csv'), '--preset', preset,
-                       '--cache', str(ROOT / '.mpf_cache'), '--json', str(path)]
+                       '--cache', str(ROOT / '.mpf_cache'), '--json', str(path), *extra]
                 subprocess.run(cmd, cwd=ROOT, check=True, timeout=timeout,
                                capture_output=True)
                 d = json.loads(path.read_text())
@@ -98,6 +99,8 @@ def main(argv=None) -> int:
     p.add_argument('--datasets', default=','.join(PAIRS))
     p.add_argument('--presets', default=','.join(PRESETS))
     p.add_argument('--timeout', type=float, default=1800.0, help='seconds per run')
+    p.add_argument('--cnn-backend', help="evaluate's --cnn-backend (what the matchers' products "
+                   'run on; the cached descriptors are the same)')
     a = p.parse_args(argv)
     if a.compare:
         problems = compare(*a.compare, a.tol)
@@ -109,7 +112,8 @@ def main(argv=None) -> int:
         return 1 if problems else 0
     if not a.out:
         p.error('give --out FOLDER to run, or --compare BEFORE AFTER')
-    run_all(a.out, a.datasets.split(','), a.presets.split(','), a.timeout)
+    run_all(a.out, a.datasets.split(','), a.presets.split(','), a.timeout,
+            ['--cnn-backend', a.cnn_backend] if a.cnn_backend else [])
     return 0
 
 
