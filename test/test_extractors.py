@@ -38,6 +38,8 @@ def _dataset_greys(per_folder: int = 6):
     from mpf_ros.core.config import ExtractorConfig
     from mpf_ros.core.describe.imageops import load_rgb, resize, to_grey
     cfg = ExtractorConfig()
+    if not DATA.is_dir():
+        pytest.skip('../shared/data is not here')
     folders = sorted(p for p in DATA.glob('*/*') if p.is_dir())
     assert len(folders) >= 6, f'expected the development traverses under {DATA}'
     for folder in folders:
