@@ -11,6 +11,21 @@ os.environ.setdefault('ROS_AUTOMATIC_DISCOVERY_RANGE', 'LOCALHOST')
 
 DATA = Path(__file__).resolve().parents[1].parent / 'shared' / 'data'
 
+
+def dataset_frames(per_folder: int):
+    """``(path, rgb)`` of ``per_folder`` frames spread over every development traverse
+    (skips the test where ../shared/data is not beside the clone)."""
+    import pytest
+    from mpf_ros.core.describe.imageops import load_rgb
+    if not DATA.is_dir():
+        pytest.skip('../shared/data is not here')
+    folders = sorted(p for p in DATA.glob('*/*') if p.is_dir())
+    assert len(folders) >= 6, f'expected the development traverses under {DATA}'
+    for folder in folders:
+        files = sorted(folder.glob('*.png')) + sorted(folder.glob('*.jpg'))
+        for f in files[::max(1, len(files) // per_folder)][:per_folder]:
+            yield f, load_rgb(f)
+
 #: With MPF_FAIL_ON_SKIP=1 (.ci/run sets it) a skipped test fails the run unless its reason
 #: matches one of these, or one of MPF_ALLOWED_SKIPS (comma separated; .ci/run adds
 #: 'colcon' only when it could not install colcon and 'shared/data' only when ../shared/data

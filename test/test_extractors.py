@@ -34,18 +34,12 @@ def test_hog_matches_scikit_image():
 def _dataset_greys(per_folder: int = 6):
     """A few frames of every development traverse, grey at HOG's 640 x 320 (as the
     extractor makes them)."""
-    from conftest import DATA
+    from conftest import dataset_frames
     from mpf_ros.core.config import ExtractorConfig
-    from mpf_ros.core.describe.imageops import load_rgb, resize, to_grey
+    from mpf_ros.core.describe.imageops import resize, to_grey
     cfg = ExtractorConfig()
-    if not DATA.is_dir():
-        pytest.skip('../shared/data is not here')
-    folders = sorted(p for p in DATA.glob('*/*') if p.is_dir())
-    assert len(folders) >= 6, f'expected the development traverses under {DATA}'
-    for folder in folders:
-        files = sorted(folder.glob('*.png')) + sorted(folder.glob('*.jpg'))
-        for f in files[::max(1, len(files) // per_folder)][:per_folder]:
-            yield f, resize(to_grey(load_rgb(f)), cfg.hog.width, cfg.hog.height, cfg.resize)
+    for f, rgb in dataset_frames(per_folder):
+        yield f, resize(to_grey(rgb), cfg.hog.width, cfg.hog.height, cfg.resize)
 
 
 def test_hog_by_table_is_the_formula_within_one_rounding():

@@ -95,16 +95,9 @@ def test_auto_takes_the_first_installed_runtime_and_torch_on_cuda(monkeypatch):
 
 
 def _real_frames(per_folder: int = 3):
-    from conftest import DATA
-    from mpf_ros.core.describe.imageops import load_rgb
-    if not DATA.is_dir():
-        pytest.skip('../shared/data is not here')
-    folders = sorted(p for p in DATA.glob('*/*') if p.is_dir())
-    assert len(folders) >= 6, f'expected the development traverses under {DATA}'
-    for folder in folders:
-        files = sorted(folder.glob('*.png')) + sorted(folder.glob('*.jpg'))
-        for f in files[::max(1, len(files) // per_folder)][:per_folder]:
-            yield load_rgb(f)
+    from conftest import dataset_frames
+    for _, rgb in dataset_frames(per_folder):
+        yield rgb
 
 
 def test_onnxruntime_gives_torchs_descriptors_on_real_frames(monkeypatch, tmp_path):

@@ -21,6 +21,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from mpf_ros.core.blas import one_blas_thread
 from mpf_ros.core.describe.cells import Cells, unit_rows
 
 
@@ -145,18 +146,6 @@ AGREE_RADIUS = 1
 MODEL, THRESHOLD = 'similarity', 1.0
 
 
-_BLAS = None
-
-
-def _one_blas_thread():
-    """A context in which numpy's BLAS runs on one thread (``threadpoolctl``)."""
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api='blas')
-
-
 class Verdict:
     """What verification said of one frame: ``shift`` (templates the reported match moved:
     the path's best aligned offset), ``verified``, ``score`` (the path's inlier sum at that
@@ -246,7 +235,7 @@ class Verifier:
         thread. On more, the BLAS pool's threads spin on after each product and slowed the
         CNN's next forward pass to 2.5 times its time (bench, robust, N = 4000: extraction
         64 ms beside verification against 25 ms without it)."""
-        with _one_blas_thread():
+        with one_blas_thread():
             return self._step(cells, path)
 
     def _step(self, cells: np.ndarray | None, path: Sequence[int]) -> Verdict | None:

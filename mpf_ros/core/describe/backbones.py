@@ -15,7 +15,6 @@ template store records so that a map is never matched with features of another n
 from __future__ import annotations
 
 import collections
-import hashlib
 import logging
 import threading
 import warnings
@@ -27,18 +26,11 @@ import numpy as np
 
 from mpf_ros.core.config import CNNConfig
 from mpf_ros.core.describe import runtime
+from mpf_ros.core.describe.runtime import file_sha256
 from mpf_ros.core.errors import ModelError
 
 _CACHE_LOCK = threading.Lock()
 _log = logging.getLogger('mpf_ros')
-
-
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, 'rb') as f:
-        for chunk in iter(lambda: f.read(1 << 20), b''):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Backbone(Protocol):

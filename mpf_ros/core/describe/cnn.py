@@ -15,6 +15,8 @@ from __future__ import annotations
 import numpy as np
 import scipy.sparse as sparse
 
+from mpf_ros.core.blas import one_blas_thread
+
 
 def pooled_max(fmap: np.ndarray) -> np.ndarray:
     """``fmap``: ``(C, H, W)`` -> ``(5 * C,)`` float32 (global max + 4 quadrant maxima)."""
@@ -121,7 +123,6 @@ class CNNMatcher:
         if self.products == 'torch':
             cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
         else:
-            from mpf_ros.core.describe.hog import one_blas_thread
             with one_blas_thread():
                 cos = self.templates @ q
         return 1.0 - cos.astype(np.float64)

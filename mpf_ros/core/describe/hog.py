@@ -15,6 +15,7 @@ import functools
 
 import numpy as np
 
+from mpf_ros.core.blas import one_blas_thread
 from mpf_ros.core.config import HOGConfig
 
 
@@ -268,15 +269,3 @@ class HOGMatcher:
             cos = self._torch.mv(self._t, self._torch.from_numpy(q)).numpy()
         return 1.0 - cos.astype(np.float64)
 
-
-_BLAS = None
-
-
-def one_blas_thread():
-    """A context in which NumPy's BLAS runs on one thread (``threadpoolctl``): its pool of
-    spinning threads would otherwise compete with the CNN's runtime for the cores."""
-    global _BLAS
-    if _BLAS is None:
-        from threadpoolctl import ThreadpoolController
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=1, user_api='blas')

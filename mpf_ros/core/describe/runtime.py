@@ -68,7 +68,8 @@ def resolve(runtime: str, device: str) -> str:
     return next((r for r in PREFERENCE if installed(r)), 'torch')
 
 
-def _sha256(path: Path) -> str:
+def file_sha256(path: Path) -> str:
+    """The SHA-256 of a file, read a MiB at a time."""
     import hashlib
     h = hashlib.sha256()
     with open(path, 'rb') as f:
@@ -100,7 +101,7 @@ def stale_reason(path: Path, want: dict) -> str | None:
     for key, value in want.items():
         if rec.get(key) != value:
             return f'made for {key} {rec.get(key)!r}, needed {value!r}'
-    if _sha256(path) != rec.get('onnx_sha256'):
+    if file_sha256(path) != rec.get('onnx_sha256'):
         return 'its bytes do not match its recorded SHA-256 (corrupt or partly written)'
     return None
 
@@ -149,7 +150,7 @@ def exported_trunk(make_trunk, weights_sha256: str, layer: int, cells_block: int
                               output_names=outputs, opset_version=OPSET, dynamo=False,
                               do_constant_folding=True)
         os.chmod(tmp, 0o644)
-        rec = dict(want, onnx_sha256=_sha256(Path(tmp)), created=time.time())
+        rec = dict(want, onnx_sha256=file_sha256(Path(tmp)), created=time.time())
         meta_tmp.write_text(json.dumps(rec, indent=1))
         os.replace(tmp, path)  # the model first: a record never points at a missing file
         os.replace(meta_tmp, path.with_suffix('.json'))
