@@ -150,3 +150,17 @@ def test_bench_reports_each_method_per_backend_side_by_side(tmp_path):
     assert rep['extraction_contention']['busy_processes'] == 1
     assert rep['extraction_contention']['all_four_ms_busy'] > 0
     assert 'onnxruntime over torch: cnn_forward' in out.stdout
+
+
+def test_a_localizer_asked_for_a_missing_runtime_matches_on_torch(monkeypatch, demo_stores):
+    """``runtime='onnxruntime'`` where it is not installed: the CNN falls back to torch, and
+    so do the HOG and CNN products (ONNX Runtime's would not import)."""
+    from mpf_ros.core.config import engine_config_from_preset
+    from mpf_ros.core.localizer import Localizer
+    ref, query = demo_stores
+    monkeypatch.setitem(sys.modules, 'onnxruntime', None)
+    loc = Localizer(ref, engine_config_from_preset('robust'), load_extractor=False,
+                    runtime='onnxruntime')
+    assert loc.products == 'torch'
+    out = loc.process_descriptors({m: query.descriptors[m][0] for m in loc.methods})
+    assert out.frame == 0

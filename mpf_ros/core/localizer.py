@@ -20,7 +20,7 @@ from mpf_ros.core.errors import MapCompatibilityError
 from mpf_ros.core.describe.extractor import Descriptors, FeatureExtractor
 from mpf_ros.core.sequence.fast import FastEngine, resolve_search
 from mpf_ros.core.sequence.seqslam import SeqSLAMConfig, SeqSLAMEngine
-from mpf_ros.core.describe.runtime import resolve as resolve_runtime
+from mpf_ros.core.describe.runtime import installed, resolve as resolve_runtime
 from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.core.decide.verify import Verifier
 
@@ -74,7 +74,7 @@ class Localizer:
         #: what multiplies HOG and CNN: torch's kernels when the CNN runs on torch (one thread
         #: pool), else ONNX Runtime's and NumPy's, so that the process never imports torch
         self.products = 'torch' if runtime_of(store.extractor.cnn, runtime, device) == 'torch' \
-            else 'onnxruntime'
+            or not installed('onnxruntime') else 'onnxruntime'
         self.extractor = None
         if extractor is not None or load_extractor:
             self.load_extractor(extractor)
@@ -240,4 +240,5 @@ def runtime_of(cnn, runtime: str | None, device: str | None) -> str:
         return 'torch'
     if cnn.backbone == 'onnx':
         return 'onnxruntime'
-    return resolve_runtime(runtime or cnn.runtime, device or cnn.device)
+    chosen = resolve_runtime(runtime or cnn.runtime, device or cnn.device)
+    return chosen if chosen == 'torch' or installed(chosen) else 'torch'  # its fall-back
