@@ -7,8 +7,8 @@ of traverses, with the ground truth carried along.
 * ``reference_stride(K)``: a map of every K-th reference frame (the robot 1/K as fast as the
   map's: it sees each template for K frames).
 * ``profile(NAME)``: a named, deterministic speed profile. The robot's position along the
-  query traverse advances by ``v`` frames per output frame, segment by segment (``v`` in
-  ``{0, 0.5, 1, 2, 3}``); an output frame shows the query frame at ``floor(position)``. When that
+  query traverse advances by ``v`` frames per output frame, segment by segment (``v`` from 0
+  to 4, between and beyond the robust preset's speed classes); an output frame shows the query frame at ``floor(position)``. When that
   is the frame of the previous output (a stop, or half speed), the frame is repeated with fresh
   sensor noise (``imageops.sensor_noise``), as a stationary camera would deliver it.
 
@@ -35,6 +35,15 @@ PROFILES: dict[str, tuple[tuple[float, int], ...]] = {
     'stop-and-go': ((1, 40), (0, 25), (2, 30), (0, 40), (1, 20)),
     # a smooth ramp from half speed to three times the mapping speed and back
     'ramp': ((0.5, 20), (1, 25), (2, 25), (3, 25), (2, 25), (1, 25)),
+    # constant speeds between and beyond the robust preset's speed classes
+    'speed-0.75': ((0.75, 1000),),
+    'speed-1.25': ((1.25, 1000),),
+    'speed-2.5': ((2.5, 1000),),
+    'speed-4': ((4, 1000),),
+    # a continuous ramp, 0.5 -> 4 -> 0.5 times the mapping speed in steps of 0.25 every 3
+    # frames: speeds that no class matches for more than a few frames
+    'ramp-smooth': tuple((0.5 + 0.25 * i, 3) for i in range(15)) +
+    tuple((4.0 - 0.25 * i, 3) for i in range(1, 15)),
 }
 
 
