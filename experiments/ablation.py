@@ -117,7 +117,8 @@ METRICS = ('recall_at_1', 'auc', 'max_f1', 'recall_at_100p', 'precision_at_thres
 def _row(results: dict, label: str, s: dict, timing: dict, note: str = '') -> None:
     """Record one row's four metrics (and what else it carries) and print it."""
     results[label] = {**timing, **{k: s[k] for k in METRICS}}
-    print(f'{label:45s} ' + ' / '.join(f'{s[k]:.2f}' for k in METRICS) + note, flush=True)
+    print(f'{label:45s} ' + ' / '.join('null' if s[k] is None else f'{s[k]:.2f}'
+                                       for k in METRICS) + note, flush=True)
 
 
 def ablation_row(distances, gt, preset: str, overrides: dict) -> tuple[dict, float]:

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.trust_protocol import provenance
+from mpf_ros.core.eval.metrics import precision_text
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / 'shared' / 'data'
@@ -95,7 +96,7 @@ def main(argv=None) -> int:
                 rows.append(row)
                 print(f"{ds} {row['direction']} {preset}: " + ', '.join(
                     f"{b} R@1 {runs[b]['recall_at_1']:.4f} P "
-                    f"{runs[b]['precision_at_threshold']:.4f} R "
+                    f"{precision_text(runs[b]['precision_at_threshold'], runs[b]['n_accepted'], 4)} R "
                     f"{runs[b]['recall_at_threshold']:.4f}" for b in backends)
                     + f', {len(differ)} frames differ ({time.time() - t0:.0f} s)', flush=True)
     agreement = descriptor_agreement(caches, backends[0], backends[-1])

@@ -313,7 +313,9 @@ def means(rows, ds, variant) -> dict | None:
     sel = [r for r in rows if r['dataset'] == ds and r['variant'] == variant]
     if not sel:
         return None
-    ws = lambda k: float(np.mean([r['whole_system'][k] for r in sel]))  # noqa: E731
+    # a run that accepted nothing has no precision (None): the mean is over those that did
+    ws = lambda k: float(np.mean([v for r in sel if (v := r['whole_system'][k]) is not None]  # noqa: E731
+                                 or [np.nan]))
     sf = lambda k: float(np.mean([r['single_frame'][k] for r in sel]))  # noqa: E731
     return {'n_runs': len(sel), 'r1': ws('r1'), 'precision_accepted': ws('precision_accepted'),
             'recall_accepted': ws('recall_accepted'), 'r100p': ws('r100p'),

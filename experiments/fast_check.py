@@ -86,7 +86,8 @@ def main(args) -> int:
                         row[label]['templates_scored'] = out.active
                     print(f'{name:15s} {direction:8s} {ref.n_templates:5d} {preset:7s} '
                           f'{label:13s} ' + '  '.join(
-                        f'{k} {s[k]:.3f}' for k in METRICS) +
+                        f'{k} ' + ('null' if s[k] is None else f'{s[k]:.3f}')
+                        for k in METRICS) +
                         f'  ({time.perf_counter() - t0:.0f} s)', flush=True)
                 rows.append(row)
                 if args.json:

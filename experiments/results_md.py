@@ -105,6 +105,15 @@ def _span(values) -> str:
     return f'{lo:.2f}' if f'{lo:.2f}' == f'{hi:.2f}' else f'{lo:.2f}-{hi:.2f}'
 
 
+def _lowest_precision(rows) -> str:
+    """The lowest precision of ``accepted`` over the runs that accepted something (it is
+    undefined on a run that accepted nothing), and how many accepted nothing."""
+    defined = [r['precision_at_threshold'] for r in rows if r['n_accepted']]
+    none = len(rows) - len(defined)
+    text = f'{min(defined):.3f} (lowest)' if defined else 'null'
+    return text + (f'; {none} run{"s" if none > 1 else ""} accepted nothing' if none else '')
+
+
 def readme_table(d: dict) -> str:
     """The README's one table: the robust preset per dataset and kind of run (both
     directions pooled), ranges over the runs."""
@@ -118,7 +127,7 @@ def readme_table(d: dict) -> str:
                 continue
             out.append(f"| {NAMES.get(ds, ds)}, {label} | {len(sel)} | "
                        f"{_span([r['recall_at_1'] for r in sel])} | "
-                       f"{min(r['precision_at_threshold'] for r in sel):.3f} (lowest) | "
+                       f"{_lowest_precision(sel)} | "
                        f"{_span([r['recall_at_threshold'] for r in sel])} |")
     return '\n'.join(out) + (f"\n\nCommit {d['commit'][:10]}, {d['date'][:10]}, "
                               f"{d['machine']}.")

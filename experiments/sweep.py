@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from mpf_ros.core.eval.metrics import precision_text
 from mpf_ros.core.config import engine_config_from_preset
 from mpf_ros.core.sequence.engine import engine_for, frame_inputs
 from mpf_ros.core.decide.confidence import posterior_confidence
@@ -303,7 +304,8 @@ def main(args) -> int:
             rows.append(row)
             print(f'| {row["dataset"]} | {row["direction"]} | {row["speed"]} | {row["preset"]} '
                   f'| {row["recall_at_1"]:.2f} | {row["recall_at_100p"]:.2f} | '
-                  f'{row["precision_at_threshold"]:.3f} | {row["recall_at_threshold"]:.2f} | '
+                  f'{precision_text(row["precision_at_threshold"], row["n_accepted"])} | '
+                  f'{row["recall_at_threshold"]:.2f} | '
                   f'{row["n_accepted"]} ({row["n_accepted_wrong"]}) | {row["engine_ms"]:.2f} |',
                   flush=True)
             if extra is not None:

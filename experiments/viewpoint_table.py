@@ -7,6 +7,8 @@ import argparse
 import json
 from pathlib import Path
 
+from mpf_ros.core.eval.metrics import precision_text
+
 NAMES = {('gardens_point', 'fwd'): 'Gardens Point day -> night',
          ('gardens_point', 'rev'): 'Gardens Point night -> day',
          ('corridor', 'fwd'): 'Corridor ref -> query', ('corridor', 'rev'): 'Corridor query -> ref',
@@ -58,7 +60,8 @@ def summarise(folder: Path) -> tuple[list[dict], str]:
                              'shift': float(sh), 'speed': speed, 'reference': d['reference'],
                              'query': d['query'], **{k: d[k] for k in KEYS},
                              **{k: d[k] for k in OPTIONAL_KEYS if k in d}})
-                cells.append(f"{d['recall_at_1']:.2f} / {d['precision_at_threshold']:.3f} "
+                cells.append(f"{d['recall_at_1']:.2f} / "
+                             f"{precision_text(d['precision_at_threshold'], d['n_accepted'])} "
                              f"({d['n_accepted']}, {d['n_accepted_wrong']})")
             sign = '+' if not sh.startswith('-') else ''
             lines.append(f'| {name} | {sign}{sh} | ' + ' | '.join(cells) + ' |')

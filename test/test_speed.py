@@ -297,8 +297,13 @@ def test_profiles_are_deterministic_and_mix_speeds():
     for name in PROFILES:
         a, b = profile(name, 500), profile(name, 500)
         assert np.array_equal(a.source, b.source) and np.array_equal(a.repeat, b.repeat)
-        steps = set(np.diff(a.source).tolist())
-        assert steps >= {0, 1, 2}, name
+        steps = np.diff(a.source)
+        if name.startswith('speed-'):  # one constant speed: its mean step is that speed
+            v = float(name.split('-', 1)[1])
+            assert abs(steps.mean() - v) < 0.02, name
+            assert set(steps.tolist()) <= {int(v), int(v) + 1}, name
+        else:
+            assert set(steps.tolist()) >= {0, 1, 2}, name
         assert np.all(np.diff(a.source) >= 0) and a.source[-1] < 500
         assert np.array_equal(a.repeat[1:], a.source[1:] == a.source[:-1])
     mixed = profile('mixed', 2000)

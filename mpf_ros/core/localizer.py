@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import math
 import time
 from typing import Mapping
 
@@ -22,7 +21,8 @@ from mpf_ros.core.sequence.fast import FastEngine, resolve_search
 from mpf_ros.core.sequence.seqslam import SeqSLAMConfig, SeqSLAMEngine
 from mpf_ros.core.describe.runtime import installed, resolve as resolve_runtime
 from mpf_ros.core.map.store import TemplateStore
-from mpf_ros.core.decide.verify import Verifier
+from mpf_ros.core.decide.decision import decide
+from mpf_ros.core.decide.verify import Verdict, Verifier
 
 log = logging.getLogger('mpf_ros')
 
@@ -186,33 +186,23 @@ class Localizer:
         else:
             result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
+        verdict = None
         if self.verifier is not None:
             #: the engine's own result of the frame just processed, before verification
             self.last_unverified = result
-            result = self.verify(result, desc.get('cells'))
-        return result
+            verdict = self.verify(result, desc.get('cells'))
+        belief = self.engine.belief() if result.localized and \
+            hasattr(self.engine, 'belief') else None
+        return decide(result, belief, verdict, self.config, self.store.n_templates)
 
-    def verify(self, result: MatchResult, cells) -> MatchResult:
-        """The engine's result checked by the verifier (``core/decide/verify.py``): a verified match
-        is accepted and, unless the engine accepted it already, moved to its verified shift
-        (the path with it)."""
+    def verify(self, result: MatchResult, cells) -> Verdict | None:
+        """What the verifier (``core/decide/verify.py``) says of the engine's path this frame
+        (None: nothing to verify); ``decision.decide`` reads it."""
         t0 = time.perf_counter()
         path = result.path if result.localized else ()
         verdict = self.verifier.step(cells, path)
         self.timing['verify_ms'] = (time.perf_counter() - t0) * 1000.0
-        if verdict is None:
-            return result
-        ratio = verdict.ratio if math.isfinite(verdict.decoy) else float('nan')
-        if not verdict.verified:
-            return dataclasses.replace(result, verify_ratio=ratio)
-        if result.accepted:  # the engine's own acceptance stands where it put it
-            return dataclasses.replace(result, verified=True, verify_ratio=ratio)
-        n = self.store.n_templates
-        s = verdict.shift
-        return dataclasses.replace(
-            result, template=int(min(max(result.template + s, 0), n - 1)),
-            path=tuple(int(min(max(k + s, 0), n - 1)) for k in result.path),
-            accepted=True, verified=True, verify_ratio=ratio)
+        return verdict
 
     def describe(self, rgb: np.ndarray) -> Descriptors:
         """One RGB frame ``(H, W, 3)`` uint8 -> its descriptors (the frame checked against the

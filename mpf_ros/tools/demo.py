@@ -18,7 +18,7 @@ from mpf_ros.core.config import ExtractorConfig, engine_config_from_preset
 from mpf_ros.core.eval.demo_route import make_demo_route
 from mpf_ros.core.describe.extractor import FeatureExtractor
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.eval.metrics import GroundTruth, summarise
+from mpf_ros.core.eval.metrics import GroundTruth, precision_text, summarise
 from mpf_ros.core.map.build import build_store
 from mpf_ros.tools.evaluate import pr_score, ranking
 
@@ -39,7 +39,7 @@ def frames_from_args(args):
     return ref_frames, q_frames, gt, names_r, str(args.query)
 
 
-def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int, float, float]:
+def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int, float | None, float]:
     """Metrics of one demo run plus the precision and recall of its accepted matches.
 
     Returns ``(summarise(...) dict, number accepted, precision, recall)``.
@@ -47,7 +47,7 @@ def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int,
     s = summarise(templates, quality, gt)
     acc = [i for i, a in enumerate(accepted) if a]
     correct = sum(gt.correct(i, templates[i]) for i in acc)
-    precision = correct / len(acc) if acc else float('nan')
+    precision = correct / len(acc) if acc else None  # undefined: nothing accepted
     return s, len(acc), precision, correct / max(s['n_with_match'], 1)
 
 
@@ -105,7 +105,7 @@ def main(args) -> int:
         'methods': list(cfg.methods), 'fusion': cfg.fusion,
     }
     print(f'summary: {summary["frames"]} frames, {summary["accepted"]} accepted matches, '
-          f'precision {precision:.3f}, recall {recall:.3f} at {cfg.acceptance_rule()}; '
+          f'precision {precision_text(precision, n_accepted)}, recall {recall:.3f} at {cfg.acceptance_rule()}; '
           f'R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; latency median {summary["latency_ms_median"]:.1f}'
           f' ms, p95 {summary["latency_ms_p95"]:.1f} ms')

@@ -16,8 +16,10 @@ from mpf_ros.core.config import CNN_RUNTIMES, EngineConfig, parse_free_speeds, p
 from mpf_ros.core.sequence.engine import MatchResult
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
-from mpf_ros.core.eval.metrics import GroundTruth, read_positions_csv, summarise
+from mpf_ros.core.eval.metrics import (GroundTruth, interval_coverage, precision_text,
+                                       read_positions_csv, summarise)
 from mpf_ros.core.map.store import TemplateStore
+from mpf_ros.core.decide.posterior import INTERVAL_LEVEL
 from mpf_ros.tools import speed_protocol
 from mpf_ros.tools.traverse import is_store
 
@@ -141,7 +143,8 @@ def accepted_metrics(templates, accepted, gt: GroundTruth, convention: str) -> d
         recall = n_ok / max(n_ok + rejected, 1)
     else:
         recall = n_ok / max(sum(gt.has_match(i) for i in range(len(templates))), 1)
-    return {'precision_at_threshold': n_ok / n_acc if n_acc else 1.0,
+    # undefined where nothing was accepted: None (null in the JSON), never a perfect 1.0
+    return {'precision_at_threshold': n_ok / n_acc if n_acc else None,
             'recall_at_threshold': recall, 'n_accepted': n_acc,
             'n_accepted_wrong': n_acc - n_ok}
 
@@ -266,6 +269,9 @@ def main(args) -> int:
     label = 'seqslam' if args.baseline else \
         f'{",".join(cfg.methods)} fusion={cfg.fusion} preset={args.preset}'
     summary['breakdown'] = frame_breakdown(out.results, gt, ref, schedule, args)
+    summary.update(interval_coverage(
+        [(r.interval_low, r.interval_high) if r.localized and r.interval_low >= 0 else None
+         for r in out.results], gt, INTERVAL_LEVEL))
     if out.unverified is not None:
         plain = report(out.unverified, gt, args.recall, score)
         summary['unverified'] = {k: plain[k] for k in (
@@ -293,12 +299,14 @@ def main(args) -> int:
                      'accepted': r.accepted, 'sequence_length': r.sequence_length,
                      'status': r.status, 'verified': r.verified,
                      'verify_ratio': _finite(r.verify_ratio),
+                     'interval': [r.interval_low, r.interval_high] if r.localized and
+                     r.interval_low >= 0 else None,
                      'path': [int(k) for k in r.path]}
                     for r in out.results],
     })
     print(f'{label}: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  '
           f'maxF1 {summary["max_f1"]:.3f}  R@100P {summary["recall_at_100p"]:.3f}  '
-          f'accepted: P {summary["precision_at_threshold"]:.3f} R '
+          f'accepted: P {precision_text(summary["precision_at_threshold"], summary["n_accepted"])} R '
           f'{summary["recall_at_threshold"]:.3f} ({summary["n_accepted"]} accepted, '
           f'{summary["n_accepted_wrong"]} wrong)  '
           f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
@@ -306,7 +314,7 @@ def main(args) -> int:
         u = summary['unverified']
         print(f'  verified {summary["n_verified"]} frames ({out.verify_ms:.1f} ms/frame); '
               f'unverified: R@1 {u["recall_at_1"]:.3f}  accepted: P '
-              f'{u["precision_at_threshold"]:.3f} R {u["recall_at_threshold"]:.3f} '
+              f'{precision_text(u["precision_at_threshold"], u["n_accepted"])} R {u["recall_at_threshold"]:.3f} '
               f'({u["n_accepted"]} accepted, {u["n_accepted_wrong"]} wrong)')
     if args.breakdown:
         print(breakdown_table(summary['breakdown']))

@@ -150,3 +150,40 @@ def summarise(templates: Sequence[int], quality: Sequence[float], gt: GroundTrut
         'pr_points': [{'threshold': float(t), 'precision': float(pp), 'recall': float(rr)}
                       for t, pp, rr in zip(curve['thresholds'], p, r)],
     }
+
+
+def precision_text(precision: float | None, n_accepted: int, digits: int = 3) -> str:
+    """The precision of ``accepted`` for a table or a log line: undefined where nothing was
+    accepted (``precision`` None or NaN), so written as such, with the count."""
+    if precision is None or n_accepted == 0 or not math.isfinite(float(precision)):
+        return f'null ({n_accepted} accepted)'
+    return f'{float(precision):.{digits}f}'
+
+
+def true_place(gt: GroundTruth, query: int) -> int | None:
+    """The template a query was taken at: the middle of its ground-truth set (which holds
+    the true place and the tolerance either side of it); None without a match."""
+    if not gt.has_match(query):
+        return None
+    s = sorted(gt.sets[query])
+    return s[len(s) // 2]
+
+
+def interval_coverage(intervals: Sequence[tuple[int, int] | None], gt: GroundTruth,
+                      level: float) -> dict:
+    """How often the published intervals ``[low, high]`` (None: not localized) hold the true
+    place (``true_place``), against the ``level`` they claim: the calibration of the
+    along-route uncertainty. Over the queries that have an interval and a true match;
+    ``interval_coverage`` None when there are none."""
+    held, widths = [], []
+    for i, iv in enumerate(intervals):
+        t = true_place(gt, i)
+        if iv is None or t is None:
+            continue
+        lo, hi = iv
+        held.append(lo <= t <= hi)
+        widths.append(hi - lo + 1)
+    return {'interval_level': float(level),
+            'interval_coverage': float(np.mean(held)) if held else None,
+            'n_intervals': len(held),
+            'interval_median_width': float(np.median(widths)) if widths else None}

@@ -14,6 +14,7 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.errors import ConfigError, MapCompatibilityError
 from mpf_ros.core.sequence.fusion import RULES
+from mpf_ros.core.decide.posterior import Belief
 from mpf_ros.core.decide.confidence import (continues, discounted, hindsight_evidence,
                                           new_hindsight, posterior_confidence,
                                           sequence_quality, window_mode)
@@ -62,10 +63,16 @@ class MatchResult:
     revision_rate : with ``hindsight_frames`` > 0, the share of the recent matches that
         hindsight revised (``Hindsight``), by which the confidence was discounted; NaN when
         off.
-    verified : geometric verification (``core/decide/verify.py``, ``verify``) confirmed the match:
-        it is then accepted, and reported at the verified shift of the engine's path.
+    verified : geometric verification (``core/decide/verify.py``, ``verify``) confirmed the match
+        within ``verify.PEAK_RADIUS`` templates of where the engine put it: it is then
+        accepted, at the verified shift. A confirmed path whose shift lies further is reported
+        at that shift, neither verified nor accepted (``decision.decide``).
     verify_ratio : the path's inlier sum over the decoys' 99th percentile on this traverse
         (``Verdict.ratio``; verified from ``verify.MARGIN`` on); NaN when not verified at all.
+    interval_low, interval_high : the templates ``[template - r, template + r]`` that hold
+        the true place with probability ``posterior.INTERVAL_LEVEL`` by the posterior the
+        confidence reads (``decision.decide``); -1 when not localized, or without a
+        posterior (SeqSLAM).
     """
 
     frame: int
@@ -82,6 +89,8 @@ class MatchResult:
     revision_rate: float = float('nan')
     verified: bool = False
     verify_ratio: float = float('nan')
+    interval_low: int = -1
+    interval_high: int = -1
 
     @property
     def localized(self) -> bool:
@@ -181,6 +190,7 @@ class MPFEngine:
         """Empty the ring buffer (a new traverse, or after a long gap)."""
         self._count = 0
         self._frame = -1
+        self._final = None
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         # the factor on the newest confidence's score differences (the stationary and the
         # hindsight discounts): what a recomputation at another temperature needs
@@ -327,6 +337,15 @@ class MPFEngine:
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self._evidence_seen, previous,
                                 revision_rate=rate)
+
+    def belief(self) -> Belief | None:
+        """The newest frame's posterior over the map (``posterior.Belief``), the one its
+        confidence reads; None before the first localized frame."""
+        final = getattr(self, '_final', None)
+        if final is None or self._count < self.config.s_min:
+            return None
+        return Belief.from_scores(final, self.confidence_evidence /
+                                  self.config.confidence_temperature)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of

@@ -27,7 +27,9 @@ from mpf_ros.core.map.fast_index import (COARSE_DIMS, HOG_INT8_BUDGET, CoarseInd
                                          torch_from)
 from mpf_ros.core.sequence import motion
 from mpf_ros.core.decide.confidence import (discounted, hindsight_evidence, new_hindsight,
-                                          sparse_posterior_confidence, sparse_window_mode)
+                                          rest_weight, sparse_posterior_confidence,
+                                          sparse_window_mode)
+from mpf_ros.core.decide.posterior import Belief
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, localized_result
 from mpf_ros.core.sequence.fusion import RULES
 from mpf_ros.core.sequence.hmm import max_outside_among
@@ -169,6 +171,7 @@ class FastEngine:
         self._evidence_seen = 0.0  # frames of evidence since the reset (accept_min_evidence)
         self.confidence_evidence = 1.0  # as MPFEngine.confidence_evidence
         self._previous = None  # the previous frame's match (accept_continuity)
+        self._last = None  # the newest localized frame's scores (belief)
         if self._hindsight is not None:
             self._hindsight.reset()
         self.rows.reset()
@@ -525,10 +528,34 @@ class FastEngine:
         self.confidence_evidence = conf_evidence
         confidence = self.last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
+        self._last = (final, idx, pure, conf_evidence)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
                                 revision_rate=rate)
+
+    def belief(self) -> Belief | None:
+        """The newest frame's posterior over all N templates (``posterior.Belief``): the
+        active set's exactly, every other template at the weight its confidence gives it
+        (``confidence.rest_weight``); None before the first localized frame."""
+        cfg = self.config
+        if self.window is not None:
+            col = self.window.final
+            if col is None:
+                return None
+            scale = self.window.confidence_evidence / cfg.confidence_temperature
+            top = float(col.values.max()) if col.values.size else float(col.fill)
+            w = np.full(self.n, np.exp((col.fill - top) * scale) if col.n_fill > 0 else 0.0)
+            w[col.idx] = np.exp((col.values - top) * scale)
+            return Belief(w)
+        if self._last is None:
+            return None
+        final, idx, pure, evidence = self._last
+        scale = evidence / cfg.confidence_temperature
+        z = np.exp((final - final.max()) * scale)
+        w = np.full(self.n, rest_weight(z[pure], idx.shape[0], self.n))
+        w[idx] = z
+        return Belief(w)
 
     def _window_mode(self, final, idx, pure, evidence) -> int:
         cfg = self.config

@@ -1,0 +1,80 @@
+"""The engine's belief over the map at the newest frame, and what the decision reads from it:
+the probability that the robot is within a few templates of a place, and the interval of
+templates that holds it with a stated probability.
+
+ROS-free; numpy only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+#: The probability the published interval claims to hold the true place with.
+INTERVAL_LEVEL = 0.95
+
+
+class Belief:
+    """A posterior over the ``N`` templates of a map, from non-negative ``weights`` ``(N,)``
+    (``exp`` of the engine's final log scores at its confidence temperature), kept as their
+    cumulative sum so that the mass of any stretch costs two look-ups.
+
+    ``lo``, ``hi``: the belief is restricted to templates ``lo .. hi`` (inclusive; others
+    hold no mass): what is left of it once the robot is known to be in that stretch.
+    """
+
+    __slots__ = ('n', 'cum', 'lo', 'hi')
+
+    def __init__(self, weights: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
+        w = np.asarray(weights, np.float64)
+        if w.ndim != 1 or w.size == 0:
+            raise ValueError(f'belief: expected (N,) weights, got shape {w.shape}')
+        self.n = int(w.size)
+        self.cum = np.concatenate(([0.0], np.cumsum(w)))
+        self.lo = max(0, int(lo))
+        self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
+
+    @classmethod
+    def from_scores(cls, final: np.ndarray, scale: float) -> 'Belief':
+        """From the final log scores of every template at ``scale`` (evidence / temperature,
+        as ``confidence.posterior_confidence`` reads them)."""
+        f = np.asarray(final, np.float64)
+        return cls(np.exp((f - f.max()) * scale))
+
+    def _sum(self, lo: int, hi: int) -> float:
+        lo, hi = max(lo, self.lo), min(hi, self.hi)
+        return float(self.cum[hi + 1] - self.cum[lo]) if hi >= lo else 0.0
+
+    @property
+    def total(self) -> float:
+        return self._sum(self.lo, self.hi)
+
+    def mass(self, centre: int, radius: int) -> float:
+        """The probability that the robot is within ``radius`` templates of ``centre``
+        (0 when the belief holds no mass)."""
+        total = self.total
+        if not np.isfinite(total) or total <= 0.0:
+            return 0.0
+        return min(1.0, self._sum(int(centre) - int(radius), int(centre) + int(radius)) / total)
+
+    def interval(self, centre: int, level: float = INTERVAL_LEVEL) -> tuple[int, int]:
+        """The narrowest ``[centre - r, centre + r]`` (clipped to the map) that holds at least
+        ``level`` of the mass; the whole map when the belief holds none."""
+        total = self.total
+        c = int(centre)
+        if not np.isfinite(total) or total <= 0.0:
+            return 0, self.n - 1
+        # the mass within r of the centre grows with r: search the smallest r that reaches it
+        radii = np.arange(self.n)
+        lo = np.clip(c - radii, self.lo, None)
+        hi = np.clip(c + radii, None, self.hi)
+        inside = np.where(hi >= lo, self.cum[np.maximum(hi, lo - 1) + 1] - self.cum[lo], 0.0)
+        r = int(np.searchsorted(inside, level * total * (1.0 - 1e-12)))
+        r = min(r, self.n - 1)
+        return max(0, c - r), min(self.n - 1, c + r)
+
+    def within(self, lo: int, hi: int) -> 'Belief':
+        """This belief given that the robot is within templates ``lo .. hi``."""
+        b = Belief.__new__(Belief)
+        b.n, b.cum = self.n, self.cum
+        b.lo, b.hi = max(self.lo, int(lo)), min(self.hi, int(hi))
+        return b
