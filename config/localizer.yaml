@@ -4,7 +4,7 @@ mpf_localizer:
     map_path: ''
     # The camera: sensor_msgs/Image, or sensor_msgs/CompressedImage when the name ends in /compressed (the image_transport convention, e.g. /camera/image_raw/compressed).
     image_topic: '/camera/image_raw'
-    # robust (velocity-state model, calibrated confidence, geometric verification: accepted means right on every held-out run measured) or paper (the paper's method, accepted on its quality). docs/algorithm.md.
+    # robust (velocity-state model, calibrated confidence, geometric verification: accepted means the match is within the ground-truth tolerance; precision in-sample and leave-one-dataset-out in docs/results.md) or paper (the paper's method, accepted on its quality). docs/algorithm.md.
     preset: 'robust'
     # Where the CNN runs (cuda needs a CUDA build of torch).
     device: 'cpu'

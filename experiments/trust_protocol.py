@@ -1,4 +1,6 @@
-"""The held-out protocol of the robust preset's decision, as one command.
+"""The in-sample protocol of the robust preset's decision, as one command: the preset
+and its constants were chosen on these same datasets, so its figures are in-sample (the
+leave-one-dataset-out figures come from the studies that chose each value).
 
 Every development dataset of ../shared/data, both directions, stride 1 and query stride 2,
 without and with the synthetic viewpoint shift of +-0.15: the robust preset (its figures
@@ -18,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+from mpf_ros.core.eval.metrics import precision_text
 from mpf_ros.tools.provenance import provenance as made_by
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -25,7 +28,8 @@ DATA = ROOT.parent / 'shared' / 'data'
 PAIRS = {'gardens_point': ('day_right', 'night_right'), 'corridor': ('ref', 'query'),
          'nordland_64x32': ('summer', 'winter')}
 KEYS = ('recall_at_1', 'recall_at_100p', 'precision_at_threshold', 'recall_at_threshold',
-        'n_accepted', 'n_accepted_wrong', 'n_queries')
+        'n_accepted', 'n_accepted_wrong', 'n_queries', 'interval_level', 'interval_coverage',
+        'n_intervals', 'interval_median_width')
 
 
 def provenance(argv, name: str = 'trust_protocol') -> dict:
@@ -50,7 +54,7 @@ def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Pa
     subprocess.run(cmd, cwd=ROOT, check=True, timeout=timeout, capture_output=True)
     d = json.loads(out.read_text())
     row = {'dataset': ds, 'direction': f'{ref} -> {query}', 'shift': shift, 'stride': stride,
-           'profile': profile, 'preset': preset, **{k: d[k] for k in KEYS}}
+           'profile': profile, 'preset': preset, **{k: d.get(k) for k in KEYS}}
     row['share_accepted'] = d['n_accepted'] / max(d['n_queries'], 1)
     if 'unverified' in d:
         row['unverified'] = {k: d['unverified'][k] for k in KEYS if k in d['unverified']}
@@ -61,10 +65,19 @@ def run(ds: str, direction: str, shift: float, stride: int, preset: str, out: Pa
     return row
 
 
+def coverage_text(r: dict) -> str:
+    """The share of a run's intervals that held the true place, with the level they claim."""
+    c = r.get('interval_coverage')
+    if c is None:
+        return '-'
+    return f"{c:.3f} ({r['interval_level']:.2f})"
+
+
 def table(rows: list[dict]) -> str:
     head = ('| dataset | direction | shift | stride or profile | R@1 | R@100P | share accepted | '
-            'precision | recall | unverified: R@1 / P / R | robust-window R@1 |\n'
-            '|---|---|---|---|---|---|---|---|---|---|---|')
+            'precision | recall | interval coverage (claimed) | unverified: R@1 / P / R | '
+            'robust-window R@1 |\n'
+            '|---|---|---|---|---|---|---|---|---|---|---|---|')
     window = {(r['dataset'], r['direction'], r['shift'], r['stride'], r.get('profile', '')): r
               for r in rows if r['preset'] == 'robust-window'}
     lines = [head]
@@ -78,8 +91,10 @@ def table(rows: list[dict]) -> str:
             f"| {r['dataset']} | {r['direction']} | {r['shift']:+g} | "
             f"{r.get('profile') or r['stride']} | "
             f"{r['recall_at_1']:.3f} | {r['recall_at_100p']:.3f} | {r['share_accepted']:.3f} | "
-            f"{r['precision_at_threshold']:.3f} | {r['recall_at_threshold']:.3f} | "
-            + (f"{u['recall_at_1']:.3f} / {u['precision_at_threshold']:.3f} / "
+            f"{precision_text(r['precision_at_threshold'], r['n_accepted'])} | "
+            f"{r['recall_at_threshold']:.3f} | {coverage_text(r)} | "
+            + (f"{u['recall_at_1']:.3f} / "
+               f"{precision_text(u['precision_at_threshold'], u['n_accepted'])} / "
                f"{u['recall_at_threshold']:.3f}" if u else '-')
             + (f" | {w['recall_at_1']:.3f} |" if w else ' | - |'))
     return '\n'.join(lines)
@@ -92,7 +107,8 @@ def main(argv=None) -> int:
     p.add_argument('--shifts', default='0,0.15,-0.15')
     p.add_argument('--strides', default='1,2')
     p.add_argument('--window-strides', default='1', help='strides of the robust-window rows')
-    p.add_argument('--profiles', default='mixed,ramp,stop-and-go',
+    p.add_argument('--profiles', default='mixed,ramp,stop-and-go,speed-0.75,speed-1.25,'
+                   'speed-2.5,speed-4,ramp-smooth',
                    help='speed profiles (evaluate --speed-profile), stride 1, no shift, '
                         'robust only (only precision is a target there)')
     p.add_argument('--out', type=Path, default=ROOT / 'results' / 'trust' / 'protocol.json')
@@ -114,7 +130,7 @@ def main(argv=None) -> int:
                                         a.workdir / name, a.timeout))
                         r = rows[-1]
                         print(f"{name}: R@1 {r['recall_at_1']:.3f} P "
-                              f"{r['precision_at_threshold']:.3f} R "
+                              f"{precision_text(r['precision_at_threshold'], r['n_accepted'])} R "
                               f"{r['recall_at_threshold']:.3f} ({time.time() - t0:.0f} s)",
                               flush=True)
         for direction in ('fwd', 'rev'):
@@ -124,7 +140,7 @@ def main(argv=None) -> int:
                                 profile))
                 r = rows[-1]
                 print(f"{name}: R@1 {r['recall_at_1']:.3f} P "
-                      f"{r['precision_at_threshold']:.3f} R "
+                      f"{precision_text(r['precision_at_threshold'], r['n_accepted'])} R "
                       f"{r['recall_at_threshold']:.3f} ({time.time() - t0:.0f} s)", flush=True)
     out = {**provenance(argv), 'seconds': round(time.time() - t0), 'rows': rows,
            'table': table(rows)}

@@ -56,7 +56,8 @@ PARAMS: tuple[Param, ...] = (
           'sensor_msgs/CompressedImage when the name ends in /compressed (the image_transport '
           'convention, e.g. /camera/image_raw/compressed).'),
     Param('preset', 'robust', 'robust (velocity-state model, calibrated confidence, '
-          'geometric verification: accepted means right on every held-out run measured) or '
+          'geometric verification: accepted means the match is within the ground-truth '
+          'tolerance; precision in-sample and leave-one-dataset-out in docs/results.md) or '
           'paper (the paper\'s method, accepted on its quality). docs/algorithm.md.',
           choices=PRESETS),
     Param('device', 'cpu', 'Where the CNN runs (cuda needs a CUDA build of torch).',
