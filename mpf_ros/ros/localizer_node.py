@@ -497,6 +497,8 @@ class LocalizerNode(LifecycleNode):
         out.speed = float(result.speed)
         out.revision_rate = float(result.revision_rate)
         out.verified = bool(result.verified)
+        out.interval_low = int(result.interval_low)
+        out.interval_high = int(result.interval_high)
         out.sequence_length = int(result.sequence_length)
         out.frame_index = int(result.frame)
         out.methods = list(loc.methods)

@@ -42,9 +42,10 @@ def pose_outputs(store, values) -> tuple[dict | None, str]:
 
 def pose_message(store, model: dict, result, stamp, frame_id: str,
                  radius: int) -> PoseWithCovarianceStamped | None:
-    """The matched template's pose with a covariance from the map's spacing there and the
-    match's confidence (``poses.pose_covariance``); None where the template has no position.
-    """
+    """The matched template's pose with a covariance from the match's interval of templates
+    (``poses.interval_covariance``: its 95 % bound along the route is the interval), or from
+    the map's spacing and the confidence where there is no interval
+    (``poses.pose_covariance``); None where the template has no position."""
     i = result.template
     x, y = store.positions[i]
     if not np.isfinite([x, y]).all():
@@ -59,9 +60,14 @@ def pose_message(store, model: dict, result, stamp, frame_id: str,
         p.pose.pose.orientation.w = math.cos(yaw / 2.0)
     else:
         p.pose.pose.orientation.w = 1.0
-    cov = pose_model.pose_covariance(
-        float(model['spacing'][i]), float(result.confidence), radius,
-        float(model['yaw_spread'][i]) if math.isfinite(yaw) else float('nan'))
+    spread = float(model['yaw_spread'][i]) if math.isfinite(yaw) else float('nan')
+    if result.interval_low >= 0:  # along the route: the interval of the posterior
+        cov = pose_model.interval_covariance(store.positions, i, result.interval_low,
+                                             result.interval_high, float(model['spacing'][i]),
+                                             float(result.confidence), spread)
+    else:  # no posterior (SeqSLAM): the map's spacing over the confidence
+        cov = pose_model.pose_covariance(float(model['spacing'][i]),
+                                         float(result.confidence), radius, spread)
     p.pose.covariance = [float(v) for v in cov.ravel()]
     return p
 

@@ -48,6 +48,12 @@ float32 revision_rate
 # The match was confirmed by geometric verification (robust preset): the query's dense CNN
 # cells agree, along the path's last frames, with the templates' on one image transform,
 # at least twice as well as with the decoy places seen on this traverse (their 99th
-# percentile). A verified match is
+# percentile), at a shift within 2 templates of the engine's match. A verified match is
 # accepted, and reported where the verification put it.
 bool verified
+# The templates interval_low .. interval_high (around template_index) hold the true place
+# with probability 0.95 by the engine's posterior: the along-route uncertainty of the match,
+# from which /mpf/pose's covariance follows. -1 when not localized, or where the engine has
+# no posterior (the SeqSLAM baseline).
+int32 interval_low
+int32 interval_high

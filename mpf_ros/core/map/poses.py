@@ -6,7 +6,8 @@ a match's pose. No ROS imports: the bag readers hand in plain arrays.
   arc; an image outside the stream's time span or between two poses further apart in time than
   ``max_gap`` gets no pose (never an extrapolated one) and is counted by reason.
 * ``keyframes_by_distance`` / ``KeyframeByChange``: which frames a map keeps.
-* ``pose_covariance``: the 6x6 covariance published with ``/mpf/pose``.
+* ``interval_covariance``: the 6x6 covariance published with ``/mpf/pose``, from the match's
+  interval of templates; ``pose_covariance`` where a match has none (SeqSLAM).
 """
 
 from __future__ import annotations
@@ -227,4 +228,31 @@ def pose_covariance(spacing: float, confidence: float, radius: int = 1,
     cov[0, 0] = cov[1, 1] = var_xy
     cov[2, 2] = cov[3, 3] = cov[4, 4] = UNKNOWN_VARIANCE
     cov[5, 5] = var_yaw
+    return cov
+
+
+#: The two-sided normal quantile of ``posterior.INTERVAL_LEVEL`` (0.95): the interval's reach
+#: is this many standard deviations of the published position along the route.
+Z_INTERVAL = 1.959964
+
+
+def interval_covariance(positions: np.ndarray, template: int, low: int, high: int,
+                        spacing: float, confidence: float,
+                        yaw_spread: float = float('nan')) -> np.ndarray:
+    """The 6x6 row-major covariance of template ``template``'s pose from the interval of
+    templates ``low .. high`` that holds the true place with probability
+    ``posterior.INTERVAL_LEVEL``: the farthest of their positions from the published one is
+    ``Z_INTERVAL`` standard deviations away, so a filter's 95 % bound along the route is the
+    interval itself (isotropic in x and y; at least half the map's ``spacing`` there, the
+    resolution of one template). Yaw as ``pose_covariance``."""
+    p = np.asarray(positions, float)
+    lo, hi = max(0, int(low)), min(len(p) - 1, int(high))
+    here = p[int(template), :2]
+    span = p[lo:hi + 1, :2] - here
+    span = span[np.isfinite(span).all(axis=1)]
+    reach = float(np.sqrt((span ** 2).sum(axis=1)).max()) if len(span) else 0.0
+    s = float(spacing) if math.isfinite(spacing) and spacing > 0 else 1.0
+    var_xy = max(reach / Z_INTERVAL, 0.5 * s) ** 2
+    cov = pose_covariance(s, confidence, 1, yaw_spread)
+    cov[0, 0] = cov[1, 1] = var_xy
     return cov
