@@ -114,12 +114,22 @@ def _lowest_precision(rows) -> str:
     return text + (f'; {none} run{"s" if none > 1 else ""} accepted nothing' if none else '')
 
 
+def _coverage(rows) -> str:
+    """The range of the runs' interval coverage, with the level the intervals claim."""
+    cov = [r['interval_coverage'] for r in rows if r.get('interval_coverage') is not None]
+    if not cov:
+        return '-'
+    return f"{_span(cov)} ({rows[0].get('interval_level', 0.95):.2f})"
+
+
 def readme_table(d: dict) -> str:
     """The README's one table: the robust preset per dataset and kind of run (both
-    directions pooled), ranges over the runs."""
+    directions pooled), ranges over the runs; in-sample (the preset was chosen on these
+    datasets)."""
     rows = [r for r in d['rows'] if r['preset'] == 'robust']
-    out = ['| dataset | runs | R@1 | precision of `accepted` | recall of `accepted` |',
-           '|---|---|---|---|---|']
+    out = ['| dataset (in-sample) | runs | R@1 | precision of `accepted` | recall of `accepted` '
+           '| interval coverage (claimed) |',
+           '|---|---|---|---|---|---|']
     for ds in dict.fromkeys(r['dataset'] for r in rows):
         for label, keep in GROUPS:
             sel = [r for r in rows if r['dataset'] == ds and keep(r)]
@@ -128,7 +138,8 @@ def readme_table(d: dict) -> str:
             out.append(f"| {NAMES.get(ds, ds)}, {label} | {len(sel)} | "
                        f"{_span([r['recall_at_1'] for r in sel])} | "
                        f"{_lowest_precision(sel)} | "
-                       f"{_span([r['recall_at_threshold'] for r in sel])} |")
+                       f"{_span([r['recall_at_threshold'] for r in sel])} | "
+                       f"{_coverage(sel)} |")
     return '\n'.join(out) + (f"\n\nCommit {d['commit'][:10]}, {d['date'][:10]}, "
                               f"{d['machine']}.")
 

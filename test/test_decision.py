@@ -109,3 +109,16 @@ def test_interval_coverage_counts_intervals_that_hold_the_true_place():
     assert c['n_intervals'] == 2 and c['interval_coverage'] == 0.5
     assert c['interval_level'] == 0.95 and c['interval_median_width'] == 2.5
     assert interval_coverage([None], gt, 0.9)['interval_coverage'] is None
+
+
+def test_a_tempered_belief_is_the_posterior_at_a_higher_temperature_and_widens_the_interval():
+    logw = -0.5 * (np.arange(50) - 20.0) ** 2
+    b = Belief(np.exp(logw))
+    t = b.tempered(2.0)
+    np.testing.assert_allclose(t.w, np.exp(logw / 2.0))
+    assert b.tempered(1.0) is b
+    lo1, hi1 = b.interval(20, 0.95)
+    lo2, hi2 = t.interval(20, 0.95)
+    assert lo2 <= lo1 and hi2 >= hi1 and (hi2 - lo2) > (hi1 - lo1)
+    # restricted alike
+    assert b.within(18, 22).tempered(2.0).interval(20, 0.999) == (18, 22)

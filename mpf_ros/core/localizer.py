@@ -186,11 +186,12 @@ class Localizer:
         else:
             result = self.engine.step(self.distances(desc))
         self.timing['match_ms'] = (time.perf_counter() - t0) * 1000.0
-        verdict = None
+        verdict = self.last_verdict = None
         if self.verifier is not None:
             #: the engine's own result of the frame just processed, before verification
             self.last_unverified = result
-            verdict = self.verify(result, desc.get('cells'))
+            #: and what verification said of it (None: not verified this frame)
+            verdict = self.last_verdict = self.verify(result, desc.get('cells'))
         belief = self.engine.belief() if result.localized and \
             hasattr(self.engine, 'belief') else None
         return decide(result, belief, verdict, self.config, self.store.n_templates)

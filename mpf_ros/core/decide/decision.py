@@ -23,20 +23,22 @@ import dataclasses
 import math
 
 from mpf_ros.core.config import EngineConfig
-from mpf_ros.core.decide.posterior import INTERVAL_LEVEL, Belief
+from mpf_ros.core.decide.posterior import INTERVAL_LEVEL, INTERVAL_TEMPERATURE, Belief
 from mpf_ros.core.decide.verify import PEAK_RADIUS, SHIFT, Verdict
 from mpf_ros.core.sequence.engine import MatchResult
 
 
 def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
-           config: EngineConfig, n_templates: int) -> MatchResult:
+           config: EngineConfig, n_templates: int,
+           interval_temperature: float = INTERVAL_TEMPERATURE) -> MatchResult:
     """The published result of a frame from the engine's ``result``, its ``belief`` (None
     where the engine has none: SeqSLAM) and verification's ``verdict`` (None: not verified
     this frame). A verified match the engine did not accept itself is moved to the verified
     shift, and accepted when that shift is within ``PEAK_RADIUS`` templates (not accepted,
     and not ``verified``, beyond). Every localized result gets the interval of
-    templates that holds ``INTERVAL_LEVEL`` of the posterior (within the verified stretch, for
-    a verified match) around the published template."""
+    templates that holds ``INTERVAL_LEVEL`` of the posterior, read at ``interval_temperature``
+    times the confidence's temperature (within the verified stretch, for a verified match),
+    around the published template."""
     if not result.localized:
         return result
     changes: dict = {}
@@ -59,7 +61,7 @@ def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
                 belief = belief.within(result.template - SHIFT, result.template + SHIFT)
                 changes['confidence'] = belief.mass(template, config.confidence_radius)
     if belief is not None:
-        lo, hi = belief.interval(template, INTERVAL_LEVEL)
+        lo, hi = belief.tempered(interval_temperature).interval(template, INTERVAL_LEVEL)
         changes.update(interval_low=lo, interval_high=hi)
     return dataclasses.replace(result, **changes) if changes else result
 

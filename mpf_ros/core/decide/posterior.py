@@ -11,6 +11,14 @@ import numpy as np
 
 #: The probability the published interval claims to hold the true place with.
 INTERVAL_LEVEL = 0.95
+#: The interval reads the posterior at this many times the confidence's temperature. The
+#: confidence's temperature was chosen for the tail that acceptance reads (>= .99 within the
+#: confidence radius, behind the engine's gates); read at that temperature the posterior's
+#: 95 % intervals held the true place on as few as .71 of a run's frames (Corridor). Chosen
+#: leave-one-dataset-out from 1, 1.5, 2 and 4 (the worst run's distance from the claimed
+#: level on the two other datasets; ``python -m experiments.interval_study``,
+#: results/trust/interval_study.json): 2 in every fold.
+INTERVAL_TEMPERATURE = 2.0
 
 
 class Belief:
@@ -22,13 +30,14 @@ class Belief:
     hold no mass): what is left of it once the robot is known to be in that stretch.
     """
 
-    __slots__ = ('n', 'cum', 'lo', 'hi')
+    __slots__ = ('n', 'w', 'cum', 'lo', 'hi')
 
     def __init__(self, weights: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
         w = np.asarray(weights, np.float64)
         if w.ndim != 1 or w.size == 0:
             raise ValueError(f'belief: expected (N,) weights, got shape {w.shape}')
         self.n = int(w.size)
+        self.w = w
         self.cum = np.concatenate(([0.0], np.cumsum(w)))
         self.lo = max(0, int(lo))
         self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
@@ -72,9 +81,15 @@ class Belief:
         r = min(r, self.n - 1)
         return max(0, c - r), min(self.n - 1, c + r)
 
+    def tempered(self, factor: float) -> 'Belief':
+        """The same posterior at ``factor`` times its temperature (restricted alike)."""
+        if factor == 1.0:
+            return self
+        return Belief(self.w ** (1.0 / float(factor)), self.lo, self.hi)
+
     def within(self, lo: int, hi: int) -> 'Belief':
         """This belief given that the robot is within templates ``lo .. hi``."""
         b = Belief.__new__(Belief)
-        b.n, b.cum = self.n, self.cum
+        b.n, b.w, b.cum = self.n, self.w, self.cum
         b.lo, b.hi = max(self.lo, int(lo)), min(self.hi, int(hi))
         return b
