@@ -22,7 +22,7 @@ mpf_localizer:
     queue_size: 2
     # frame_id of the published positions and poses.
     map_frame: 'map'
-    # Publish /mpf/pose (geometry_msgs/PoseWithCovarianceStamped) for each accepted match when the map has x, y positions (a heading too with build-map --pose-topic); the covariance comes from the map's spacing.
+    # Publish /mpf/pose (geometry_msgs/PoseWithCovarianceStamped) for each accepted match when the map has x, y positions (a heading too with build-map --pose-topic); the covariance follows from the match's interval (Match.interval_low .. interval_high: its 95 % bound along the route).
     publish_pose: true
     # Also publish the pose there (e.g. /initialpose for Nav2 relocalisation), at most once every 10 s; '' = off.
     initialpose_topic: ''

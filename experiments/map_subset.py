@@ -109,6 +109,20 @@ def compare(ds: str, length: int, far: int, cache: Path, starts=None,
     return rows
 
 
+def table(rows: list[dict]) -> str:
+    out = ['| dataset | removed | frames far from it | changed (template or accepted) | '
+           'accepted flag changed | accepted, whole map / without the stretch | before the '
+           'stretch: frames / changed / changed before verification | verdicts on the same '
+           'paths changed |', '|---|---|---|---|---|---|---|---|']
+    for r in rows:
+        out.append(f"| {r['dataset']} | {r['removed'][0]}..{r['removed'][1]} | "
+                   f"{r['n_far_frames']} | {r['n_changed']} | {r['n_accepted_changed']} | "
+                   f"{r['n_accepted_whole']} / {r['n_accepted_part']} | {r['n_before']} / "
+                   f"{r['n_changed_before']} / {r['n_engine_changed_before']} | "
+                   f"{r['n_verdict_changed_same_paths']} |")
+    return '\n'.join(out)
+
+
 def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     p = argparse.ArgumentParser(prog='python -m experiments.map_subset')
@@ -127,7 +141,9 @@ def main(argv=None) -> int:
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({**provenance('python -m experiments.map_subset '
-                                                  + ' '.join(argv)), 'rows': rows}, indent=1))
+                                                  + ' '.join(argv)), 'rows': rows,
+                                     'table': table(rows)}, indent=1))
+    print(table(rows))
     return 0
 
 

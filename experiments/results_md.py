@@ -10,7 +10,12 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 
-TITLES = {'trust/protocol.json': 'The robust preset on the development data, verified and not',
+TITLES = {'trust/protocol.json': 'The robust preset on the development data, verified and not '
+                                 '(in-sample)',
+          'trust/against_before.json': 'The protocol against the decision before it moved '
+                                       'verified matches only within the tolerance',
+          'trust/interval_study.json': 'The interval\'s temperature, leave-one-dataset-out',
+          'trust/map_subset.json': 'Decisions far from a stretch taken out of the map',
           'verification/study.json': 'How verification\'s decision constants were chosen',
           'verification/agreement.json': 'Verification with the newest frame\'s agreement',
           'confidence/study.json': 'Self-calibrating acceptance statistics, leave-one-dataset-out',
@@ -161,6 +166,8 @@ def main() -> int:
            'each section names the command that made it, its commit, date and machine.', '']
     for path in sorted((ROOT / 'results').rglob('*.json')):
         rel = path.relative_to(ROOT / 'results').as_posix()
+        if rel.startswith('trust/before/'):  # the earlier runs a comparison reads
+            continue
         d = json.loads(path.read_text())
         table = d.get('table') or (study_table(d) if 'leave_one_dataset_out' in d else None) \
             or backend_table(d) or node_table(d) or equivalence_table(d)

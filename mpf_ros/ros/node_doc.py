@@ -22,7 +22,7 @@ TOPICS = (
      'the match, its confidence and whether to trust it (fields below)'),
     ('/mpf/pose', 'geometry_msgs/PoseWithCovarianceStamped', 'published',
      'accepted matches of a map with poses', 'the matched template\'s pose, with a covariance '
-     'from the map\'s spacing and the confidence: for robot_localization or Nav2'),
+     'from the match\'s interval: for robot_localization or Nav2'),
     ('/mpf/position', 'geometry_msgs/PointStamped', 'published',
      'accepted matches of a map with x, y', 'the matched template\'s position'),
     ('/mpf/fix', 'sensor_msgs/NavSatFix', 'published', 'accepted matches of a lat/lon map',

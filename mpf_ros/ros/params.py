@@ -84,7 +84,8 @@ PARAMS: tuple[Param, ...] = (
     Param('map_frame', 'map', 'frame_id of the published positions and poses.'),
     Param('publish_pose', True, 'Publish /mpf/pose (geometry_msgs/PoseWithCovarianceStamped) '
           'for each accepted match when the map has x, y positions (a heading too with '
-          'build-map --pose-topic); the covariance comes from the map\'s spacing.'),
+          'build-map --pose-topic); the covariance follows from the match\'s interval '
+          '(Match.interval_low .. interval_high: its 95 % bound along the route).'),
     Param('initialpose_topic', '', 'Also publish the pose there (e.g. /initialpose for Nav2 '
           f'relocalisation), at most once every {INITIALPOSE_PERIOD:g} s; \'\' = off.'),
     Param('publish_debug_image', False, 'Publish /mpf/debug_image (sensor_msgs/Image rgb8): '
