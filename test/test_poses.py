@@ -308,14 +308,16 @@ def test_template_spacing_and_heading_spread_use_the_known_neighbours():
 
 def test_interval_covariance_puts_the_interval_at_the_95_percent_bound():
     """Templates 1 m apart on a straight line: an interval of +-3 templates is 3 m at 1.96
-    standard deviations; a one-template interval keeps half a spacing; yaw as before."""
+    standard deviations; a narrow interval keeps one spacing (the confidence radius); yaw as
+    before."""
     from mpf_ros.core.map.poses import Z_INTERVAL, interval_covariance
     pos = np.stack([np.arange(20.0), np.zeros(20)], axis=1)
-    c = interval_covariance(pos, 10, 7, 13, 1.0, 0.9, 0.1)
+    c = interval_covariance(pos, 10, 7, 13, 1.0, 0.9, 1, 0.1)
     assert c[0, 0] == pytest.approx((3.0 / Z_INTERVAL) ** 2) and c[1, 1] == c[0, 0]
     assert c[5, 5] == pytest.approx(pose_covariance(1.0, 0.9, 1, 0.1)[5, 5])
-    assert interval_covariance(pos, 10, 10, 10, 1.0, 1.0)[0, 0] == pytest.approx(0.25)
+    assert interval_covariance(pos, 10, 10, 10, 1.0, 1.0)[0, 0] == pytest.approx(1.0)
+    assert interval_covariance(pos, 10, 9, 11, 1.0, 1.0)[0, 0] == pytest.approx(1.0)
     # clipped to the map, and positions unknown inside the interval are skipped
     pos[0] = np.nan
-    assert interval_covariance(pos, 1, -5, 3, 1.0, 1.0)[0, 0] == pytest.approx(
-        (2.0 / Z_INTERVAL) ** 2)
+    assert interval_covariance(pos, 5, -5, 9, 1.0, 1.0)[0, 0] == pytest.approx(
+        (4.0 / Z_INTERVAL) ** 2)

@@ -64,7 +64,7 @@ def pose_message(store, model: dict, result, stamp, frame_id: str,
     if result.interval_low >= 0:  # along the route: the interval of the posterior
         cov = pose_model.interval_covariance(store.positions, i, result.interval_low,
                                              result.interval_high, float(model['spacing'][i]),
-                                             float(result.confidence), spread)
+                                             float(result.confidence), radius, spread)
     else:  # no posterior (SeqSLAM): the map's spacing over the confidence
         cov = pose_model.pose_covariance(float(model['spacing'][i]),
                                          float(result.confidence), radius, spread)

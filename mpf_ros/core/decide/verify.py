@@ -113,22 +113,19 @@ def translation_votes(i: np.ndarray, j: np.ndarray, grid: tuple[int, int],
 FRAMES = 5
 #: The path is verified at shifts of up to this many templates, and reported at the best one.
 SHIFT = 4
-#: Decoys: the same path moved by these fractions of the map (16, evenly from a fifth to four
-#: fifths of it), far from every true place. The decoy sums seen on this traverse are the
-#: route's own measure of what a wrong place scores with this camera, in this light, against
-#: this map: their ``DECOY_QUANTILE`` is the bar. Sixteen places instead of the four fractions
-#: .2 .4 .6 .8: the bar no longer hangs on where four decoys land (one look-alike stretch under
-#: a decoy set it for the rest of the route), and the recall of accepted rose on every Gardens
-#: Point run measured (.905 -> .925 day -> night, .826 -> .855 and .843 -> .904 on the mixed and
-#: ramp profiles), chosen there and on the Corridor (unchanged) and then the same on Nordland
-#: (recall .784 -> .785, .795 -> .795, precision as before), at 3 ms a frame more
-#: (N = 3576, 2-core VM: verification 3.9 -> 6.8 ms). docs/verification.md.
-DECOYS = tuple(0.2 + 0.6 * i / 15 for i in range(16))
-#: The quantile of the recent decoy sums (the last ``DECOY_MEMORY``, 250 frames' worth) that a
-#: verified match must beat ``MARGIN`` times. Their maximum instead (measured, with four
-#: decoys) lets one decoy that happens to land on a look-alike stretch raise the bar for the
-#: rest of the route: Gardens Point's shifted runs then verified almost nothing (mean recall
-#: of accepted .58 against .78, the same precision).
+#: Decoys: the same path moved by these fractions of the map, far from every true place. The
+#: decoy sums seen on this traverse are the route's own measure of what a wrong place scores
+#: with this camera, in this light, against this map: their ``DECOY_QUANTILE`` is the bar.
+#: Sixteen fractions (0.2 .. 0.8) instead of four were measured: the same recall of accepted
+#: once verification waits as long (Gardens Point day -> night .900 against .905, ramp .843
+#: both), verdicts on the same paths as stable when a stretch of the map is taken out
+#: (``python -m experiments.map_subset``), at 3 ms a frame more: not kept.
+DECOYS = (0.2, 0.4, 0.6, 0.8)
+#: The quantile of the recent decoy sums (the last ``DECOY_MEMORY``, a thousand frames'
+#: worth) that a verified match must beat ``MARGIN`` times. Their maximum instead (measured)
+#: lets one decoy that happens to land on a look-alike stretch raise the bar for the rest of
+#: the route: Gardens Point's shifted runs then verified almost nothing (mean recall of
+#: accepted .58 against .78, the same precision).
 DECOY_QUANTILE = 0.99
 DECOY_MEMORY = 4000
 #: A verified match sums at least this many times the decoys' quantile ...
@@ -138,8 +135,10 @@ MARGIN = 2.0
 #: views (a corridor).
 PEAK = 1.1
 PEAK_RADIUS = 2
-#: Decoy sums seen before any match may be verified (three frames' worth).
-MIN_DECOYS = 40
+#: Decoy sums seen before any match may be verified: 10 frames' worth (the engine's own
+#: acceptance waits as long, ``accept_min_evidence``: over a traverse's first frames a wrong
+#: place can match them all).
+MIN_DECOYS = 10 * len(DECOYS)
 #: The newest frame's own inliers must agree with the window's shift: within this many
 #: templates of it (the robust preset's confidence radius) they are at least as many as at
 #: every shift more than ``PEAK_RADIUS`` away. The window's sum assumes the path is off by

@@ -237,14 +237,15 @@ Z_INTERVAL = 1.959964
 
 
 def interval_covariance(positions: np.ndarray, template: int, low: int, high: int,
-                        spacing: float, confidence: float,
+                        spacing: float, confidence: float, radius: int = 1,
                         yaw_spread: float = float('nan')) -> np.ndarray:
     """The 6x6 row-major covariance of template ``template``'s pose from the interval of
     templates ``low .. high`` that holds the true place with probability
     ``posterior.INTERVAL_LEVEL``: the farthest of their positions from the published one is
     ``Z_INTERVAL`` standard deviations away, so a filter's 95 % bound along the route is the
-    interval itself (isotropic in x and y; at least half the map's ``spacing`` there, the
-    resolution of one template). Yaw as ``pose_covariance``."""
+    interval itself (isotropic in x and y). The standard deviation is at least ``radius``
+    template spacings (the confidence radius: a template's place is only known to that),
+    ``pose_covariance``'s at full confidence. Yaw as ``pose_covariance``."""
     p = np.asarray(positions, float)
     lo, hi = max(0, int(low)), min(len(p) - 1, int(high))
     here = p[int(template), :2]
@@ -252,7 +253,7 @@ def interval_covariance(positions: np.ndarray, template: int, low: int, high: in
     span = span[np.isfinite(span).all(axis=1)]
     reach = float(np.sqrt((span ** 2).sum(axis=1)).max()) if len(span) else 0.0
     s = float(spacing) if math.isfinite(spacing) and spacing > 0 else 1.0
-    var_xy = max(reach / Z_INTERVAL, 0.5 * s) ** 2
-    cov = pose_covariance(s, confidence, 1, yaw_spread)
+    var_xy = max(reach / Z_INTERVAL, max(int(radius), 1) * s) ** 2
+    cov = pose_covariance(s, confidence, radius, yaw_spread)
     cov[0, 0] = cov[1, 1] = var_xy
     return cov
