@@ -12,8 +12,9 @@ ROOT = Path(__file__).resolve().parents[1]
 
 TITLES = {'trust/protocol.json': 'The robust preset on the development data, verified and not '
                                  '(in-sample)',
-          'trust/against_before.json': 'The protocol against the decision before it moved '
-                                       'verified matches only within the tolerance',
+          'trust/against_before.json': 'The protocol run by run against the code before '
+                                       'the one decision (verified shifts within the '
+                                       'tolerance, intervals)',
           'trust/interval_study.json': 'The interval\'s temperature, leave-one-dataset-out',
           'trust/map_subset.json': 'Decisions far from a stretch taken out of the map',
           'verification/study.json': 'How verification\'s decision constants were chosen',
@@ -113,9 +114,10 @@ def _span(values) -> str:
 def _lowest_precision(rows) -> str:
     """The lowest precision of ``accepted`` over the runs that accepted something (it is
     undefined on a run that accepted nothing), and how many accepted nothing."""
-    defined = [r['precision_at_threshold'] for r in rows if r['n_accepted']]
+    defined = [(r['precision_at_threshold'], r['n_accepted']) for r in rows if r['n_accepted']]
     none = len(rows) - len(defined)
-    text = f'{min(defined):.3f} (lowest)' if defined else 'null'
+    low = min(defined) if defined else None
+    text = f'{low[0]:.3f} (lowest, of {low[1]} accepted)' if defined else 'null'
     return text + (f'; {none} run{"s" if none > 1 else ""} accepted nothing' if none else '')
 
 

@@ -15,9 +15,12 @@ INTERVAL_LEVEL = 0.95
 #: confidence's temperature was chosen for the tail that acceptance reads (>= .99 within the
 #: confidence radius, behind the engine's gates); read at that temperature the posterior's
 #: 95 % intervals held the true place on as few as .71 of a run's frames (Corridor). Chosen
-#: leave-one-dataset-out from 1, 1.5, 2 and 4 (the worst run's distance from the claimed
-#: level on the two other datasets; ``python -m experiments.interval_study``,
-#: results/trust/interval_study.json): 2 in every fold.
+#: from 1, 1.5, 2 and 4 by the worst run's distance from the claimed level
+#: (``python -m experiments.interval_study``, results/trust/interval_study.json): 2 on all
+#: three datasets; leave-one-dataset-out, 2 with Gardens Point or Nordland held out and 1.5
+#: with the Corridor held out, whose held-out worst runs are then .050, .045 and .091 from
+#: the level (.095, .041 and .243 at the confidence's own temperature). Most runs over-cover
+#: at 2 (the intervals are conservative); the Corridor's hardest runs still under-cover.
 INTERVAL_TEMPERATURE = 2.0
 
 
