@@ -619,7 +619,8 @@ def test_robust_accepts_only_after_half_a_memory_of_evidence(demo_stores):
     assert engine_config_from_preset('robust').acceptance_rule() == \
         'confidence >= 0.99 from 10 frames of evidence on, continuing the previous match ' \
         '(the confidence discounted by the share of matches revised 10 frames later); or ' \
-        'geometrically verified (twice the decoys on the route)'
+        'geometrically verified (twice the decoys on the route) within 2 templates of the ' \
+        "engine's match"
     assert engine_config_from_preset('paper').acceptance_rule() == 'quality <= 0.1'
     assert all(seen >= 10.0 for r, seen in gated if r.accepted)
     early = [i for i, (r, seen) in enumerate(free) if r.accepted and seen < 10.0]

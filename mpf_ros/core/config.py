@@ -515,7 +515,8 @@ class EngineConfig:
             rule += f' (the confidence discounted by the share of matches revised ' \
                     f'{self.hindsight_frames} frames later)'
         if self.verify:
-            rule += '; or geometrically verified (twice the decoys on the route)'
+            rule += ('; or geometrically verified (twice the decoys on the route) within 2 '
+                     'templates of the engine\'s match')
         return rule
 
     def replace(self, **changes: Any) -> 'EngineConfig':
