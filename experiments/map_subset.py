@@ -33,16 +33,17 @@ PAIRS = {'gardens_point': ('day_right', 'night_right'), 'corridor': ('ref', 'que
 METHODS = ('sad', 'hog', 'cnn', 'cnnd')
 
 
-def decisions(ref, query, cfg, keep: np.ndarray) -> tuple[list, list]:
+def decisions(ref, query, cfg, keep: np.ndarray) -> tuple[list, list, list]:
     """``(template in the whole map's numbering, accepted)`` of every query frame, run
     against the templates ``keep`` of ``ref`` (-1: not localized): as published, and as the
-    engine had it before verification."""
+    engine had it before verification; and the engine's paths (in the subset's numbering)."""
     out = run_on_descriptors(ref.subset(keep), query, cfg)
+    plain = out.unverified or out.results
 
     def of(results):
         return [(int(keep[r.template]) if r.localized else -1, bool(r.accepted))
                 for r in results]
-    return of(out.results), of(out.unverified or out.results)
+    return of(out.results), of(plain), [list(r.path) for r in plain]
 
 
 def verifier_changes(ref, query, paths, s: int, length: int, frames) -> int:
@@ -77,12 +78,11 @@ def compare(ds: str, length: int, far: int, cache: Path, starts=None,
     cfg = engine_config_from_preset('robust', methods=','.join(METHODS), fusion='mpf',
                                     **(overrides or {}))
     n = ref.n_templates
-    whole, whole_u = decisions(ref, query, cfg, np.arange(n))
-    paths = [list(r.path) for r in run_on_descriptors(ref, query, cfg).unverified]
+    whole, whole_u, paths = decisions(ref, query, cfg, np.arange(n))
     rows = []
     for s in (starts or (n // 4, n // 2, (3 * n) // 4 - length)):
         keep = np.concatenate([np.arange(0, s), np.arange(s + length, n)])
-        part, part_u = decisions(ref, query, cfg, keep)
+        part, part_u, _ = decisions(ref, query, cfg, keep)
         frames = [i for i in range(len(whole)) if (t := true_place(gt, i)) is not None
                   and (t < s - far or t >= s + length + far)]
         before = [i for i in frames if true_place(gt, i) < s]

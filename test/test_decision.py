@@ -122,3 +122,14 @@ def test_a_tempered_belief_is_the_posterior_at_a_higher_temperature_and_widens_t
     assert lo2 <= lo1 and hi2 >= hi1 and (hi2 - lo2) > (hi1 - lo1)
     # restricted alike
     assert b.within(18, 22).tempered(2.0).interval(20, 0.999) == (18, 22)
+
+
+def test_a_belief_from_log_weights_is_the_belief_from_their_exp():
+    rng = np.random.default_rng(3)
+    logw = rng.normal(size=80) * 4
+    logw[5] = -np.inf
+    a, b = Belief(np.exp(logw - logw.max())), Belief.from_log(logw)
+    for c in (0, 5, 40, 79):
+        assert a.interval(c, 0.95) == b.interval(c, 0.95)
+        assert a.mass(c, 2) == pytest.approx(b.mass(c, 2))
+        assert a.tempered(2.0).interval(c) == b.tempered(2.0).interval(c)

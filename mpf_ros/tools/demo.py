@@ -39,7 +39,8 @@ def frames_from_args(args):
     return ref_frames, q_frames, gt, names_r, str(args.query)
 
 
-def score_run(templates, quality, accepted, gt: GroundTruth) -> tuple[dict, int, float | None, float]:
+def score_run(templates, quality, accepted,
+              gt: GroundTruth) -> tuple[dict, int, float | None, float]:
     """Metrics of one demo run plus the precision and recall of its accepted matches.
 
     Returns ``(summarise(...) dict, number accepted, precision, recall)``.
@@ -105,7 +106,8 @@ def main(args) -> int:
         'methods': list(cfg.methods), 'fusion': cfg.fusion,
     }
     print(f'summary: {summary["frames"]} frames, {summary["accepted"]} accepted matches, '
-          f'precision {precision_text(precision, n_accepted)}, recall {recall:.3f} at {cfg.acceptance_rule()}; '
+          f'precision {precision_text(precision, n_accepted)}, recall {recall:.3f} at '
+          f'{cfg.acceptance_rule()}; '
           f'R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; latency median {summary["latency_ms_median"]:.1f}'
           f' ms, p95 {summary["latency_ms_p95"]:.1f} ms')

@@ -105,7 +105,8 @@ def main(args) -> int:
         [m.accepted for m in received], gt)
     lat = np.array(arrival) if arrival else np.array([np.nan])
     print(f'summary: {len(received)}/{n_query} frames answered by the node, {n_accepted} '
-          f'accepted matches, precision {precision_text(precision, n_accepted)}, recall {recall:.3f} at '
+          f'accepted matches, precision {precision_text(precision, n_accepted)}, '
+          f'recall {recall:.3f} at '
           f'{cfg.acceptance_rule()}; R@1 {s["recall_at_1"]:.3f}, AUC {s["auc"]:.3f}, '
           f'R@100%P {s["recall_at_100p"]:.3f}; stamp-to-match latency median '
           f'{np.median(lat):.1f} ms, p95 {np.percentile(lat, 95):.1f} ms at {args.hz:g} Hz')

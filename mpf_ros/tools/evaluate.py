@@ -304,9 +304,10 @@ def main(args) -> int:
                      'path': [int(k) for k in r.path]}
                     for r in out.results],
     })
+    p_text = precision_text(summary['precision_at_threshold'], summary['n_accepted'])
     print(f'{label}: R@1 {summary["recall_at_1"]:.3f}  AUC {summary["auc"]:.3f}  '
           f'maxF1 {summary["max_f1"]:.3f}  R@100P {summary["recall_at_100p"]:.3f}  '
-          f'accepted: P {precision_text(summary["precision_at_threshold"], summary["n_accepted"])} R '
+          f'accepted: P {p_text} R '
           f'{summary["recall_at_threshold"]:.3f} ({summary["n_accepted"]} accepted, '
           f'{summary["n_accepted_wrong"]} wrong)  '
           f'({summary["n_queries"]} queries, {summary["ms_per_frame"]:.1f} ms/frame)')
@@ -314,7 +315,8 @@ def main(args) -> int:
         u = summary['unverified']
         print(f'  verified {summary["n_verified"]} frames ({out.verify_ms:.1f} ms/frame); '
               f'unverified: R@1 {u["recall_at_1"]:.3f}  accepted: P '
-              f'{precision_text(u["precision_at_threshold"], u["n_accepted"])} R {u["recall_at_threshold"]:.3f} '
+              f'{precision_text(u["precision_at_threshold"], u["n_accepted"])} R '
+              f'{u["recall_at_threshold"]:.3f} '
               f'({u["n_accepted"]} accepted, {u["n_accepted_wrong"]} wrong)')
     if args.breakdown:
         print(breakdown_table(summary['breakdown']))

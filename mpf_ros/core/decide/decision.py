@@ -10,8 +10,8 @@ confirms the place, and the engine and the geometry agree on the position along 
 A verified path whose best shift lies further away is a disagreement about where along the
 route the robot is (neighbouring templates share most of their view, and their inliers can
 peak a few templates off), and nothing is accepted; the match is still reported where the
-geometry puts it, which is right more often than where the engine put it. The published ``confidence`` is always
-that of the published template: for a verified match, the posterior's mass around it once
+geometry puts it, which is right more often than where the engine put it. The published
+``confidence`` is always that of the published template: for a verified match, the posterior's mass around it once
 the robot is known to be on the verified stretch (the shifts the verifier compared).
 
 ROS-free; numpy only.

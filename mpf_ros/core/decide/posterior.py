@@ -26,31 +26,54 @@ INTERVAL_TEMPERATURE = 2.0
 
 class Belief:
     """A posterior over the ``N`` templates of a map, from non-negative ``weights`` ``(N,)``
-    (``exp`` of the engine's final log scores at its confidence temperature), kept as their
-    cumulative sum so that the mass of any stretch costs two look-ups.
+    (``exp`` of the engine's final log scores at its confidence temperature), or from their
+    logarithms (``from_log``), kept as their cumulative sum so that the mass of any stretch
+    costs two look-ups. The weights and their sum are made when first read: a frame whose
+    decision reads only the tempered belief (``tempered``) pays for one of them, not two.
 
     ``lo``, ``hi``: the belief is restricted to templates ``lo .. hi`` (inclusive; others
     hold no mass): what is left of it once the robot is known to be in that stretch.
     """
 
-    __slots__ = ('n', 'w', 'cum', 'lo', 'hi')
+    __slots__ = ('n', '_w', '_logw', '_cum', 'lo', 'hi')
 
-    def __init__(self, weights: np.ndarray, lo: int = 0, hi: int | None = None) -> None:
-        w = np.asarray(weights, np.float64)
+    def __init__(self, weights: np.ndarray | None, lo: int = 0, hi: int | None = None,
+                 logw: np.ndarray | None = None) -> None:
+        w = np.asarray(weights if logw is None else logw, np.float64)
         if w.ndim != 1 or w.size == 0:
             raise ValueError(f'belief: expected (N,) weights, got shape {w.shape}')
         self.n = int(w.size)
-        self.w = w
-        self.cum = np.concatenate(([0.0], np.cumsum(w)))
+        self._w, self._logw = (w, None) if logw is None else (None, w)
+        self._cum = None
         self.lo = max(0, int(lo))
         self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
+
+    @classmethod
+    def from_log(cls, logw: np.ndarray, lo: int = 0, hi: int | None = None) -> 'Belief':
+        """From log weights (any offset; ``-inf``: no mass)."""
+        return cls(None, lo, hi, logw=logw)
 
     @classmethod
     def from_scores(cls, final: np.ndarray, scale: float) -> 'Belief':
         """From the final log scores of every template at ``scale`` (evidence / temperature,
         as ``confidence.posterior_confidence`` reads them)."""
         f = np.asarray(final, np.float64)
-        return cls(np.exp((f - f.max()) * scale))
+        return cls.from_log((f - f.max()) * scale)
+
+    @property
+    def w(self) -> np.ndarray:
+        if self._w is None:
+            self._w = np.exp(self._logw - self._logw.max())
+        return self._w
+
+    @property
+    def cum(self) -> np.ndarray:
+        if self._cum is None:
+            cum = np.empty(self.n + 1)
+            cum[0] = 0.0
+            np.cumsum(self.w, out=cum[1:])
+            self._cum = cum
+        return self._cum
 
     def _sum(self, lo: int, hi: int) -> float:
         lo, hi = max(lo, self.lo), min(hi, self.hi)
@@ -75,24 +98,32 @@ class Belief:
         c = int(centre)
         if not np.isfinite(total) or total <= 0.0:
             return 0, self.n - 1
-        # the mass within r of the centre grows with r: search the smallest r that reaches it
-        radii = np.arange(self.n)
-        lo = np.clip(c - radii, self.lo, None)
-        hi = np.clip(c + radii, None, self.hi)
-        inside = np.where(hi >= lo, self.cum[np.maximum(hi, lo - 1) + 1] - self.cum[lo], 0.0)
-        r = int(np.searchsorted(inside, level * total * (1.0 - 1e-12)))
-        r = min(r, self.n - 1)
+        # the mass within r of the centre grows with r: bisect for the smallest r reaching it
+        target = level * total * (1.0 - 1e-12)
+        lo, hi = 0, self.n - 1
+        if self._sum(c - hi, c + hi) < target:
+            r = hi
+        else:
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if self._sum(c - mid, c + mid) >= target:
+                    hi = mid
+                else:
+                    lo = mid + 1
+            r = lo
         return max(0, c - r), min(self.n - 1, c + r)
 
     def tempered(self, factor: float) -> 'Belief':
         """The same posterior at ``factor`` times its temperature (restricted alike)."""
         if factor == 1.0:
             return self
+        if self._logw is not None:
+            return Belief.from_log(self._logw / float(factor), self.lo, self.hi)
         return Belief(self.w ** (1.0 / float(factor)), self.lo, self.hi)
 
     def within(self, lo: int, hi: int) -> 'Belief':
         """This belief given that the robot is within templates ``lo .. hi``."""
         b = Belief.__new__(Belief)
-        b.n, b.w, b.cum = self.n, self.w, self.cum
+        b.n, b._w, b._logw, b._cum = self.n, self._w, self._logw, self._cum
         b.lo, b.hi = max(self.lo, int(lo)), min(self.hi, int(hi))
         return b

@@ -341,10 +341,9 @@ class MPFEngine:
     def belief(self) -> Belief | None:
         """The newest frame's posterior over the map (``posterior.Belief``), the one its
         confidence reads; None before the first localized frame."""
-        final = getattr(self, '_final', None)
-        if final is None or self._count < self.config.s_min:
+        if self._final is None or self._count < self.config.s_min:
             return None
-        return Belief.from_scores(final, self.confidence_evidence /
+        return Belief.from_scores(self._final, self.confidence_evidence /
                                   self.config.confidence_temperature)
 
     def final_scores(self) -> np.ndarray:

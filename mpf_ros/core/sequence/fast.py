@@ -545,9 +545,9 @@ class FastEngine:
                 return None
             scale = self.window.confidence_evidence / cfg.confidence_temperature
             top = float(col.values.max()) if col.values.size else float(col.fill)
-            w = np.full(self.n, np.exp((col.fill - top) * scale) if col.n_fill > 0 else 0.0)
-            w[col.idx] = np.exp((col.values - top) * scale)
-            return Belief(w)
+            logw = np.full(self.n, (col.fill - top) * scale if col.n_fill > 0 else -np.inf)
+            logw[col.idx] = (col.values - top) * scale
+            return Belief.from_log(logw)
         if self._last is None:
             return None
         final, idx, pure, evidence = self._last
