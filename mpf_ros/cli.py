@@ -19,17 +19,31 @@ def _build_map(args) -> int:
                             runtime=args.cnn_backend)
     if args.no_verification:
         ecfg = dataclasses.replace(ecfg, verify_block=-1)
-    store = build_from_source(Path(args.source), ecfg, metadata=args.metadata, topic=args.topic,
-                              label='build-map', pose_topic=args.pose_topic,
-                              max_pose_gap=args.max_pose_gap, min_spacing=args.min_spacing,
-                              min_change=args.min_change, stamp_source=args.stamp_source,
-                              thumbnails=args.thumbnails and not args.no_thumbnails,
-                              cluster=args.cluster, verify_dims=MAP_DIMS)
+    from mpf_ros.core.map.build import concatenate
+    sources = [Path(p) for p in args.source]
+    if args.metadata is not None and len(sources) > 1:
+        raise MPFError('--metadata describes one image folder; a map of several traverses '
+                       'needs poses from each bag (--pose-topic) or none')
+    # each traverse's verification cells kept in all channels, projected once for the map
+    store = concatenate([build_from_source(src, ecfg, metadata=args.metadata, topic=args.topic,
+                                           label='build-map', pose_topic=args.pose_topic,
+                                           max_pose_gap=args.max_pose_gap,
+                                           min_spacing=args.min_spacing,
+                                           min_change=args.min_change,
+                                           stamp_source=args.stamp_source,
+                                           thumbnails=args.thumbnails and not args.no_thumbnails,
+                                           cluster=args.cluster, verify_dims=None)
+                         for src in sources], MAP_DIMS)
     store.save(Path(args.output), codec=args.map_codec)
-    kf = store.stats.get('keyframes', {})
-    why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
-    print(f'build-map: kept {kf.get("kept", store.n_templates)} of '
-          f'{kf.get("frames_read", store.n_templates)} frames ({why})')
+    parts = store.stats.get('traverses') or [{'keyframes': store.stats.get('keyframes', {}),
+                                             'templates': store.n_templates}]
+    for part in parts:
+        kf = part.get('keyframes', {})
+        why = ', '.join(f'{v} {k}' for k, v in kf.get('dropped', {}).items()) or 'none dropped'
+        print(f'build-map: {part["source"] + ": " if "source" in part else ""}kept '
+              f'{kf.get("kept", part["templates"])} of '
+              f'{kf.get("frames_read", part["templates"])} frames ({why})')
+    print(f'build-map: {store.segmentation.describe()}')
     poses = 'x, y, yaw' if store.yaw is not None else {'xy': 'x, y', 'latlon': 'lat, lon'}.get(
         store.position_kind, 'none')
     logging.getLogger('mpf_ros').info(
@@ -73,7 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest='command', required=True)
 
     p = sub.add_parser('build-map', help='build a template store from a reference traverse')
-    p.add_argument('source', type=Path, help='image folder (sorted names) or rosbag2 bag')
+    p.add_argument('source', type=Path, nargs='+',
+                   help='image folder (sorted names) or rosbag2 bag; several: one map of '
+                   'them all, each its own segment (a route mapped in pieces, or twice)')
     p.add_argument('-o', '--output', type=Path, required=True, help='map file to write (.npz)')
     p.add_argument('--methods', default='sad,hog,cnn,cnnd')
     p.add_argument('--metadata', type=Path, help='CSV with timestamp and x,y or lat,lon')

@@ -103,6 +103,7 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     from collections import Counter
     from mpf_ros.core.map.poses import KeyframeByChange, PoseError, interpolate, \
         keyframes_by_distance
+    from mpf_ros.core.map.segments import find_segments, recording_gaps
     if stamp_source not in ('header', 'bag'):
         raise MPFError(f"--stamp-source: expected 'header' or 'bag', got {stamp_source!r}")
     if max_pose_gap is None or not max_pose_gap > 0:
@@ -197,6 +198,11 @@ def build_from_source(source: Path, config: ExtractorConfig, extractor: FeatureE
     store.frame_ids = None if frame_ids is None else [frame_ids[i] for i in r]
     store.stats['keyframes'] = {'frames_read': n, 'kept': len(r),
                                 'dropped': {k: v for k, v in dropped.items() if v}}
+    # where the recording is not continuous: a gap in the stamps of the frames read (before
+    # any keyframe was chosen), a jump in the poses (core/map/segments.py)
+    gaps = np.unique(np.searchsorted(r, recording_gaps(ts)))
+    store.segments = find_segments(len(r), store.positions, store.position_kind,
+                                   stamp_gaps=gaps[(gaps > 0) & (gaps < len(r))])
     store.validate()
     why = ', '.join(f'{v} {k}' for k, v in dropped.items() if v) or 'none dropped'
     (log.info if dropped else log.debug)('%s: read %d frames, kept %d (%s)', label, n, len(r),

@@ -17,26 +17,29 @@ from mpf_ros.core.sequence.hmm import max_outside
 
 def window_mode(final: np.ndarray, r_window: int, temperature: float,
                 evidence: float = 1.0, idx: np.ndarray | None = None, n: int | None = None,
-                rest: float = 0.0) -> int:
+                rest: float = 0.0, segments=None) -> int:
     """The template whose ``[k - R, k + R]`` window holds the most posterior mass
     (``posterior_confidence``'s posterior): the report most likely to be within R templates
     of the robot, so the one of highest confidence. Ties go to the smallest index.
 
     ``idx``: the sorted templates ``final`` scores, of ``n`` (the fast path's active set;
     None: all of them), the others in a window counted at ``rest`` times the best's
-    weight each; returns the position in ``idx``."""
+    weight each; returns the position in ``idx``. ``segments``: a window ends at its
+    template's segment (``core/map/segments.py``)."""
     z = np.exp((final - final.max()) * (evidence / temperature))
     cum = np.concatenate(([0.0], np.cumsum(z)))
     if idx is None:
         idx, n = np.arange(final.shape[0]), final.shape[0]
     lo, hi = np.maximum(0, idx - r_window), np.minimum(n, idx + r_window + 1)
+    if segments is not None and not segments.single:
+        lo, hi = np.maximum(lo, segments.first[idx]), np.minimum(hi, segments.last[idx] + 1)
     a, b = np.searchsorted(idx, lo), np.searchsorted(idx, hi)
     mass = cum[b] - cum[a] + rest * ((hi - lo) - (b - a))
     return int(np.argmax(mass))
 
 
 def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
-                         evidence: float = 1.0) -> float:
+                         evidence: float = 1.0, segments=None) -> float:
     """Posterior probability that the robot is within +-R templates of ``match``.
 
     ``final`` are the best accumulated log scores of every template at the newest frame (a
@@ -47,10 +50,15 @@ def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperatu
     ``confidence.discount_stationary``). The summed log observations are not true
     log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
     with leave-one-dataset-out (docs/algorithm.md), so that the confidence is calibrated.
+    ``segments`` (``core/map/segments.py``): the window ends at ``match``'s segment (the
+    template across a boundary is not a neighbouring place).
     """
     z = (final - final[match]) * (evidence / temperature)
     np.exp(z, out=z)
     lo, hi = max(0, match - r_window), min(final.shape[0], match + r_window + 1)
+    if segments is not None and not segments.single:
+        a, b = segments.bounds(match)
+        lo, hi = max(lo, a), min(hi, b + 1)
     total = float(z.sum())
     if not np.isfinite(total) or total <= 0.0:
         return 0.0
@@ -221,25 +229,29 @@ def rest_weight(z_pure: np.ndarray, n_active: int, n: int) -> float:
 
 
 def sparse_window_mode(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, evidence: float,
-                       n: int, radius: int, temperature: float) -> int:
+                       n: int, radius: int, temperature: float, segments=None) -> int:
     """``window_mode`` over all ``n`` templates from the scores ``final`` of the sorted
     active ones ``idx`` (``pure``: those sampled only): the position in ``idx`` of the
     template whose +-``radius`` window holds the most mass, every template outside the set
     at ``rest_weight``."""
     scale = evidence / temperature
     rest = rest_weight(np.exp((final[pure] - final.max()) * scale), idx.shape[0], n)
-    return window_mode(final, radius, temperature, evidence, idx, n, rest)
+    return window_mode(final, radius, temperature, evidence, idx, n, rest, segments)
 
 
 def sparse_posterior_confidence(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, pos: int,
                                 evidence: float, n: int, radius: int,
-                                temperature: float) -> float:
+                                temperature: float, segments=None) -> float:
     """``posterior_confidence`` over all ``n`` templates of the match at position ``pos`` of
     the active set ``idx``: the active templates exactly, the others as the sampled
     templates outside the candidates and beam (``pure``) stand for them."""
     z = np.exp((final - final[pos]) * (evidence / temperature))
     match = int(idx[pos])
-    near = (idx >= match - radius) & (idx <= match + radius)
+    lo, hi = match - radius, match + radius
+    if segments is not None and not segments.single:
+        a, b = segments.bounds(match)
+        lo, hi = max(lo, a), min(hi, b)
+    near = (idx >= lo) & (idx <= hi)
     rest = rest_weight(z[pure], idx.shape[0], n)
     total = float(z.sum()) + (n - idx.shape[0]) * rest
     if not np.isfinite(total) or total <= 0.0:

@@ -33,12 +33,14 @@ class Belief:
 
     ``lo``, ``hi``: the belief is restricted to templates ``lo .. hi`` (inclusive; others
     hold no mass): what is left of it once the robot is known to be in that stretch.
+    ``segments`` (``core/map/segments.py``): the mass near a template and its interval end
+    at its segment (the template across a boundary is not a neighbouring place).
     """
 
-    __slots__ = ('n', '_w', '_logw', '_cum', 'lo', 'hi')
+    __slots__ = ('n', '_w', '_logw', '_cum', 'lo', 'hi', 'segments')
 
     def __init__(self, weights: np.ndarray | None, lo: int = 0, hi: int | None = None,
-                 logw: np.ndarray | None = None) -> None:
+                 logw: np.ndarray | None = None, segments=None) -> None:
         w = np.asarray(weights if logw is None else logw, np.float64)
         if w.ndim != 1 or w.size == 0:
             raise ValueError(f'belief: expected (N,) weights, got shape {w.shape}')
@@ -47,18 +49,27 @@ class Belief:
         self._cum = None
         self.lo = max(0, int(lo))
         self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
+        self.segments = None if segments is None or segments.single else segments
 
     @classmethod
-    def from_log(cls, logw: np.ndarray, lo: int = 0, hi: int | None = None) -> 'Belief':
+    def from_log(cls, logw: np.ndarray, lo: int = 0, hi: int | None = None,
+                 segments=None) -> 'Belief':
         """From log weights (any offset; ``-inf``: no mass)."""
-        return cls(None, lo, hi, logw=logw)
+        return cls(None, lo, hi, logw=logw, segments=segments)
 
     @classmethod
-    def from_scores(cls, final: np.ndarray, scale: float) -> 'Belief':
+    def from_scores(cls, final: np.ndarray, scale: float, segments=None) -> 'Belief':
         """From the final log scores of every template at ``scale`` (evidence / temperature,
         as ``confidence.posterior_confidence`` reads them)."""
         f = np.asarray(final, np.float64)
-        return cls.from_log((f - f.max()) * scale)
+        return cls.from_log((f - f.max()) * scale, segments=segments)
+
+    def _near(self, centre: int, lo: int, hi: int) -> float:
+        """The mass of templates ``lo .. hi`` in ``centre``'s segment."""
+        if self.segments is not None:
+            a, b = self.segments.bounds(centre)
+            lo, hi = max(lo, a), min(hi, b)
+        return self._sum(lo, hi)
 
     @property
     def w(self) -> np.ndarray:
@@ -89,11 +100,13 @@ class Belief:
         total = self.total
         if not np.isfinite(total) or total <= 0.0:
             return 0.0
-        return min(1.0, self._sum(int(centre) - int(radius), int(centre) + int(radius)) / total)
+        c = int(centre)
+        return min(1.0, self._near(c, c - int(radius), c + int(radius)) / total)
 
     def interval(self, centre: int, level: float = INTERVAL_LEVEL) -> tuple[int, int]:
-        """The narrowest ``[centre - r, centre + r]`` (clipped to the map) that holds at least
-        ``level`` of the mass; the whole map when the belief holds none."""
+        """The narrowest ``[centre - r, centre + r]`` (clipped to the map and to the centre's
+        segment) that holds at least ``level`` of the mass; the whole map when the belief
+        holds none, the whole segment when it holds less than ``level``."""
         total = self.total
         c = int(centre)
         if not np.isfinite(total) or total <= 0.0:
@@ -101,29 +114,32 @@ class Belief:
         # the mass within r of the centre grows with r: bisect for the smallest r reaching it
         target = level * total * (1.0 - 1e-12)
         lo, hi = 0, self.n - 1
-        if self._sum(c - hi, c + hi) < target:
+        if self._near(c, c - hi, c + hi) < target:
             r = hi
         else:
             while lo < hi:
                 mid = (lo + hi) // 2
-                if self._sum(c - mid, c + mid) >= target:
+                if self._near(c, c - mid, c + mid) >= target:
                     hi = mid
                 else:
                     lo = mid + 1
             r = lo
-        return max(0, c - r), min(self.n - 1, c + r)
+        a, b = (0, self.n - 1) if self.segments is None else self.segments.bounds(c)
+        return max(a, c - r), min(b, c + r)
 
     def tempered(self, factor: float) -> 'Belief':
         """The same posterior at ``factor`` times its temperature (restricted alike)."""
         if factor == 1.0:
             return self
         if self._logw is not None:
-            return Belief.from_log(self._logw / float(factor), self.lo, self.hi)
-        return Belief(self.w ** (1.0 / float(factor)), self.lo, self.hi)
+            return Belief.from_log(self._logw / float(factor), self.lo, self.hi, self.segments)
+        return Belief(self.w ** (1.0 / float(factor)), self.lo, self.hi,
+                      segments=self.segments)
 
     def within(self, lo: int, hi: int) -> 'Belief':
         """This belief given that the robot is within templates ``lo .. hi``."""
         b = Belief.__new__(Belief)
         b.n, b._w, b._logw, b._cum = self.n, self._w, self._logw, self._cum
+        b.segments = self.segments
         b.lo, b.hi = max(self.lo, int(lo)), min(self.hi, int(hi))
         return b

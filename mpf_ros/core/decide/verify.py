@@ -179,12 +179,15 @@ class Verifier:
     ``2 * SHIFT + 1 + len(DECOYS)`` cell matchings (the older frames' are kept), never the
     whole map."""
 
-    def __init__(self, cells: Cells) -> None:
+    def __init__(self, cells: Cells, segments=None) -> None:
+        """``segments`` (``core/map/segments.py``): a path's template is compared with the
+        shifts of it that stay in its own segment only."""
         if cells.basis is None:
             raise ValueError('a map\'s verification cells need their basis (build-map '
                              'stores one)')
         self.cells = cells
         self.n = cells.n
+        self.segments = None if segments is None or segments.single else segments
         self._templates: dict[int, np.ndarray] = {}
         self.reset()
 
@@ -211,11 +214,13 @@ class Verifier:
     def _pairs_of(self, path: Sequence[int], offset: int, wrap: bool) -> list[tuple[int, int]]:
         """The (frame, template) pairs of the path's last frames moved by ``offset``."""
         out = []
+        seg = self.segments
         for i in range(min(FRAMES, len(path), self._t + 1)):
-            k = int(path[-1 - i]) + offset
+            at = int(path[-1 - i])
+            k = at + offset
             if wrap:
                 k %= self.n
-            elif not 0 <= k < self.n:
+            elif not 0 <= k < self.n or (seg is not None and seg.first[k] != seg.first[at]):
                 continue
             out.append((self._t - i, k))
         return out
@@ -263,6 +268,12 @@ class Verifier:
             if self.n > 2 * SHIFT + 1 else []
         self._fill([p for group in shifts + decoys for p in group])
         sums = np.array([sum(self._pairs[p] for p in group) for group in shifts], np.float64)
+        if self.segments is not None:  # a shift that moves the match out of its segment
+            first = self.segments.first
+            k = int(path[-1])
+            for i, s in enumerate(range(-SHIFT, SHIFT + 1)):
+                if not 0 <= k + s < self.n or first[k + s] != first[k]:
+                    sums[i] = -np.inf
         for group in decoys:
             self._decoys.append(sum(self._pairs[p] for p in group))
         best = int(np.argmax(sums - 1e-6 * np.abs(np.arange(-SHIFT, SHIFT + 1))))

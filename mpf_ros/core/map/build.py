@@ -128,3 +128,75 @@ def _cells_of(cells: list[np.ndarray], extractor, n: int, dims: int | None) -> C
         grid = (side, rows.shape[1] // side)
     raw = Cells(quantise_rows(rows), grid, extractor.config.verify_block)
     return raw if dims is None else raw.projected(dims)
+
+
+def concatenate(stores: Sequence[TemplateStore], verify_dims: int | None = MAP_DIMS
+                ) -> TemplateStore:
+    """One map of several traverses, in order, each its own segment (and its own segments
+    within, ``core/map/segments.py``): a route mapped in pieces, or twice. The traverses
+    must come from one camera geometry and one extractor; their verification cells (kept in
+    all the network's channels, ``verify_dims=None`` when each was built) are projected
+    together onto the map's ``verify_dims`` directions."""
+    import dataclasses
+    from mpf_ros.core.map.segments import Segments
+    if not stores:
+        raise MapFormatError('no traverses to make a map of')
+    head = stores[0]
+    if len(stores) == 1:
+        cells = head.verification
+        if cells is not None and verify_dims is not None:
+            return dataclasses.replace(head, verification=cells.projected(verify_dims))
+        return head
+    for s in stores[1:]:
+        if s.extractor.descriptor_dict() != head.extractor.descriptor_dict() or \
+                s.methods != head.methods or s.network != head.network:
+            raise MapFormatError(f'{s.source}: extracted with other settings than {head.source}:'
+                                 ' expected one extractor for every traverse of a map')
+        if head.frame_size and s.frame_size and abs(
+                (s.frame_size[0] / s.frame_size[1]) / (head.frame_size[0] / head.frame_size[1])
+                - 1.0) > ASPECT_TOLERANCE:
+            raise MapFormatError(f'{s.source} has {s.frame_size[0]}x{s.frame_size[1]} frames, '
+                                 f'{head.source} {head.frame_size[0]}x{head.frame_size[1]}: '
+                                 'one map needs one camera geometry')
+    kinds = {s.position_kind if s.positions is not None else '' for s in stores}
+    if len(kinds) > 1:
+        raise MapFormatError(f'the traverses give positions of different kinds ({sorted(kinds)})'
+                             ': expected poses for all of them, of one kind, or for none')
+    kind = kinds.pop()
+    starts, reasons, offset = [], [], 0
+    for s in stores:
+        seg = s.segmentation
+        starts += [offset + int(b) for b in seg.starts]
+        reasons += ['source' if i == 0 else r for i, r in enumerate(seg.reasons)]
+        offset += s.n_templates
+    reasons[0] = 'start'
+    cells = [s.verification for s in stores]
+    verification = None
+    if all(c is not None and c.basis is None for c in cells):
+        raw = Cells(np.concatenate([c.codes for c in cells]), cells[0].grid, cells[0].block)
+        verification = raw if verify_dims is None else raw.projected(verify_dims)
+    thumbs = None
+    if all(s.thumbnails is not None for s in stores):
+        thumbs = pack_thumbnails([s.thumbnail_bytes(i) for s in stores
+                                  for i in range(s.n_templates)])
+    has_yaw = all(s.yaw is not None for s in stores)
+    has_frames = all(s.frame_ids is not None for s in stores)
+    n = offset
+    store = TemplateStore(
+        extractor=head.extractor, network=dict(head.network),
+        descriptors={m: np.concatenate([s.stored(m).array() for s in stores])
+                     for m in head.methods},
+        names=[n_ for s in stores for n_ in s.names],
+        timestamps=np.concatenate([np.asarray(s.timestamps, float) for s in stores]),
+        positions=np.concatenate([s.positions for s in stores]) if kind else None,
+        position_kind=kind, source=','.join(s.source for s in stores),
+        stats={'traverses': [{'source': s.source, 'templates': s.n_templates,
+                              **({'keyframes': s.stats['keyframes']}
+                                 if 'keyframes' in s.stats else {})} for s in stores]},
+        frame_size=head.frame_size,
+        yaw=np.concatenate([s.yaw for s in stores]) if has_yaw and kind else None,
+        frame_ids=[f for s in stores for f in s.frame_ids] if has_frames else None,
+        thumbnails=thumbs, verification=verification,
+        segments=Segments(n, starts, reasons))
+    store.validate()
+    return store

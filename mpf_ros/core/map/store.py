@@ -52,6 +52,7 @@ from mpf_ros.core.map.codec import CODECS, ENCODINGS, StoredDescriptors, can_enc
 from mpf_ros.core.config import ALL_METHODS, ExtractorConfig
 from mpf_ros.core.errors import ImageError, MapCompatibilityError, MapFormatError
 from mpf_ros.core.describe.cells import Cells
+from mpf_ros.core.map.segments import Segments
 
 FORMAT_NAME = 'mpf_ros.template_store'
 FORMAT_VERSION = 3
@@ -228,6 +229,7 @@ class TemplateStore:
     thumbnails: tuple[np.ndarray, np.ndarray] | None = None  # (jpeg bytes, offsets (N + 1,))
     codec: str = 'lossless'                     # how ``save`` stores the descriptors
     verification: Cells | None = None           # the cells geometric verification matches
+    segments: Segments | None = None            # where the map is continuous (None: one stretch)
     path: Path | None = None                    # the file it was loaded from, if any
     # SHA-256 over the checksums of the members of the file it was loaded from ('' for a map
     # built in memory); not an init field, so a store derived by dataclasses.replace (a
@@ -288,7 +290,15 @@ class TemplateStore:
             yaw=None if self.yaw is None else np.asarray(self.yaw)[index],
             frame_ids=None if self.frame_ids is None else [self.frame_ids[int(i)] for i in rows],
             thumbnails=thumbs,
-            verification=None if self.verification is None else self.verification.subset(rows))
+            verification=None if self.verification is None else self.verification.subset(rows),
+            segments=self.segmentation.subset(rows))
+
+    @property
+    def segmentation(self) -> Segments:
+        """The map's segments (``core/map/segments.py``): one for a map that holds none."""
+        if self.segments is None:
+            return Segments.one(max(self.n_templates, 1))
+        return self.segments
 
     def thumbnail_bytes(self, index: int) -> bytes:
         """The JPEG bytes of template ``index``'s thumbnail (b'' when the map has none)."""
@@ -333,6 +343,9 @@ class TemplateStore:
         if self.positions is not None and self.positions.shape != (n, 2):
             raise MapFormatError(f'positions: expected shape ({n}, 2), found '
                                  f'{self.positions.shape}')
+        if self.segments is not None and self.segments.n != n:
+            raise MapFormatError(f'segments: they cover {self.segments.n} templates, the map '
+                                 f'holds {n}')
         if self.yaw is not None and np.shape(self.yaw) != (n,):
             raise MapFormatError(f'yaw: expected shape ({n},), found {np.shape(self.yaw)}')
         if self.frame_ids is not None and len(self.frame_ids) != n:
@@ -432,6 +445,8 @@ class TemplateStore:
             'arrays': {k: {'shape': list(a.shape), 'dtype': str(a.dtype), 'sha256': _sha(a)}
                        for k, a in arrays.items()},
         }
+        if self.segments is not None and not self.segments.single:
+            header['segments'] = self.segments.to_list()  # one stretch: no key (older maps')
         arrays['header'] = np.frombuffer(json.dumps(header).encode('utf-8'), dtype=np.uint8)
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f'.{path.name}.', suffix='.tmp', dir=path.parent)
@@ -546,7 +561,9 @@ class TemplateStore:
                 if header.get('frame_ids') is not None else None,
                 thumbnails=(arrays['thumbs_jpeg'], arrays['thumbs_offsets'])
                 if 'thumbs_jpeg' in arrays and 'thumbs_offsets' in arrays else None,
-                codec=kind, path=path, verification=verification)
+                codec=kind, path=path, verification=verification,
+                segments=Segments.from_list(len(header['names']), header['segments'])
+                if header.get('segments') else None)
         except (KeyError, TypeError, ValueError) as err:
             raise MapFormatError(f'{path}: inconsistent header ({err})') from err
         store.content_id = hashlib.sha256(json.dumps(

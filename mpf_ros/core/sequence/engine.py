@@ -147,12 +147,14 @@ class MPFEngine:
     """
 
     def __init__(self, n_templates: int, config: EngineConfig,
-                 map_steps: np.ndarray | None = None) -> None:
-        """``map_steps``: how much the map changes at each template, in map steps ``(N,)``
-        (``motion.ViewChange.local``), or into it over steps of 1 .. S templates ``(S, N)``
-        (``motion.span_steps``, what ``move_view_span`` charges against; a configuration
-        without it uses row 0, the local steps), used by ``move_view_cost``; without it the
-        moving states are never charged."""
+                 map_steps: np.ndarray | None = None, segments=None) -> None:
+        """``segments``: where the map is continuous (``core/map/segments.py``; None: one
+        stretch): no step of the sequence model crosses from one segment into the next, and
+        the confidence's radius ends at the match's segment. ``map_steps``: how much the map
+        changes at each template, in map steps ``(N,)`` (``motion.ViewChange.local``), or
+        into it over steps of 1 .. S templates ``(S, N)`` (``motion.span_steps``, what
+        ``move_view_span`` charges against; a configuration without it uses row 0, the local
+        steps), used by ``move_view_cost``; without it the moving states are never charged."""
         if n_templates < 1:
             raise ConfigError(f'the map must hold at least one template, got {n_templates}')
         if map_steps is not None:
@@ -165,6 +167,10 @@ class MPFEngine:
                 map_steps = map_steps[0]
         self._local = map_steps
         self._ceiling = local_ceiling(map_steps)
+        if segments is not None and segments.n != int(n_templates):
+            raise ValueError(f'segments: they cover {segments.n} templates, the engine has '
+                             f'{n_templates}')
+        self.segments = None if segments is None or segments.single else segments
         self.config = config
         self.n = int(n_templates)
         self.methods = config.methods
@@ -183,7 +189,7 @@ class MPFEngine:
                 1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                 config.speed_free_max * config.reference_speed,
                 config.speed_free_min * config.reference_speed,
-                config.free_speeds())
+                config.free_speeds(), segments=self.segments)
         self.reset()
 
     def reset(self) -> None:
@@ -303,14 +309,16 @@ class MPFEngine:
                 # the posterior's best window, scored at the best path's own discount
                 _, evidence = discounted(cfg, path, 1.0, self._weights[order], speed)
                 best = window_mode(final, cfg.confidence_radius,
-                                   cfg.confidence_temperature, evidence)
+                                   cfg.confidence_temperature, evidence,
+                                   segments=self.segments)
                 if best != int(path[-1]):
                     path, speeds = self._filter.backtrack(best, self._count)
                     speed = float(speeds[-1])
         else:
             start = self.sequence_start(self._col_quality[order])
             em = self._emissions[order[start:]]
-            path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost)
+            path, scores = viterbi(em, cfg.v_max, cfg.eps, step_cost=self._step_cost,
+                                   segments=self.segments)
             final = scores[-1]
             speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
         match = int(path[-1])
@@ -332,7 +340,8 @@ class MPFEngine:
             cfg.past_gate(self._evidence_seen))
         self.confidence_evidence = conf_evidence
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
-                                          cfg.confidence_temperature, conf_evidence)
+                                          cfg.confidence_temperature, conf_evidence,
+                                          self.segments)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self._evidence_seen, previous,
@@ -344,7 +353,7 @@ class MPFEngine:
         if self._final is None or self._count < self.config.s_min:
             return None
         return Belief.from_scores(self._final, self.confidence_evidence /
-                                  self.config.confidence_temperature)
+                                  self.config.confidence_temperature, self.segments)
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of

@@ -70,13 +70,16 @@ class FastEngine:
                  sample: int = SAMPLE, beam: int = BEAM, coarse_dims: int = COARSE_DIMS,
                  seed: int = 0, control_variate: bool = True,
                  wide_candidates: int = WIDE_CANDIDATES,
-                 cache_dir: str | Path | None = None, one_product: bool = True) -> None:
+                 cache_dir: str | Path | None = None, one_product: bool = True,
+                 segments=None) -> None:
         """``cache_dir``: a folder for the index this engine derives from the map
         (``core/map/fast_cache.py``): loaded from there when an entry for this map and these sizes
         exists, else built and written there; ``None``: built, not cached.
         ``cache_status`` says what happened. ``one_product``: rank with every coarse index
         in one int8 product a frame (``Ranking``); False: one product per index, as before
-        2026-12-21 (kept for ``scripts/bench_ranking.py``)."""
+        2026-12-21 (kept for ``scripts/bench_ranking.py``). ``segments``: where the map is
+        continuous (``core/map/segments.py``; None: the store's own): no step crosses into
+        the next segment, and the confidence's radius ends at the match's segment."""
         for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
                         ('coarse_dims', coarse_dims), ('wide_candidates', wide_candidates)):
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -98,6 +101,8 @@ class FastEngine:
         # takes its scale from the sample's quantile and needs no maximum
         self.range_ends = config.normalisation == 'minmax'
         n = self.n = store.n_templates
+        segments = getattr(store, 'segments', None) if segments is None else segments
+        self.segments = None if segments is None or segments.single else segments
         self.candidates, self.beam = int(candidates), int(beam)
         # the window model (paper preset) has no calibrated confidence to widen on
         self.wide_candidates = max(self.candidates, int(wide_candidates)) \
@@ -150,10 +155,10 @@ class FastEngine:
         self._view = motion.for_store(store, config)
         self.window = None
         if config.motion_model == 'speed':
-            self._filter = SparseFilter(n, config)
+            self._filter = SparseFilter(n, config, self.segments)
         else:
             self._filter = None
-            self.window = SparseWindow(n, config)
+            self.window = SparseWindow(n, config, self.segments)
         self._keep = np.zeros((config.s_max, m))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
@@ -547,7 +552,7 @@ class FastEngine:
             top = float(col.values.max()) if col.values.size else float(col.fill)
             logw = np.full(self.n, (col.fill - top) * scale if col.n_fill > 0 else -np.inf)
             logw[col.idx] = (col.values - top) * scale
-            return Belief.from_log(logw)
+            return Belief.from_log(logw, segments=self.segments)
         if self._last is None:
             return None
         final, idx, pure, evidence = self._last
@@ -555,17 +560,18 @@ class FastEngine:
         z = np.exp((final - final.max()) * scale)
         w = np.full(self.n, rest_weight(z[pure], idx.shape[0], self.n))
         w[idx] = z
-        return Belief(w)
+        return Belief(w, segments=self.segments)
 
     def _window_mode(self, final, idx, pure, evidence) -> int:
         cfg = self.config
         return sparse_window_mode(final, idx, pure, evidence, self.n, cfg.confidence_radius,
-                                  cfg.confidence_temperature)
+                                  cfg.confidence_temperature, self.segments)
 
     def _confidence(self, final, idx, pure, pos, evidence) -> float:
         cfg = self.config
         return sparse_posterior_confidence(final, idx, pure, pos, evidence, self.n,
-                                           cfg.confidence_radius, cfg.confidence_temperature)
+                                           cfg.confidence_radius, cfg.confidence_temperature,
+                                           self.segments)
 
     def _note_hubs(self, idx: np.ndarray, closeness: np.ndarray) -> None:
         """Hubs: templates that are closer than the map's average to every query (a generic

@@ -163,7 +163,8 @@ def viterbi_step_dense(prev: np.ndarray, v_max: int, log_eps: float) -> tuple[np
 
 
 def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
-            step_cost: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+            step_cost: np.ndarray | None = None,
+            segments=None) -> tuple[np.ndarray, np.ndarray]:
     """Viterbi without a prior over ``emissions`` ``(tau, N)`` (oldest first).
 
     Returns ``(path, scores)``: ``path`` ``(tau,)`` template indices (``path[-1]`` is the match
@@ -176,9 +177,13 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
 
     ``step_cost`` (beyond the paper, ``(v_max + 1,)``, <= 0) adds a log cost to each in-window
     step ``d = k - j`` (the paper's window is all zeros); only the fast form supports it.
+    ``segments`` (``core/map/segments.py``; only the fast form): no in-window step from one
+    segment into the next (a path gets there by the jump only).
     """
-    if step_cost is not None and dense:
-        raise ValueError('step_cost is only supported by the O(N) form')
+    if (step_cost is not None or segments is not None) and dense:
+        raise ValueError('step_cost and segments are only supported by the O(N) form')
+    if segments is not None and segments.single:
+        segments = None
     tau, n = emissions.shape
     log_eps = float(np.log(eps))
     scores = np.empty((tau, n))
@@ -201,6 +206,14 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
                 cur[:] = prev + step_cost[0]
                 for d in range(1, w + 1):
                     np.maximum(cur[d:], prev[:-d] + step_cost[d], out=cur[d:])
+            if segments is not None:  # the templates a step could enter from the segment before
+                dest, off = segments.crossings(w)
+                val = prev[dest] + (0.0 if step_cost is None else step_cost[0])
+                for d in range(1, w + 1):
+                    c = 0.0 if step_cost is None else step_cost[d]
+                    np.maximum(val, np.where(off >= d, prev[np.maximum(dest - d, 0)] + c,
+                                             -np.inf), out=val)
+                cur[dest] = val
             g = int(np.argmax(prev))
             gbest[i - 1] = g
             np.maximum(cur, prev[g] + log_eps, out=cur)
@@ -213,7 +226,7 @@ def viterbi(emissions: np.ndarray, v_max: int, eps: float, dense: bool = False,
             path[i - 1] = back[i - 1, k]
             continue
         prev = scores[i - 1]
-        lo = max(0, k - w)
+        lo = max(0, k - w) if segments is None else max(int(segments.first[k]), k - w)
         window = prev[lo:k + 1]
         if step_cost is not None:
             window = window + step_cost[k - np.arange(lo, k + 1)]
@@ -319,8 +332,10 @@ class SpeedFilter:
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
                  jitter_cost: float, memory: float, eps: float, history: int,
                  free_max: float = math.inf, free_min: float = 0.0,
-                 free_speeds: tuple[float, ...] | None = None) -> None:
+                 free_speeds: tuple[float, ...] | None = None, segments=None) -> None:
         self.n = int(n)
+        #: the map's segments (``core/map/segments.py``): no step crosses into the next one
+        self.segments = None if segments is None or segments.single else segments
         self.change_cost = float(change_cost)
         self.jitter_cost = float(jitter_cost)
         self.memory = float(memory)
@@ -521,11 +536,28 @@ class SpeedFilter:
         for i, (_, step, _) in enumerate(self.states):
             shifted_max(cur[i], kept[i], step, self._jitter_steps[i], -self.jitter_cost,
                         self._tmp)
+        if self.segments is not None:
+            self._segment_entries(cur, kept)
         js, jk = self._jump[(self.t - 1) % h]
         np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
         add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._note_best(cur)
         return cur
+
+    def _segment_entries(self, cur: np.ndarray, kept: np.ndarray) -> None:
+        """Enter the first templates of every segment after the first from their own segment
+        only: ``shifted_max`` stepped into them from the end of the segment before, as if the
+        two were neighbouring places (a few templates per boundary: cheap)."""
+        reach = max(d for e in self.entries for d, _ in e)
+        dest, off = self.segments.crossings(reach)
+        if dest.size == 0:
+            return
+        for i, (_, step, _) in enumerate(self.states):
+            val = np.where(off >= step, kept[i][np.maximum(dest - step, 0)], -np.inf)
+            for d in self._jitter_steps[i]:
+                np.maximum(val, np.where(off >= d, kept[i][np.maximum(dest - d, 0)]
+                                         - self.jitter_cost, -np.inf), out=val)
+            cur[i, dest] = val
 
     def _note_best(self, cur: np.ndarray) -> None:
         s, k = divmod(int(np.argmax(cur)), self.n)
@@ -552,9 +584,10 @@ class SpeedFilter:
             best_v, best = -np.inf, (k, s)
             p = self.states[s][2]
             stay = self._stay[(self.t - back + 1) % h] if self.stationary[s] else 0.0
+            first = 0 if self.segments is None else int(self.segments.first[k])
             for d, cost in self.entries[s]:
                 j = k - d
-                if j < 0:
+                if j < first:
                     continue
                 col = np.where(self.source_states[s], prev[:, j], -np.inf)
                 c2 = int(np.argmax(col))

@@ -15,7 +15,9 @@ from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame, step_costs
 class SparseFilter:
     """``hmm.SpeedFilter`` over the active templates of each frame only (see module doc)."""
 
-    def __init__(self, n: int, config: EngineConfig) -> None:
+    def __init__(self, n: int, config: EngineConfig, segments=None) -> None:
+        #: the map's segments (``core/map/segments.py``): no step crosses into the next one
+        self.segments = None if segments is None or segments.single else segments
         proto = SpeedFilter(1, tuple(v * config.reference_speed for v in config.speed_classes),
                             config.v_max, config.speed_change_cost, config.speed_jitter_cost,
                             1.0 - 1.0 / config.s_max, config.eps, config.s_max,
@@ -58,7 +60,10 @@ class SparseFilter:
             for d in {d for e in self.entries for d, _ in e}:
                 pos = np.searchsorted(pidx, idx - d)
                 pos_c = np.minimum(pos, pidx.shape[0] - 1)
-                lookup[d] = (pos_c, pidx[pos_c] == idx - d)
+                ok = pidx[pos_c] == idx - d
+                if self.segments is not None and d > 0:  # not from the segment before
+                    ok &= idx - d >= self.segments.first[idx]
+                lookup[d] = (pos_c, ok)
             for i, entries in enumerate(self.entries):
                 row = cur[i]
                 for d, cost in entries:
@@ -88,8 +93,11 @@ class SparseFilter:
             best_v, best = -np.inf, None
             p = self.states[s][2]
             stay = self._stay[(self.t - back + 1) % h] if self.stationary[s] else 0.0
+            first = 0 if self.segments is None else int(self.segments.first[k])
             for d, cost in self.entries[s]:
                 j = k - d
+                if j < first:
+                    continue
                 jp = int(np.searchsorted(pidx, j))
                 if jp >= pidx.shape[0] or pidx[jp] != j:
                     continue
@@ -183,8 +191,10 @@ class SparseColumn:
         return got
 
 
-def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | None = None):
+def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | None = None,
+                   segments=None):
     """``hmm.viterbi`` over sparse columns (oldest first): returns ``(path, score columns)``.
+    ``segments`` (``core/map/segments.py``): no step from one segment into the next.
 
     A template outside a column's set has that column's ``fill`` emission. Scores are kept
     for the templates whose score is above the jump level ``best + log eps`` (the jump from
@@ -200,6 +210,8 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
     scores = [SparseColumn(first.idx, first.values.copy(), first.fill, n)]
     jumps = []
     steps = np.arange(v_max + 1)
+    if segments is not None and segments.single:
+        segments = None
     for i in range(1, len(cols)):
         prev, col = scores[-1], cols[i]
         # only the newest column's every score is read afterwards; before it, a template
@@ -215,7 +227,12 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
         # every live template's successors u = a + d with their candidate a's score + sc[d]
         succ = (a_idx[:, None] + steps[None, :]).ravel()
         cand = (a_val[:, None] + sc[None, :]).ravel()
-        if succ.shape[0] and succ[-1] >= n:  # a_idx is sorted: only the map's end overflows
+        if segments is not None and succ.shape[0]:  # a step stays in its segment
+            src = np.repeat(a_idx, steps.shape[0])
+            inside = succ < n
+            inside[inside] = segments.first[succ[inside]] == segments.first[src[inside]]
+            succ, cand = succ[inside], cand[inside]
+        elif succ.shape[0] and succ[-1] >= n:  # a_idx is sorted: only the map's end overflows
             inside = succ < n
             succ, cand = succ[inside], cand[inside]
         # the sorted union of the starts and the successors (np.unique's work, in fewer
@@ -243,8 +260,9 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
         background = prev.fill if prev.n_fill > 0 else -np.inf
         # a predecessor in the window (min(u, v_max) + 1 of them exist) that is not live is
         # worth at most the jump: the jump below covers it
+        reach = u if segments is None else u - segments.first[u]
         np.maximum(local, min(background, jump) + sc_best, out=local,
-                   where=found < np.minimum(u, v_max) + 1)
+                   where=found < np.minimum(reach, v_max) + 1)
         values = e + np.maximum(local, jump)
         fill = col.fill + max(background + sc_best, jump)
         scores.append(SparseColumn(u, values, fill, n))
@@ -257,7 +275,8 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
         k = int(path[i])
         prev = scores[i - 1]
         g, jump = jumps[i - 1]
-        ds = back_d[v_max - min(v_max, k):]  # the smallest j = k - d first, as hmm.viterbi
+        room = k if segments is None else k - int(segments.first[k])
+        ds = back_d[v_max - min(v_max, room):]  # the smallest j = k - d first, as hmm.viterbi
         vals = prev.at_many(k - ds) + sc[ds]
         b = int(np.argmax(vals))  # the first maximum: the smallest j among ties
         best_v, best_j = float(vals[b]), k - int(ds[b])
@@ -268,8 +287,9 @@ def sparse_viterbi(cols: list, v_max: int, eps: float, step_cost: np.ndarray | N
 class SparseWindow:
     """``MPFEngine.push`` for the paper's window model over sparse emission columns."""
 
-    def __init__(self, n: int, config: EngineConfig) -> None:
+    def __init__(self, n: int, config: EngineConfig, segments=None) -> None:
         self.n, self.config = n, config
+        self.segments = None if segments is None or segments.single else segments
         self._step_cost = step_costs(config)
         self._hindsight = new_hindsight(config)
         self.reset()
@@ -306,7 +326,8 @@ class SparseWindow:
         order = [(self._frame - self._count + 1 + i) % cfg.s_max for i in range(self._count)]
         start = self.sequence_start(self._col_quality[order])
         em = [self._cols[o] for o in order[start:]]
-        path, scores = sparse_viterbi(em, cfg.v_max, cfg.eps, self._step_cost)
+        path, scores = sparse_viterbi(em, cfg.v_max, cfg.eps, self._step_cost,
+                                      self.segments)
         final = self.final = scores[-1]
         match = int(path[-1])
         speed = float(path[-1] - path[-2]) if len(path) > 1 else float('nan')
@@ -324,7 +345,8 @@ class SparseWindow:
             cfg.past_gate(self.evidence_seen))
         self.confidence_evidence = conf_evidence
         confidence = sparse_confidence(final, match, cfg.confidence_radius,
-                                       cfg.confidence_temperature, conf_evidence)
+                                       cfg.confidence_temperature, conf_evidence,
+                                       self.segments)
         previous, self.previous = self.previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self.evidence_seen, previous,
@@ -332,13 +354,17 @@ class SparseWindow:
 
 
 def sparse_confidence(final: SparseColumn, match: int, r: int, temperature: float,
-                      evidence: float) -> float:
-    """``confidence.posterior_confidence`` over a sparse score column."""
+                      evidence: float, segments=None) -> float:
+    """``confidence.posterior_confidence`` over a sparse score column (its window ends at
+    the match's segment, ``segments``)."""
     top = final.at(match)
     scale = evidence / temperature
     z = np.exp((final.values - top) * scale)
     zf = float(np.exp((final.fill - top) * scale)) if final.n_fill > 0 else 0.0
     lo, hi = max(0, match - r), min(final.n, match + r + 1)
+    if segments is not None:
+        first, last = segments.bounds(match)
+        lo, hi = max(lo, first), min(hi, last + 1)
     a, b = np.searchsorted(final.idx, lo), np.searchsorted(final.idx, hi)
     near = float(z[a:b].sum()) + zf * ((hi - lo) - (b - a))
     total = float(z.sum()) + zf * final.n_fill
