@@ -42,9 +42,10 @@ def match_msg_definition() -> str:
 #: fields appended to Match.msg after the first release, newest last; each
 #: release of the message has a prefix of them (none, confidence + speed, all)
 APPENDED_MATCH_FIELDS = ('float32 confidence', 'float32 speed', 'float32 revision_rate',
-                         'bool verified', 'int32 interval_low', 'int32 interval_high')
+                         'bool verified', 'int32 interval_low', 'int32 interval_high',
+                         'string status')
 #: how many of APPENDED_MATCH_FIELDS each released Match definition has, newest first
-MATCH_RELEASES = (6, 4, 3, 2, 0)
+MATCH_RELEASES = (7, 6, 4, 3, 2, 0)
 
 
 def typestore(appended: int | None = None):

@@ -176,11 +176,12 @@ def test_accepted_stays_right_under_a_viewpoint_shift(extractor):
     assert s2['n_accepted'] >= 150 and s2['precision_at_threshold'] >= 0.99
 
 
-@pytest.mark.parametrize('appended', [6, 4, 3, 2, 0])
+@pytest.mark.parametrize('appended', [7, 6, 4, 3, 2, 0])
 def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
     from mpf_ros.bags import MATCH_TYPE, typestore
     from rosbags.rosbag2 import StoragePlugin, Writer
-    # every release of Match: the current one, the one before the interval, the one before
+    # every release of Match: the current one, the one before the status, the one before the
+    # interval, the one before
     # verified, the one before
     # revision_rate (confidence and speed appended) and the first (none of them)
     legacy = appended == 0
@@ -201,6 +202,8 @@ def test_evaluate_scores_recorded_match_messages(tmp_path, appended):
                 extra['verified'] = False
             if appended >= 6:
                 extra['interval_low'] = extra['interval_high'] = -1
+            if appended >= 7:
+                extra['status'] = 'localized' if loc else 'not_localized'
             m = Match(header=Header(stamp=Time(sec=i, nanosec=0), frame_id='camera'),
                       localized=loc, template_index=(i if i != 7 else 30) if loc else -1,
                       template_name='', template_stamp=Time(sec=0, nanosec=0),

@@ -173,6 +173,7 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     for msg, exp in zip(received, expected):
         assert msg.frame_index == exp['frame']
         assert msg.localized == (exp['status'] == 'localized')
+        assert msg.status == ('off_route' if exp['off_route'] else exp['status'])
         assert msg.template_index == exp['template']
         assert msg.sequence_length == exp['sequence_length']
         assert msg.accepted == exp['accepted']
@@ -202,6 +203,46 @@ def test_bag_replay_matches_offline_evaluate(ros_env, data, pipeline, preset):
     unreported = 'does not report lost messages' in out
     assert stats['frames_lost'] == ('not reported' if unreported else '0')
     assert '0 dropped, 0 rejected' in out
+
+
+def test_reset_topic_starts_the_belief_again(ros_env, data):
+    """std_msgs/Empty on /mpf/reset: the next frame starts a new sequence, as on activation
+    (the same bag played twice answers the second time as the first; without the reset the
+    second pass would continue the first's sequence)."""
+    from std_msgs.msg import Empty
+    from mpf_ros.ros.play import play
+    env, node = ros_env
+    received = []
+    sub = node.create_subscription(Match, '/mpf/match', received.append, 200)
+    pub = node.create_publisher(Empty, '/mpf/reset', 10)
+    proc = _start_node(env, {'map_path': data / 'map_sad_hog.npz', 'image_topic': '/test/image',
+                             'queue_size': 100})
+    try:
+        client = LifecycleClient(node)
+        assert client.wait(60) and client.change('configure') and client.change('activate')
+        passes = []
+        for k in range(2):
+            if k:
+                deadline = time.monotonic() + 10
+                while pub.get_subscription_count() < 1 and time.monotonic() < deadline:
+                    time.sleep(0.05)
+                pub.publish(Empty())
+                time.sleep(1.0)
+            play(data / 'query_bag', hz=10.0, wait_subscribers=1, node=node, guarantee=True)
+            deadline = time.monotonic() + 60
+            while len(received) < N_QUERY * (k + 1) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            passes.append([(m.frame_index, m.status, m.template_index, m.accepted)
+                           for m in received[N_QUERY * k:N_QUERY * (k + 1)]])
+        assert client.change('deactivate') and client.change('cleanup')
+    finally:
+        client.close()
+        out = _stop(proc)
+        node.destroy_subscription(sub)
+        node.destroy_publisher(pub)
+    assert len(received) == 2 * N_QUERY, out
+    assert passes[1] == passes[0] and passes[1][0][:2] == (0, 'not_localized')
+    assert 'belief reset on /mpf/reset' in out
 
 
 def test_corrupt_map_fails_configure_and_node_stays_up(ros_env, data):

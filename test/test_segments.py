@@ -51,10 +51,17 @@ def test_subset_starts_a_segment_where_templates_were_left_out(demo_stores):
     ref, _ = demo_stores
     n = ref.n_templates
     keep = np.concatenate([np.arange(0, 20), np.arange(40, n)])
-    part = ref.subset(keep)
+    part = ref.subset(keep, holes=True)
     assert part.segmentation.starts.tolist() == [0, 20]
     assert part.segmentation.reasons == ['start', 'removed templates']
     assert ref.segmentation.single and ref.subset(np.arange(10, 30)).segmentation.single
+    # a map thinned evenly, or cut without holes, keeps its segments as they were
+    assert ref.subset(keep).segmentation.single
+    assert ref.subset(slice(None, None, 3)).segmentation.single
+    pieces = dataclasses.replace(ref, segments=Segments(n, [0, 30], ['start', 'source']))
+    thin = pieces.subset(np.arange(0, n, 4))
+    assert thin.segmentation.starts.tolist() == [0, 8] and thin.segmentation.reasons[1] == \
+        'source'
 
 
 def test_segments_survive_save_and_load_and_old_maps_are_one(tmp_path, demo_stores):

@@ -280,6 +280,9 @@ class EngineConfig:
     #: classes up to speed_free_max)
     speed_free_classes: tuple[float, ...] = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0)
     speed_jitter_cost: float = 1.0
+    #: the off-route state's emission per frame (``core/sequence/offroute.py``; None: the
+    #: robot is always somewhere on the map)
+    off_route_level: float | None = None
     stop_view_cost: float = 0.0
     view_evidence: bool = False
     move_view_cost: float = 0.0
@@ -438,6 +441,9 @@ class EngineConfig:
              'speed_free_classes: expected distinct, increasing speeds >= 0'),
             (self.speed_jitter_cost >= 0.0, 'speed_jitter_cost: expected >= 0'),
             (self.stop_view_cost >= 0.0, 'stop_view_cost: expected >= 0'),
+            (self.off_route_level is None or (isinstance(self.off_route_level, (int, float))
+                                              and -1e6 < self.off_route_level <= 0.0),
+             'off_route_level: expected a log observation <= 0, or none'),
             (isinstance(self.stationary_by_evidence, bool),
              'stationary_by_evidence: expected true or false'),
             (isinstance(self.view_evidence, bool),

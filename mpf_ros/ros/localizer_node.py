@@ -30,6 +30,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
 from rclpy.qos import HistoryPolicy, QoSProfile, ReliabilityPolicy
 from sensor_msgs.msg import CompressedImage, Image, NavSatFix
+from std_msgs.msg import Empty
 
 from mpf_ros.core.errors import MPFError
 from mpf_ros.core.localizer import Localizer
@@ -37,8 +38,8 @@ from mpf_ros.core.map.store import TemplateStore
 from mpf_ros.ros.outputs import debug_image, pose_message, pose_outputs
 from mpf_ros.ros.image_conversion import compressed_to_rgb, image_to_rgb, refusal_kind
 from mpf_ros.core.map.fast_cache import default_dir
-from mpf_ros.ros.params import (BY_NAME, INITIALPOSE_PERIOD, PARAMS, REMOVED, compressed,
-                                engine_config, removed_in, validate)
+from mpf_ros.ros.params import (BY_NAME, INITIALPOSE_PERIOD, PARAMS, REMOVED, RESET_TOPIC,
+                                compressed, engine_config, removed_in, validate)
 from mpf_ros.ros.stamp_gaps import StampGaps
 
 try:
@@ -261,6 +262,7 @@ class LocalizerNode(LifecycleNode):
                                              daemon=True)
             self._matcher.start()
         self._sub = self._subscribe(msg_type, values['image_topic'], qos)
+        self._reset_sub = self.create_subscription(Empty, RESET_TOPIC, self._on_reset, 10)
         self._diag_timer = self.create_timer(1.0, self._publish_diagnostics)
         self.get_logger().info(f'active: listening on {values["image_topic"]} '
                                f'({msg_type.__name__}, {values["qos_reliability"]})')
@@ -279,6 +281,10 @@ class LocalizerNode(LifecycleNode):
                                       'frames_lost stays 0')
             self._lost_reported = False
             return self.create_subscription(msg_type, topic, self._on_image, qos)
+
+    def _on_reset(self, _msg) -> None:
+        self._reset_asked = True  # taken by the thread that matches, before its next frame
+        self.get_logger().info(f'{RESET_TOPIC}: the belief is reset at the next frame')
 
     def _on_lost(self, info) -> None:
         with self._cv:
@@ -324,6 +330,9 @@ class LocalizerNode(LifecycleNode):
         if self._sub is not None:
             self.destroy_subscription(self._sub)
             self._sub = None
+        if getattr(self, '_reset_sub', None) is not None:
+            self.destroy_subscription(self._reset_sub)
+            self._reset_sub = None
         if self._diag_timer is not None:
             self.destroy_timer(self._diag_timer)
             self._diag_timer = None
@@ -358,6 +367,7 @@ class LocalizerNode(LifecycleNode):
         self._accepted = 0
         self._revision_rate = math.nan  # the newest localized frame's (hindsight)
         self._refusal_kinds: dict[str, list] = {}
+        self._reset_asked = False
         self._last_refusal = ''
         self._lost_reported = True
         self._latency_ms: collections.deque = collections.deque(maxlen=200)
@@ -482,6 +492,11 @@ class LocalizerNode(LifecycleNode):
         loc, store = self._localizer, self._store
         if loc is None:
             return
+        if self._reset_asked:  # /mpf/reset: the belief starts again from this frame
+            self._reset_asked = False
+            loc.reset()
+            self.get_logger().info(f'belief reset on {RESET_TOPIC}: relocalising from frame '
+                                   f'{msg.header.stamp.sec}.{msg.header.stamp.nanosec:09d}')
         try:
             result = loc.process_descriptors(desc)
         except MPFError as err:
@@ -490,6 +505,7 @@ class LocalizerNode(LifecycleNode):
         out = Match()
         out.header = msg.header
         out.localized = result.localized
+        out.status = 'off_route' if result.off_route else result.status
         out.template_index = result.template
         out.quality = float(result.quality)
         out.accepted = bool(result.accepted)

@@ -10,7 +10,7 @@ import re
 import sys
 from pathlib import Path
 
-from mpf_ros.ros.params import INITIALPOSE_PERIOD, PARAMS, REMOVED
+from mpf_ros.ros.params import INITIALPOSE_PERIOD, PARAMS, REMOVED, RESET_TOPIC
 
 MSG = Path(__file__).resolve().parents[2] / 'msg_defs' / 'msg' / 'Match.msg'
 
@@ -31,7 +31,12 @@ TOPICS = (
      'with `publish_debug_image: true`', 'the query beside the matched template, with the '
      'verdict'),
     ('initialpose_topic (parameter)', 'geometry_msgs/PoseWithCovarianceStamped', 'published',
-     f'when set, at most every {INITIALPOSE_PERIOD:g} s', 'the pose again, e.g. on /initialpose for Nav2'),
+     f'when set, at most every {INITIALPOSE_PERIOD:g} s',
+     'the pose again, e.g. on /initialpose for Nav2'),
+    (RESET_TOPIC, 'std_msgs/Empty', 'subscribed', 'active',
+     'reset the belief (a kidnap the robot knows of, a restart mid-route): the next frame '
+     'starts a new sequence, as on activation (`ros2 topic pub --once /mpf/reset '
+     'std_msgs/msg/Empty {}`)'),
     ('/diagnostics', 'diagnostic_msgs/DiagnosticArray', 'published', '1 Hz',
      'frame counters (received, processed, dropped, rejected, lost, accepted), timings, '
      'the newest revision_rate'),

@@ -19,6 +19,9 @@ from mpf_ros.core.errors import ConfigError
 PRESETS = ('robust', 'paper')
 #: Seconds between two poses on ``initialpose_topic`` (a relocalisation, not a pose stream).
 INITIALPOSE_PERIOD = 10.0
+#: std_msgs/Empty on this topic resets the belief (a kidnap the robot knows of, a restart
+#: mid-route): the next frame starts a new sequence, as on activation.
+RESET_TOPIC = '/mpf/reset'
 
 
 @dataclass(frozen=True)

@@ -297,7 +297,7 @@ def main(args) -> int:
                      'speed': _finite(r.speed) if r.localized else None,
                      'revision_rate': _finite(r.revision_rate) if r.localized else None,
                      'accepted': r.accepted, 'sequence_length': r.sequence_length,
-                     'status': r.status, 'verified': r.verified,
+                     'status': r.status, 'off_route': r.off_route, 'verified': r.verified,
                      'verify_ratio': _finite(r.verify_ratio),
                      'interval': [r.interval_low, r.interval_high] if r.localized and
                      r.interval_low >= 0 else None,

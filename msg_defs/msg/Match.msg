@@ -57,3 +57,8 @@ bool verified
 # no posterior (the SeqSLAM baseline).
 int32 interval_low
 int32 interval_high
+# What the match says of where the robot is: "not_localized" (fewer than S_min frames since
+# activation or a reset), "localized", or "off_route": the robot is more likely at none of
+# the map's places than at any (a detour, a stretch the map lacks); template_index is then
+# the least unlikely place, and accepted is false.
+string status

@@ -39,7 +39,7 @@ def window_mode(final: np.ndarray, r_window: int, temperature: float,
 
 
 def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperature: float,
-                         evidence: float = 1.0, segments=None) -> float:
+                         evidence: float = 1.0, segments=None, off: float = -np.inf) -> float:
     """Posterior probability that the robot is within +-R templates of ``match``.
 
     ``final`` are the best accumulated log scores of every template at the newest frame (a
@@ -51,7 +51,8 @@ def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperatu
     log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
     with leave-one-dataset-out (docs/algorithm.md), so that the confidence is calibrated.
     ``segments`` (``core/map/segments.py``): the window ends at ``match``'s segment (the
-    template across a boundary is not a neighbouring place).
+    template across a boundary is not a neighbouring place). ``off``: the score of the
+    off-route state (``core/sequence/offroute.py``), whose mass counts in the total.
     """
     z = (final - final[match]) * (evidence / temperature)
     np.exp(z, out=z)
@@ -60,6 +61,8 @@ def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperatu
         a, b = segments.bounds(match)
         lo, hi = max(lo, a), min(hi, b + 1)
     total = float(z.sum())
+    if np.isfinite(off):
+        total += math.exp(min((off - final[match]) * (evidence / temperature), 700.0))
     if not np.isfinite(total) or total <= 0.0:
         return 0.0
     return float(min(1.0, z[lo:hi].sum() / total))
@@ -241,7 +244,8 @@ def sparse_window_mode(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, evi
 
 def sparse_posterior_confidence(final: np.ndarray, idx: np.ndarray, pure: np.ndarray, pos: int,
                                 evidence: float, n: int, radius: int,
-                                temperature: float, segments=None) -> float:
+                                temperature: float, segments=None,
+                                off: float = -np.inf) -> float:
     """``posterior_confidence`` over all ``n`` templates of the match at position ``pos`` of
     the active set ``idx``: the active templates exactly, the others as the sampled
     templates outside the candidates and beam (``pure``) stand for them."""
@@ -254,6 +258,8 @@ def sparse_posterior_confidence(final: np.ndarray, idx: np.ndarray, pure: np.nda
     near = (idx >= lo) & (idx <= hi)
     rest = rest_weight(z[pure], idx.shape[0], n)
     total = float(z.sum()) + (n - idx.shape[0]) * rest
+    if np.isfinite(off):  # the off-route state (core/sequence/offroute.py)
+        total += math.exp(min((off - final[pos]) * (evidence / temperature), 700.0))
     if not np.isfinite(total) or total <= 0.0:
         return 0.0
     return float(min(1.0, z[near].sum() / total))

@@ -53,7 +53,9 @@ def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
             # there), accepted only where the two agree within the tolerance
             n = int(n_templates)
             s = verdict.shift
-            agree = abs(s) <= PEAK_RADIUS
+            # ... and never off the route: the geometry confirms the stretch the path held,
+            # which lags a robot that has just left it
+            agree = abs(s) <= PEAK_RADIUS and not result.off_route
             template = int(min(max(result.template + s, 0), n - 1))
             path = tuple(int(min(max(k + s, 0), n - 1)) for k in result.path)
             changes.update(template=template, path=path, accepted=agree, verified=agree)

@@ -35,12 +35,15 @@ class Belief:
     hold no mass): what is left of it once the robot is known to be in that stretch.
     ``segments`` (``core/map/segments.py``): the mass near a template and its interval end
     at its segment (the template across a boundary is not a neighbouring place).
+    ``off``: the log weight of the off-route state (``core/sequence/offroute.py``, on the
+    scale of ``logw``; -inf: none): ``mass`` counts it in the total, the interval is read
+    given that the robot is on the route.
     """
 
-    __slots__ = ('n', '_w', '_logw', '_cum', 'lo', 'hi', 'segments')
+    __slots__ = ('n', '_w', '_logw', '_cum', 'lo', 'hi', 'segments', 'off')
 
     def __init__(self, weights: np.ndarray | None, lo: int = 0, hi: int | None = None,
-                 logw: np.ndarray | None = None, segments=None) -> None:
+                 logw: np.ndarray | None = None, segments=None, off: float = -np.inf) -> None:
         w = np.asarray(weights if logw is None else logw, np.float64)
         if w.ndim != 1 or w.size == 0:
             raise ValueError(f'belief: expected (N,) weights, got shape {w.shape}')
@@ -50,19 +53,38 @@ class Belief:
         self.lo = max(0, int(lo))
         self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
         self.segments = None if segments is None or segments.single else segments
+        self.off = float(off)
 
     @classmethod
     def from_log(cls, logw: np.ndarray, lo: int = 0, hi: int | None = None,
-                 segments=None) -> 'Belief':
+                 segments=None, off: float = -np.inf) -> 'Belief':
         """From log weights (any offset; ``-inf``: no mass)."""
-        return cls(None, lo, hi, logw=logw, segments=segments)
+        return cls(None, lo, hi, logw=logw, segments=segments, off=off)
 
     @classmethod
-    def from_scores(cls, final: np.ndarray, scale: float, segments=None) -> 'Belief':
+    def from_scores(cls, final: np.ndarray, scale: float, segments=None,
+                    off: float = -np.inf) -> 'Belief':
         """From the final log scores of every template at ``scale`` (evidence / temperature,
-        as ``confidence.posterior_confidence`` reads them)."""
+        as ``confidence.posterior_confidence`` reads them), and the off-route state's
+        score ``off``."""
         f = np.asarray(final, np.float64)
-        return cls.from_log((f - f.max()) * scale, segments=segments)
+        top = f.max()
+        return cls.from_log((f - top) * scale, segments=segments,
+                            off=(off - top) * scale if np.isfinite(off) else -np.inf)
+
+    @property
+    def off_weight(self) -> float:
+        """The off-route state's weight on the scale of ``w``."""
+        if not np.isfinite(self.off):
+            return 0.0
+        top = self._logw.max() if self._logw is not None else 0.0
+        return float(np.exp(min(self.off - top, 700.0)))
+
+    @property
+    def off_probability(self) -> float:
+        """The probability that the robot is off the route."""
+        w = self.off_weight
+        return w / (w + self.total) if w > 0 else 0.0
 
     def _near(self, centre: int, lo: int, hi: int) -> float:
         """The mass of templates ``lo .. hi`` in ``centre``'s segment."""
@@ -101,7 +123,8 @@ class Belief:
         if not np.isfinite(total) or total <= 0.0:
             return 0.0
         c = int(centre)
-        return min(1.0, self._near(c, c - int(radius), c + int(radius)) / total)
+        return min(1.0, self._near(c, c - int(radius), c + int(radius)) /
+                   (total + self.off_weight))
 
     def interval(self, centre: int, level: float = INTERVAL_LEVEL) -> tuple[int, int]:
         """The narrowest ``[centre - r, centre + r]`` (clipped to the map and to the centre's
@@ -132,14 +155,15 @@ class Belief:
         if factor == 1.0:
             return self
         if self._logw is not None:
-            return Belief.from_log(self._logw / float(factor), self.lo, self.hi, self.segments)
+            return Belief.from_log(self._logw / float(factor), self.lo, self.hi, self.segments,
+                                   self.off / float(factor))
         return Belief(self.w ** (1.0 / float(factor)), self.lo, self.hi,
-                      segments=self.segments)
+                      segments=self.segments, off=self.off / float(factor))
 
     def within(self, lo: int, hi: int) -> 'Belief':
         """This belief given that the robot is within templates ``lo .. hi``."""
         b = Belief.__new__(Belief)
         b.n, b._w, b._logw, b._cum = self.n, self._w, self._logw, self._cum
-        b.segments = self.segments
+        b.segments, b.off = self.segments, -np.inf  # on that stretch: not off the route
         b.lo, b.hi = max(self.lo, int(lo)), min(self.hi, int(hi))
         return b

@@ -87,17 +87,19 @@ class Segments:
             got = self._crossings[reach] = (dest, dest - self.first[dest])
         return got
 
-    def subset(self, rows: np.ndarray) -> 'Segments':
+    def subset(self, rows: np.ndarray, holes: bool = False) -> 'Segments':
         """The segments of the map made of templates ``rows`` (increasing) of this one: a kept
-        template starts a segment where it did, or where templates before it were left out."""
+        template starts a segment where it is the first kept of one; with ``holes``, also
+        where templates right before it were left out (a stretch cut out of the route, not
+        a map thinned evenly)."""
         rows = np.asarray(rows, np.int64)
         starts, reasons = [0], ['start']
         for i in range(1, rows.size):
-            k = int(rows[i])
-            if self.first[k] == k:
+            k, j = int(rows[i]), int(rows[i - 1])
+            if self.first[k] != self.first[j]:
                 starts.append(i)
-                reasons.append(self.reasons[int(np.searchsorted(self.starts, k))])
-            elif rows[i - 1] != k - 1:
+                reasons.append(self.reasons[int(np.searchsorted(self.starts, self.first[k]))])
+            elif holes and j != k - 1:
                 starts.append(i)
                 reasons.append('removed templates')
         return Segments(rows.size, starts, reasons)

@@ -272,8 +272,10 @@ class TemplateStore:
         grid = self.network.get('grid')
         return (int(grid[0]), int(grid[1])) if grid else None
 
-    def subset(self, index) -> 'TemplateStore':
-        """The templates ``index`` (a slice or index array) selects, as a new store."""
+    def subset(self, index, holes: bool = False) -> 'TemplateStore':
+        """The templates ``index`` (a slice or index array) selects, as a new store, in the
+        segments they were in; with ``holes``, a template right after left-out ones starts a
+        segment (``Segments.subset``: a stretch cut out of the route)."""
         names = np.asarray(self.names, dtype=object)[index]
         rows = np.arange(self.n_templates)[index]
         if isinstance(index, slice):
@@ -291,7 +293,7 @@ class TemplateStore:
             frame_ids=None if self.frame_ids is None else [self.frame_ids[int(i)] for i in rows],
             thumbnails=thumbs,
             verification=None if self.verification is None else self.verification.subset(rows),
-            segments=self.segmentation.subset(rows))
+            segments=self.segmentation.subset(rows, holes))
 
     @property
     def segmentation(self) -> Segments:

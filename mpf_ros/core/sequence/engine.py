@@ -24,6 +24,7 @@ from mpf_ros.core.sequence.hmm import (SpeedFilter, column_quality, local_contra
 from mpf_ros.core.describe.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.describe.hog import HOGMatcher
 from mpf_ros.core.describe.sad import SADMatcher
+from mpf_ros.core.sequence.offroute import off_probability
 from mpf_ros.core.sequence.motion import evidence_weight, local_ceiling, move_cost, stop_cost
 
 NOT_LOCALIZED = 'not_localized'
@@ -73,6 +74,10 @@ class MatchResult:
         the true place with probability ``posterior.INTERVAL_LEVEL`` by the posterior the
         confidence reads (``decision.decide``); -1 when not localized, or without a
         posterior (SeqSLAM).
+    off_route : the robot is more likely at none of the map's places than at any of them
+        (``core/sequence/offroute.py``): a detour, a stretch the map lacks; nothing is
+        accepted then. ``off_route_probability`` is that posterior probability (0 without
+        the off-route state, as in the paper preset; NaN when not localized).
     """
 
     frame: int
@@ -91,6 +96,8 @@ class MatchResult:
     verify_ratio: float = float('nan')
     interval_low: int = -1
     interval_high: int = -1
+    off_route: bool = False
+    off_route_probability: float = float('nan')
 
     @property
     def localized(self) -> bool:
@@ -189,7 +196,8 @@ class MPFEngine:
                 1.0 - 1.0 / config.s_max, config.eps, config.s_max,
                 config.speed_free_max * config.reference_speed,
                 config.speed_free_min * config.reference_speed,
-                config.free_speeds(), segments=self.segments)
+                config.free_speeds(), segments=self.segments,
+                off_level=config.off_route_level)
         self.reset()
 
     def reset(self) -> None:
@@ -339,13 +347,21 @@ class MPFEngine:
             self._hindsight, self._frame, match, path, evidence,
             cfg.past_gate(self._evidence_seen))
         self.confidence_evidence = conf_evidence
+        off = self.off_score()
         confidence = posterior_confidence(final, match, cfg.confidence_radius,
                                           cfg.confidence_temperature, conf_evidence,
-                                          self.segments)
+                                          self.segments, off)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self._frame, match, quality, confidence, path,
                                 self._keep[order[start:]], speed, self._evidence_seen, previous,
-                                revision_rate=rate)
+                                revision_rate=rate,
+                                off_route=off_probability(final, off, conf_evidence /
+                                                          cfg.confidence_temperature))
+
+    def off_score(self) -> float:
+        """The off-route state's score at the newest frame (-inf without one)."""
+        off = None if self._filter is None else self._filter.off
+        return -np.inf if off is None else off.score
 
     def belief(self) -> Belief | None:
         """The newest frame's posterior over the map (``posterior.Belief``), the one its
@@ -353,7 +369,8 @@ class MPFEngine:
         if self._final is None or self._count < self.config.s_min:
             return None
         return Belief.from_scores(self._final, self.confidence_evidence /
-                                  self.config.confidence_temperature, self.segments)
+                                  self.config.confidence_temperature, self.segments,
+                                  self.off_score())
 
     def final_scores(self) -> np.ndarray:
         """The newest frame's accumulated log score of every template ``(N,)`` (the input of
@@ -383,11 +400,14 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
                      confidence: float, path, keep: np.ndarray, speed: float,
                      evidence_seen: float = float('inf'),
                      previous: int | None = None,
-                     revision_rate: float = float('nan')) -> MatchResult:
+                     revision_rate: float = float('nan'),
+                     off_route: float = 0.0) -> MatchResult:
     """A localized ``MatchResult``: acceptance by the configured rule (and not before
     ``accept_min_evidence`` frames of evidence, ``evidence_seen``; with ``accept_continuity``
     only when the match continues ``previous``, the previous frame's match), vote weights
-    from the sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike)."""
+    from the sequence's keep masks ``keep`` ``(tau, M)`` (the exact and the fast path alike).
+    ``off_route``: the posterior probability of the off-route state; above one half the
+    robot is reported off the route, and nothing is accepted."""
     kept = keep.mean(axis=0)
     if cfg.fusion == 'weighted':
         kept = kept / len(cfg.methods)
@@ -396,12 +416,15 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
     accepted = accepted and cfg.past_gate(evidence_seen)
     cont = continues(previous, match, speed)
     accepted = accepted and (cont or not cfg.accept_continuity)
+    off = off_route > 0.5
+    accepted = accepted and not off
     return MatchResult(
         frame=frame, status=LOCALIZED, template=match, quality=quality,
         accepted=bool(accepted), sequence_length=len(path),
         vote_weights={m: float(kept[i]) for i, m in enumerate(cfg.methods)},
         path=tuple(int(p) for p in path), confidence=confidence, speed=float(speed),
-        continues=cont, revision_rate=float(revision_rate))
+        continues=cont, revision_rate=float(revision_rate), off_route=bool(off),
+        off_route_probability=float(off_route))
 
 
 #: The key of ``query_distances``-style dicts that holds the ``(n_frames,)`` view changes.

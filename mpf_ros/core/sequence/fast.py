@@ -537,7 +537,16 @@ class FastEngine:
         previous, self._previous = self._previous, match
         return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
-                                revision_rate=rate)
+                                revision_rate=rate, off_route=self._off_probability())
+
+    def _off_score(self) -> float:
+        off = None if self._filter is None else self._filter.off
+        return -np.inf if off is None else off.score
+
+    def _off_probability(self) -> float:
+        """The off-route state's posterior probability over all N templates and it."""
+        b = self.belief()
+        return 0.0 if b is None else b.off_probability
 
     def belief(self) -> Belief | None:
         """The newest frame's posterior over all N templates (``posterior.Belief``): the
@@ -560,7 +569,9 @@ class FastEngine:
         z = np.exp((final - final.max()) * scale)
         w = np.full(self.n, rest_weight(z[pure], idx.shape[0], self.n))
         w[idx] = z
-        return Belief(w, segments=self.segments)
+        off = self._off_score()
+        return Belief(w, segments=self.segments,
+                      off=(off - final.max()) * scale if np.isfinite(off) else -np.inf)
 
     def _window_mode(self, final, idx, pure, evidence) -> int:
         cfg = self.config
@@ -571,7 +582,7 @@ class FastEngine:
         cfg = self.config
         return sparse_posterior_confidence(final, idx, pure, pos, evidence, self.n,
                                            cfg.confidence_radius, cfg.confidence_temperature,
-                                           self.segments)
+                                           self.segments, self._off_score())
 
     def _note_hubs(self, idx: np.ndarray, closeness: np.ndarray) -> None:
         """Hubs: templates that are closer than the map's average to every query (a generic

@@ -11,6 +11,8 @@ from fractions import Fraction
 
 import numpy as np
 
+from mpf_ros.core.sequence.offroute import OffRoute
+
 
 def normalise_observation(d: np.ndarray, eps: float = 0.001, o_thresh: float = 0.5) -> np.ndarray:
     """Paper eq. 2: ``O = (max D - D) / (max D - min D) - eps``, floored to ``eps`` below
@@ -332,7 +334,8 @@ class SpeedFilter:
     def __init__(self, n: int, speeds: tuple[float, ...], v_max: int, change_cost: float,
                  jitter_cost: float, memory: float, eps: float, history: int,
                  free_max: float = math.inf, free_min: float = 0.0,
-                 free_speeds: tuple[float, ...] | None = None, segments=None) -> None:
+                 free_speeds: tuple[float, ...] | None = None, segments=None,
+                 off_level: float | None = None) -> None:
         self.n = int(n)
         #: the map's segments (``core/map/segments.py``): no step crosses into the next one
         self.segments = None if segments is None or segments.single else segments
@@ -341,6 +344,9 @@ class SpeedFilter:
         self.memory = float(memory)
         self.log_eps = float(np.log(eps / max(self.n, 1)))
         self.history = int(history)
+        #: the off-route state (``offroute.OffRoute``; None: the robot is always on the map)
+        self.off = None if off_level is None else OffRoute(
+            off_level, float(np.log(eps)), self.memory, self.history)
         states = []  # (class index, on-speed step, previous-phase state index)
         self.speeds = tuple(float(v) for v in speeds if v <= v_max)
         if not self.speeds:
@@ -509,6 +515,8 @@ class SpeedFilter:
         self._tmp = np.empty(self.n)
         self._class_buf: dict = {}  # a multi-phase class's maximum (``_class_max``)
         self._scratch: dict = {}  # ``entered``'s group maxima (``_buffers``)
+        if self.off is not None:
+            self.off.reset()
 
     def step(self, emission: np.ndarray, stop_cost: float = 0.0, weight: float = 1.0,
              move_cost: np.ndarray | None = None, stay_cost: float = 0.0) -> np.ndarray:
@@ -530,6 +538,8 @@ class SpeedFilter:
         if self.t == 0:
             np.subtract(emission[None, :], self.start_cost[:, None], out=cur)
             self._note_best(cur)
+            if self.off is not None:
+                self.off.step(-np.inf, weight)
             return cur
         prev = self.scores[(self.t - 1) % h]
         kept = self.entered(prev, out=self._kept, stay_cost=stay_cost)
@@ -539,9 +549,14 @@ class SpeedFilter:
         if self.segments is not None:
             self._segment_entries(cur, kept)
         js, jk = self._jump[(self.t - 1) % h]
-        np.maximum(cur, prev[js, jk] + self.log_eps, out=cur)
+        best = float(prev[js, jk])
+        # the jump to anywhere, from the map's best state or from off the route
+        source = best if self.off is None else max(best, self.off.score)
+        np.maximum(cur, source + self.log_eps, out=cur)
         add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._note_best(cur)
+        if self.off is not None:
+            self.off.step(best, weight)
         return cur
 
     def _segment_entries(self, cur: np.ndarray, kept: np.ndarray) -> None:
@@ -596,8 +611,10 @@ class SpeedFilter:
                 if v + cost > best_v:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]
-            if prev[js, jk] + self.log_eps > best_v:
-                best = (int(jk), int(js))
+            off = -np.inf if self.off is None else self.off.previous(back)
+            if max(prev[js, jk], off) + self.log_eps > best_v:
+                # the jump; from off the route, the path holds its template back to it
+                best = (int(jk), int(js)) if prev[js, jk] >= off else (k, s)
             path[i - 1], state[i - 1] = best
         self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])

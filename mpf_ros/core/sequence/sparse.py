@@ -10,6 +10,7 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.decide.confidence import discounted, hindsight_evidence, new_hindsight
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, MPFEngine, localized_result
+from mpf_ros.core.sequence.offroute import OffRoute
 from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame, step_costs
 
 class SparseFilter:
@@ -34,10 +35,15 @@ class SparseFilter:
         self.memory = proto.memory
         self.log_eps = float(np.log(config.eps / max(n, 1)))
         self.history = config.s_max
+        #: the off-route state (``offroute.OffRoute``), as the exact filter's
+        self.off = None if config.off_route_level is None else OffRoute(
+            config.off_route_level, float(np.log(config.eps)), self.memory, self.history)
         self.reset()
 
     def reset(self) -> None:
         self.t = -1
+        if self.off is not None:
+            self.off.reset()
         self._idx: list = [None] * self.history
         self._scores: list = [None] * self.history
         self._jump = np.zeros((self.history, 2), np.int64)  # (state, template) of the best
@@ -52,6 +58,8 @@ class SparseFilter:
         self._stay[self.t % h] = stay_cost
         if self.t == 0:
             cur = emission[None, :] - self._proto.start_cost[:, None]
+            if self.off is not None:
+                self.off.step(-np.inf, weight)
         else:
             pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
             kept = self._proto.entered(prev, stay_cost=stay_cost)
@@ -71,8 +79,12 @@ class SparseFilter:
                     np.maximum(row, np.where(ok, kept[i, pos_c], -np.inf) + cost, out=row)
             js, jk = self._jump[(self.t - 1) % h]
             jpos = int(np.searchsorted(pidx, jk))
-            np.maximum(cur, prev[js, jpos] + self.log_eps, out=cur)
+            best = float(prev[js, jpos])
+            source = best if self.off is None else max(best, self.off.score)
+            np.maximum(cur, source + self.log_eps, out=cur)
             add_frame(self, cur, emission, weight, stop_cost, move_cost)
+            if self.off is not None:
+                self.off.step(best, weight)
         self._idx[self.t % h], self._scores[self.t % h] = idx, cur
         st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
         self._jump[self.t % h] = (st, int(idx[pos]))
@@ -109,8 +121,10 @@ class SparseFilter:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]
             jpos = int(np.searchsorted(pidx, jk))
-            if best is None or prev[js, jpos] + self.log_eps > best_v:
-                best = (int(jk), int(js))
+            off = -np.inf if self.off is None else self.off.previous(back)
+            if best is None or max(prev[js, jpos], off) + self.log_eps > best_v:
+                # the jump; from off the route, the path holds its template back to it
+                best = (int(jk), int(js)) if best is None or prev[js, jpos] >= off else (k, s)
             path[i - 1], state[i - 1] = best
         return path, np.array([self.state_speed[s] for s in state])
 

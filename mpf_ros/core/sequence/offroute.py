@@ -1,0 +1,83 @@
+"""The hypothesis that the robot is at none of the map's places: off the route (a detour, a
+stretch the map lacks, a route it never held).
+
+Every state of the velocity-state filter (``hmm.SpeedFilter``) is a place of the map, so
+the filter's posterior is always *relative*: when the robot walks where the map has nothing,
+the least bad place still collects all the mass (a path stuck at the end of a segment, or
+the template that looks most like the unknown place), at a confidence of 1. ``OffRoute`` is
+one more state, outside the map, whose emission is a fixed ``level`` per frame of evidence:
+it explains any frame as well as a template that matches it at that level. A path along the
+route matches its frames better than that and wins; where no sequence of templates does,
+the off-route state takes the mass, the confidence of every place falls, and the match is
+reported ``off_route``.
+
+It is entered from the best state of the map at the same cost as a jump (``eps``), it stays
+at no cost, and the map's states may be entered from it as by the jump (``log eps / N`` to
+each), so that returning to the route is a relocalisation like any other. Its score fades
+with the filter's memory like every other state's.
+
+ROS-free; numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+
+class OffRoute:
+    """The off-route state's score over the last ``history`` frames.
+
+    ``level``: its emission per frame of evidence (a log observation, <= 0: what the
+    emission of a template that matches the frame only that well would be); ``log_enter``:
+    the log cost of entering it from the map's best state; ``memory``: the filter's fade per
+    frame."""
+
+    def __init__(self, level: float, log_enter: float, memory: float, history: int) -> None:
+        if not (math.isfinite(level) and level <= 0.0):
+            raise ValueError(f'off-route level: expected a finite log observation <= 0, got '
+                             f'{level}')
+        self.level, self.log_enter = float(level), float(log_enter)
+        self.memory, self.history = float(memory), int(history)
+        self.reset()
+
+    def reset(self) -> None:
+        self.t = -1
+        self.scores = np.full(self.history, -np.inf)
+
+    def step(self, best_prev: float, weight: float = 1.0) -> float:
+        """The newest frame: ``best_prev`` is the map's best state score at the frame before
+        (-inf at the first frame, when the robot starts on the route); ``weight`` the frame's
+        evidence (``motion.evidence_weight``)."""
+        self.t += 1
+        if self.t == 0:
+            score = -np.inf
+        else:
+            prev = self.scores[(self.t - 1) % self.history]
+            score = max(prev, best_prev + self.log_enter)
+            score = score * self.memory ** weight + weight * self.level if \
+                np.isfinite(score) else score
+        self.scores[self.t % self.history] = score
+        return score
+
+    def previous(self, back: int = 1) -> float:
+        """The score ``back`` frames before the newest (-inf before the first)."""
+        if back > self.t or back >= self.history:
+            return -np.inf
+        return float(self.scores[(self.t - back) % self.history])
+
+    @property
+    def score(self) -> float:
+        return self.previous(0) if self.t >= 0 else -np.inf
+
+
+def off_probability(final: np.ndarray, off: float, scale: float) -> float:
+    """The posterior probability of the off-route state beside the map's ``final`` scores,
+    read at ``scale`` (evidence / temperature, as the confidence reads them)."""
+    if not np.isfinite(off):
+        return 0.0
+    top = max(float(np.max(final)), float(off))
+    z_off = math.exp((off - top) * scale)
+    total = float(np.exp((np.asarray(final, np.float64) - top) * scale).sum()) + z_off
+    return z_off / total if total > 0 else 0.0
