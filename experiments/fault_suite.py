@@ -10,7 +10,8 @@ query and the map are altered:
   by 40 % (and drives that stretch again).
 * ``laps-two``: a map of the route twice, two recordings taken at alternate frames (each a
   segment; a template of either within the ground truth's tolerance is right), beside
-  ``lap-one``, the first of them alone.
+  ``lap-one``, the first of them alone; with positions (one metre a frame), and without
+  (``-no-poses``: then the map cannot know that the laps hold the same places).
 * ``detour``: the query leaves the route for 30 frames of another dataset (places the map
   has nothing of) and rejoins it 10 places on.
 * ``occlusion-K``: K = 1, 5, 15, 30 black frames while the robot drives on.
@@ -143,14 +144,19 @@ def cases(ds: str, ref, query, gt_sets, window: tuple[int, int], other, black) -
     out.append(jump('kidnap-back', back_at, back_at - int(0.4 * length)))
     out.append(jump('restart', at, at + 8))
     # two recordings of the route, at alternate frames: each one segment of the map
+    # (with positions, one metre a frame along the route: the map knows that a place of one
+    # lap is a place of the other; without, it cannot)
     even, odd = np.arange(0, n, 2), np.arange(1, n, 2)
-    lap1, lap2 = ref.subset(even), ref.subset(odd)
-    two = concatenate([lap1, lap2], None)
     laps = {int(r): ((int(r) // 2,) if r % 2 == 0 else (len(even) + int(r) // 2,))
             for r in range(n)}
-    out.append(Case('laps-two', two, span, remap(gt_sets, span, laps)))
     one = {int(r): (int(r) // 2,) for r in even}
-    out.append(Case('lap-one', lap1, span, remap(gt_sets, span, one)))
+    posed = dataclasses.replace(ref, positions=np.stack([np.arange(n, dtype=float),
+                                                         np.zeros(n)], 1), position_kind='xy')
+    for suffix, m in (('', posed), ('-no-poses', ref)):
+        lap1, lap2 = m.subset(even), m.subset(odd)
+        out.append(Case('laps-two' + suffix, concatenate([lap1, lap2], None), span,
+                        remap(gt_sets, span, laps)))
+        out.append(Case('lap-one' + suffix, lap1, span, remap(gt_sets, span, one)))
     # a detour: 30 frames of places the map has nothing of, back 10 places on
     o_store, o_start = other
     frames = list(range(w0, at)) + [None] * 30 + list(range(at + 10, w1))
@@ -217,7 +223,8 @@ def cold(case: Case, query, cfg) -> int | None:
     return first(res, gt, 0, True)
 
 
-def run(ds: str, direction: str, frames: int | None, cache: Path, overrides: dict) -> list:
+def run(ds: str, direction: str, frames: int | None, cache: Path, overrides: dict,
+        only=()) -> list:
     a, b = PAIRS[ds]
     if direction == 'reverse':
         a, b = b, a
@@ -236,6 +243,8 @@ def run(ds: str, direction: str, frames: int | None, cache: Path, overrides: dic
                                     **overrides)
     rows = []
     for case in cases(ds, ref, query, sets, window, (other, ostart), black):
+        if only and case.name not in only:
+            continue
         q = case.query if case.query is not None else query.subset(
             np.array(case.frames))
         t0 = time.perf_counter()
@@ -296,6 +305,7 @@ def main(argv=None) -> int:
     p.add_argument('--nordland-frames', type=int, default=1200,
                    help='query frames of Nordland to run (from its start; 0: all 3576)')
     p.add_argument('--cache', type=Path, default=ROOT / '.mpf_cache')
+    p.add_argument('--cases', default='', help='only these cases (comma-separated names)')
     p.add_argument('--out', type=Path, default=None)
     p.add_argument('--set', action='append', default=[], metavar='KEY=VALUE',
                    help='an engine setting over the robust preset (a Python literal)')
@@ -306,7 +316,8 @@ def main(argv=None) -> int:
     for ds in a.datasets.split(','):
         frames = (a.nordland_frames or None) if ds.startswith('nordland') else None
         for d in a.directions.split(','):
-            rows += run(ds, d, frames, a.cache, overrides)
+            rows += run(ds, d, frames, a.cache, overrides,
+                        [c for c in a.cases.split(',') if c])
     if a.out:
         a.out.parent.mkdir(parents=True, exist_ok=True)
         a.out.write_text(json.dumps({**provenance('python -m experiments.fault_suite '

@@ -17,6 +17,10 @@ TITLES = {'trust/protocol.json': 'The robust preset on the development data, ver
                                        'tolerance, intervals)',
           'trust/interval_study.json': 'The interval\'s temperature, leave-one-dataset-out',
           'trust/map_subset.json': 'Decisions far from a stretch taken out of the map',
+          'faults/faults.json': 'The faults a robot meets: holes, kidnaps, laps, a detour, '
+                                'occlusions, a camera restart (in-sample)',
+          'faults/off_route_study.json': 'The off-route level, leave-one-dataset-out',
+          'faults/appearance_steps.json': 'Can appearance alone tell a hole in the map?',
           'verification/study.json': 'How verification\'s decision constants were chosen',
           'verification/agreement.json': 'Verification with the newest frame\'s agreement',
           'confidence/study.json': 'Self-calibrating acceptance statistics, leave-one-dataset-out',

@@ -74,6 +74,9 @@ def test_docs_node_md_is_generated_from_the_nodes_definitions():
     # every topic the node creates is in the table, and every table topic is in the node
     node = (ROOT / 'mpf_ros' / 'ros' / 'localizer_node.py').read_text()
     created = set(re.findall(r"'(/mpf/\w+|/diagnostics)'", node))
+    from mpf_ros.ros.params import RESET_TOPIC
+    if 'RESET_TOPIC' in node:  # the reset subscription's name lives with the parameters
+        created.add(RESET_TOPIC)
     listed = {t for t, *_ in node_doc.TOPICS if t.startswith('/')}
     assert created == listed
 

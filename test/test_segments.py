@@ -227,3 +227,82 @@ def test_build_map_reports_segments_of_sources_stamp_gaps_and_pose_jumps(tmp_pat
     assert '2 segments: 0..3 (start), 4..11 (pose jump)' in capsys.readouterr().out
     assert main(['build-map', str(a), '-o', str(tmp_path / 'one.npz'), '--methods', 'sad']) == 0
     assert '1 segment (12 templates)' in capsys.readouterr().out
+
+
+def test_a_place_mapped_twice_counts_once_where_the_map_has_positions():
+    """Two laps of one route: the posterior split between a place's two templates is one
+    place's mass on a map with positions, and half of it on a map without."""
+    n = 20
+    seg = Segments(n, [0, 10])
+    final = np.full(n, -50.0)
+    final[[4, 14]] = 0.0               # template 4 of lap one and 14 of lap two
+    pos = np.stack([np.r_[np.arange(10), np.arange(10)] * 2.0, np.zeros(n)], 1)
+    placed = seg.with_positions(pos, 'xy')
+    assert placed.twins(4, 1, 3, 5).tolist() == [13, 14, 15]
+    assert posterior_confidence(final, 4, 1, 1.0, segments=seg) == pytest.approx(0.5)
+    assert posterior_confidence(final, 4, 1, 1.0, segments=placed) == pytest.approx(1.0)
+    assert Belief.from_scores(final, 1.0, segments=placed).mass(4, 1) == pytest.approx(1.0)
+    assert Belief.from_scores(final, 1.0, segments=seg).mass(4, 1) == pytest.approx(0.5)
+    assert not Segments(n).with_positions(pos, 'xy').trivial and Segments(n).trivial
+
+
+def _filter_probabilities(level, emissions, n):
+    from mpf_ros.core.sequence.offroute import off_probability
+    f = SpeedFilter(n, (0.0, 0.5, 1.0, 2.0), 5, 2.0, 1.0, 0.95, 1e-3, 20, off_level=level)
+    out = []
+    for em in emissions:
+        cur = f.step(em)
+        out.append(off_probability(cur.max(axis=0), f.off.score, 1.0 / 0.3))
+    return out
+
+
+def test_a_path_that_drives_past_the_end_of_the_map_goes_off_the_route():
+    """A robot tracked at one template a frame to the map's end, then seeing places the map
+    does not hold: the mass that walked past the end is off the route at once (without the
+    off-route state, all of it piles up on the last template), and comes back when the
+    frames match the map again."""
+    rng = np.random.default_rng(1)
+    n = 40
+    ems = []
+    for t in range(60):
+        em = np.log(rng.uniform(0.05, 0.4, n)) * 2     # nothing matches well ...
+        if t < 30:
+            em[10 + t] = 0.0                            # ... but the route: 10 .. 39
+        elif t >= 45:
+            em[t - 45] = 0.0                            # back on the route at its start
+        ems.append(em)
+    p = _filter_probabilities(-1.0, ems, n)
+    assert max(p[5:29]) < 0.01                          # on the route
+    assert min(p[31:45]) > 0.9                          # past its end
+    assert max(p[52:]) < 0.01                           # back on it
+    f = SpeedFilter(n, (0.0, 0.5, 1.0, 2.0), 5, 2.0, 1.0, 0.95, 1e-3, 20)
+    for em in ems[:33]:
+        cur = f.step(em)
+    # without it, 3 frames past the end the last templates still hold the mass
+    assert posterior_confidence(cur.max(axis=0), n - 2, 1, 0.3) > 0.99
+
+
+def test_off_route_is_reported_and_never_accepted_in_a_hole(demo_route, demo_stores):
+    """A map without a stretch of the route: the frames there are reported off the route,
+    none is accepted, and the route is accepted again after it."""
+    from mpf_ros.tools.evaluate import run_on_descriptors
+    ref, query = demo_stores
+    n = ref.n_templates
+    gt = demo_route.ground_truth
+    hole = range(60, 100)
+    keep = np.array([k for k in range(n) if k not in hole])
+    part = ref.subset(keep, holes=True)
+    inside = [i for i in range(len(gt)) if gt[i] and all(r in hole for r in gt[i])]
+    assert len(inside) >= 20
+    res = {}
+    for level in (None, -1.0):
+        cfg = dataclasses.replace(engine_config_from_preset('robust'), off_route_level=level)
+        res[level] = run_on_descriptors(part, query, cfg).results
+    off = res[-1.0]
+    assert not any(off[i].accepted for i in inside)
+    assert sum(off[i].off_route for i in inside) >= len(inside) // 2
+    after = [i for i in range(inside[-1] + 1, min(inside[-1] + 40, len(gt)))]
+    right = [i for i in after if off[i].accepted and int(keep[off[i].template]) in gt[i]]
+    assert right and right[0] - after[0] <= 15
+    # the test can fail: without the off-route state many of the hole's frames are accepted
+    assert sum(res[None][i].accepted for i in inside) >= 5

@@ -22,6 +22,15 @@ ROOT = Path(__file__).resolve().parents[1]
 METHODS = ('sad', 'hog', 'cnn', 'cnnd')
 
 
+
+def on_map(preset: str, **overrides):
+    """A preset's configuration without the off-route state (``core/sequence/offroute.py``):
+    for synthetic routes whose stretches of noise stand for something else than a place the
+    map lacks (a hub, a far-away start, a kidnap)."""
+    import dataclasses
+    return dataclasses.replace(engine_config_from_preset(preset, **overrides),
+                               off_route_level=None)
+
 def route_distances(positions, n_templates, seed=0, noise=0.3, width=2.0):
     """Synthetic distances of a robot at ``positions`` (template units, one per frame): every
     method sees a dip of ``width`` templates around the true place plus independent noise."""
@@ -97,9 +106,9 @@ def test_a_match_that_jumps_is_published_but_not_accepted():
     pos = np.r_[50 + np.arange(40), 300 + np.arange(40)]  # teleported at frame 40
     frames = route_distances(pos, n, seed=3)
     # any confidence passes, so what holds a frame back is the continuity alone
-    on = run(engine_config_from_preset('robust', accept_confidence=0.0), frames, n)
-    off = run(engine_config_from_preset('robust', accept_confidence=0.0,
-                                        accept_continuity=False), frames, n)
+    # (without the off-route state: the kidnap's far frames are what this is about)
+    on = run(on_map('robust', accept_confidence=0.0), frames, n)
+    off = run(on_map('robust', accept_confidence=0.0, accept_continuity=False), frames, n)
     assert [(r.template, r.confidence) for r in on] == [(r.template, r.confidence) for r in off]
     jumps = [i for i, r in enumerate(on) if r.localized and not r.continues]
     assert jumps and any(40 <= i <= 45 for i in jumps)  # the estimate reaching the new place
@@ -770,8 +779,8 @@ def test_hindsight_checks_only_the_reports_that_could_be_accepted():
     rng = np.random.default_rng(3)
     pos = np.concatenate([rng.uniform(200, 380, 6), 30 + np.arange(70)])
     frames = route_distances(pos, n, seed=5)
-    gated = run(engine_config_from_preset('robust'), frames, n)
-    every = run(engine_config_from_preset('robust', accept_min_evidence=0.0), frames, n)
+    gated = run(on_map('robust'), frames, n)
+    every = run(on_map('robust', accept_min_evidence=0.0), frames, n)
     loc = [i for i, r in enumerate(gated) if r.localized]
     assert gated[loc[0]].template > 150  # the start is matched to the far-away places
     first_check = 10 + engine_config_from_preset('robust').hindsight_frames  # gate + lag
@@ -822,7 +831,7 @@ def test_a_path_that_stood_still_over_two_frames_pays_for_a_changing_view():
         frames.append(d)
 
     def parked(stay, vc2=1.6):
-        eng = MPFEngine(n, engine_config_from_preset('robust', stay_view_cost=stay))
+        eng = MPFEngine(n, on_map('robust', stay_view_cost=stay))
         res = [eng.step(d, 0.8 if i else None, vc2 if i > 1 else None)
                for i, d in enumerate(frames)]
         return sum(r.template == 100 and r.speed == 0.0 for r in res[30:60])

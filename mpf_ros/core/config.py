@@ -581,6 +581,12 @@ PRESETS: dict[str, dict[str, Any]] = {
         # ... and only a match that continues the previous frame's at the path's speed (+-1
         # template): a frame at which the estimate jumped is a revision not yet confirmed
         'accept_continuity': True,
+        # the robot may be at none of the map's places (a detour, a stretch the map lacks,
+        # past its end): a state outside the map that explains each frame as a template
+        # matching it at -1.5 (core/sequence/offroute.py); chosen from -0.7, -1.0 and -1.5
+        # leave-one-dataset-out on the fault suite (python -m experiments.off_route_study,
+        # results/faults/off_route_study.json)
+        'off_route_level': -1.5,
         # a match the geometry of dense CNN cells confirms is accepted whatever its
         # confidence, and reported where the geometry puts it (core/decide/verify.py, docs/verification.md)
         'verify': True,

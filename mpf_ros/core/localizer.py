@@ -97,7 +97,7 @@ class Localizer:
             self.view = motion.for_store(store, config)
             self.engine = MPFEngine(store.n_templates, config,
                                     None if self.view is None else self.view.map_steps,
-                                    segments=store.segments)
+                                    segments=store.places())
         if not isinstance(self.engine, MPFEngine):
             self.view = None
         self.verifier = None
@@ -111,7 +111,7 @@ class Localizer:
                     'network than the bundled one): rebuild it with build-map to verify '
                     'matches, or set verify false; running unverified')
             else:  # a descriptor file's cells, in all channels, are projected as build-map does
-                self.verifier = Verifier(cells.projected(), store.segments)
+                self.verifier = Verifier(cells.projected(), store.segmentation)
             if self.unverified_reason:
                 log.warning('%s', self.unverified_reason)
         self.timing = {'extract_ms': 0.0, 'match_ms': 0.0, 'verify_ms': 0.0}

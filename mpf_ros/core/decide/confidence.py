@@ -51,21 +51,26 @@ def posterior_confidence(final: np.ndarray, match: int, r_window: int, temperatu
     log-likelihoods (methods and frames are correlated), which T absorbs: it is fitted once,
     with leave-one-dataset-out (docs/algorithm.md), so that the confidence is calibrated.
     ``segments`` (``core/map/segments.py``): the window ends at ``match``'s segment (the
-    template across a boundary is not a neighbouring place). ``off``: the score of the
-    off-route state (``core/sequence/offroute.py``), whose mass counts in the total.
+    template across a boundary is not a neighbouring place), and on a map with positions
+    it holds the templates of the same place elsewhere too (``Segments.twins``). ``off``:
+    the score of the off-route state (``core/sequence/offroute.py``), whose mass counts in
+    the total.
     """
     z = (final - final[match]) * (evidence / temperature)
     np.exp(z, out=z)
     lo, hi = max(0, match - r_window), min(final.shape[0], match + r_window + 1)
-    if segments is not None and not segments.single:
+    near = 0.0
+    if segments is not None and not segments.trivial:
         a, b = segments.bounds(match)
         lo, hi = max(lo, a), min(hi, b + 1)
+        # ... and the same place elsewhere on a map with positions (a second lap)
+        near = float(z[segments.twins(match, r_window, lo, hi - 1)].sum())
     total = float(z.sum())
     if np.isfinite(off):
         total += math.exp(min((off - final[match]) * (evidence / temperature), 700.0))
     if not np.isfinite(total) or total <= 0.0:
         return 0.0
-    return float(min(1.0, z[lo:hi].sum() / total))
+    return float(min(1.0, (z[lo:hi].sum() + near) / total))
 
 
 def sequence_quality(final: np.ndarray, match: int, r_window: int) -> float:
@@ -99,14 +104,20 @@ def discounted(cfg: EngineConfig, path, quality: float, weights=None,
     return quality, evidence
 
 
-def continues(previous: int | None, match: int, speed: float) -> bool:
+def continues(previous: int | None, match: int, speed: float, places=None) -> bool:
     """Whether ``match`` continues the previous frame's match ``previous`` (None: there was
     none) at ``speed`` templates per frame, to within one template: the model's own jitter of
     one step. A frame at which the estimate moved otherwise is a revision of where the robot
-    is (or the first frame of a speed change) that no later frame has confirmed yet."""
+    is (or the first frame of a speed change) that no later frame has confirmed yet.
+    ``places`` (``core/map/segments.py``, a map with positions): the continued place may be
+    the same place on another lap."""
     if previous is None or not math.isfinite(speed):
         return False
-    return abs((match - previous) - speed) <= 1.0
+    if abs((match - previous) - speed) <= 1.0:
+        return True
+    ahead = int(round(previous + speed))
+    return places is not None and 0 <= ahead < places.n and \
+        places.same_place(ahead, match, 1)
 
 
 class Hindsight:
@@ -138,6 +149,8 @@ class Hindsight:
         self.lag = int(lag)
         self.radius = int(radius)
         self.decay = 1.0 - 1.0 / float(horizon)
+        #: where the map is one place twice (``Segments.same_place``): not a revision
+        self.places = None
         self.reset()
 
     def reset(self) -> None:
@@ -162,8 +175,9 @@ class Hindsight:
         slot = old % (self.lag + 1)
         if match is not None and old >= 0 and self._frames[slot] == old and \
                 self._reports[slot] >= 0 and len(path) > self.lag:
-            revised = float(abs(int(path[-1 - self.lag]) - int(self._reports[slot]))
-                            > self.radius)
+            now, then = int(path[-1 - self.lag]), int(self._reports[slot])
+            revised = float(abs(now - then) > self.radius and not (
+                self.places is not None and self.places.same_place(now, then, self.radius)))
             self._revised = self.decay * self._revised + revised
             self._checked = self.decay * self._checked + 1.0
             if self._eligible[slot]:
@@ -252,10 +266,11 @@ def sparse_posterior_confidence(final: np.ndarray, idx: np.ndarray, pure: np.nda
     z = np.exp((final - final[pos]) * (evidence / temperature))
     match = int(idx[pos])
     lo, hi = match - radius, match + radius
-    if segments is not None and not segments.single:
+    near = (idx >= lo) & (idx <= hi)
+    if segments is not None and not segments.trivial:
         a, b = segments.bounds(match)
         lo, hi = max(lo, a), min(hi, b)
-    near = (idx >= lo) & (idx <= hi)
+        near = ((idx >= lo) & (idx <= hi)) | np.isin(idx, segments.twins(match, radius, lo, hi))
     rest = rest_weight(z[pure], idx.shape[0], n)
     total = float(z.sum()) + (n - idx.shape[0]) * rest
     if np.isfinite(off):  # the off-route state (core/sequence/offroute.py)

@@ -52,7 +52,7 @@ class Belief:
         self._cum = None
         self.lo = max(0, int(lo))
         self.hi = self.n - 1 if hi is None else min(self.n - 1, int(hi))
-        self.segments = None if segments is None or segments.single else segments
+        self.segments = None if segments is None or segments.trivial else segments
         self.off = float(off)
 
     @classmethod
@@ -122,9 +122,14 @@ class Belief:
         total = self.total
         if not np.isfinite(total) or total <= 0.0:
             return 0.0
-        c = int(centre)
-        return min(1.0, self._near(c, c - int(radius), c + int(radius)) /
-                   (total + self.off_weight))
+        c, r = int(centre), int(radius)
+        near = self._near(c, c - r, c + r)
+        if self.segments is not None:  # the same place elsewhere (a map with positions)
+            a, b = self.segments.bounds(c)
+            twins = self.segments.twins(c, r, max(a, c - r), min(b, c + r))
+            twins = twins[(twins >= self.lo) & (twins <= self.hi)]
+            near += float(self.w[twins].sum())
+        return min(1.0, near / (total + self.off_weight))
 
     def interval(self, centre: int, level: float = INTERVAL_LEVEL) -> tuple[int, int]:
         """The narrowest ``[centre - r, centre + r]`` (clipped to the map and to the centre's

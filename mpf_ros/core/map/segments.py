@@ -35,7 +35,7 @@ class Segments:
     ``first[k]`` and ``last[k]`` are the first and last templates of template ``k``'s
     segment."""
 
-    __slots__ = ('n', 'starts', 'reasons', 'first', 'last', '_crossings')
+    __slots__ = ('n', 'starts', 'reasons', 'first', 'last', '_crossings', '_tree', '_spacing')
 
     def __init__(self, n: int, starts: Sequence[int] = (0,),
                  reasons: Sequence[str] | None = None) -> None:
@@ -57,10 +57,54 @@ class Segments:
         ends = np.append(s[1:], n) - 1
         self.first, self.last = s[seg], ends[seg]
         self._crossings: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._tree, self._spacing = None, 0.0
 
     @classmethod
     def one(cls, n: int) -> 'Segments':
         return cls(n)
+
+    def with_positions(self, positions: np.ndarray | None, kind: str = '') -> 'Segments':
+        """These segments, knowing where each template is (x, y in metres or lat, lon), so
+        that ``twins`` finds the templates of a place in whichever segment or stretch of the
+        route they lie (a map of the route twice, a route that passes a place again).
+        Templates without a position have none."""
+        out = Segments(self.n, self.starts, self.reasons)
+        if positions is None or kind not in ('xy', 'latlon') or self.n < 2:
+            return out
+        from scipy.spatial import cKDTree
+        p = np.asarray(positions, np.float64)
+        if kind == 'latlon':
+            lat0 = np.radians(np.nanmean(p[:, 0]))
+            p = p * np.array([111_320.0, 111_320.0 * np.cos(lat0)])[None, :]
+        step = np.hypot(*np.diff(p, axis=0).T)
+        inside = self.first[1:] == self.first[:-1]
+        good = step[inside & np.isfinite(step) & (step > 0)]
+        ok = np.isfinite(p).all(axis=1)
+        if good.size == 0 or not ok.any():
+            return out
+        out._spacing = float(np.median(good))
+        out._tree = (cKDTree(p[ok]), np.flatnonzero(ok), p)
+        return out
+
+    @property
+    def trivial(self) -> bool:
+        """One segment, and no positions: neighbouring indices are all there is to places."""
+        return self.starts.size == 1 and self._tree is None
+
+    def twins(self, k: int, radius: int, lo: int, hi: int) -> np.ndarray:
+        """The templates within ``radius`` places of template ``k`` (``with_positions``:
+        within ``radius + 0.5`` median spacings of its position, the reach in metres that
+        the radius has in templates along one stretch) other than those of ``lo .. hi``, its
+        own stretch (sorted; empty without positions)."""
+        if self._tree is None:
+            return np.zeros(0, np.int64)
+        tree, rows, p = self._tree
+        if not np.isfinite(p[int(k)]).all():
+            return np.zeros(0, np.int64)
+        reach = (int(radius) + 0.5) * self._spacing
+        near = rows[np.asarray(tree.query_ball_point(p[int(k)], reach), np.int64)]
+        near.sort()
+        return near[(near < lo) | (near > hi)]
 
     def __len__(self) -> int:
         return int(self.starts.size)
@@ -86,6 +130,17 @@ class Segments:
             dest = np.asarray(dest, np.int64)
             got = self._crossings[reach] = (dest, dest - self.first[dest])
         return got
+
+    def same_place(self, a: int, b: int, radius: int) -> bool:
+        """Whether templates ``a`` and ``b`` are within ``radius`` places of each other:
+        along one segment by index, or anywhere by position (``twins``)."""
+        a, b = int(a), int(b)
+        if self.first[a] == self.first[b] and abs(a - b) <= radius:
+            return True
+        if self._tree is None:
+            return False
+        p = self._tree[2]
+        return bool(np.hypot(*(p[a] - p[b])) <= (int(radius) + 0.5) * self._spacing)
 
     def subset(self, rows: np.ndarray, holes: bool = False) -> 'Segments':
         """The segments of the map made of templates ``rows`` (increasing) of this one: a kept

@@ -302,6 +302,11 @@ class TemplateStore:
             return Segments.one(max(self.n_templates, 1))
         return self.segments
 
+    def places(self) -> Segments:
+        """The segments, knowing the templates' positions where the map has them
+        (``Segments.with_positions``): what the engines match over."""
+        return self.segmentation.with_positions(self.positions, self.position_kind)
+
     def thumbnail_bytes(self, index: int) -> bytes:
         """The JPEG bytes of template ``index``'s thumbnail (b'' when the map has none)."""
         if self.thumbnails is None:

@@ -177,7 +177,7 @@ class MPFEngine:
         if segments is not None and segments.n != int(n_templates):
             raise ValueError(f'segments: they cover {segments.n} templates, the engine has '
                              f'{n_templates}')
-        self.segments = None if segments is None or segments.single else segments
+        self.segments = None if segments is None or segments.trivial else segments
         self.config = config
         self.n = int(n_templates)
         self.methods = config.methods
@@ -188,6 +188,8 @@ class MPFEngine:
         self._col_quality = np.ones(config.s_max)
         self._step_cost = step_costs(config)
         self._hindsight = new_hindsight(config)
+        if self._hindsight is not None:
+            self._hindsight.places = self.segments
         self._filter = None
         if config.motion_model == 'speed':
             self._filter = SpeedFilter(
@@ -356,7 +358,8 @@ class MPFEngine:
                                 self._keep[order[start:]], speed, self._evidence_seen, previous,
                                 revision_rate=rate,
                                 off_route=off_probability(final, off, conf_evidence /
-                                                          cfg.confidence_temperature))
+                                                          cfg.confidence_temperature),
+                                places=self.segments)
 
     def off_score(self) -> float:
         """The off-route state's score at the newest frame (-inf without one)."""
@@ -401,7 +404,7 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
                      evidence_seen: float = float('inf'),
                      previous: int | None = None,
                      revision_rate: float = float('nan'),
-                     off_route: float = 0.0) -> MatchResult:
+                     off_route: float = 0.0, places=None) -> MatchResult:
     """A localized ``MatchResult``: acceptance by the configured rule (and not before
     ``accept_min_evidence`` frames of evidence, ``evidence_seen``; with ``accept_continuity``
     only when the match continues ``previous``, the previous frame's match), vote weights
@@ -414,7 +417,7 @@ def localized_result(cfg: EngineConfig, frame: int, match: int, quality: float,
     accepted = confidence >= cfg.accept_confidence if cfg.accept_on == 'confidence' \
         else quality <= cfg.accept_threshold
     accepted = accepted and cfg.past_gate(evidence_seen)
-    cont = continues(previous, match, speed)
+    cont = continues(previous, match, speed, places)
     accepted = accepted and (cont or not cfg.accept_continuity)
     off = off_route > 0.5
     accepted = accepted and not off

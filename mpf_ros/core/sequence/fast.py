@@ -101,8 +101,9 @@ class FastEngine:
         # takes its scale from the sample's quantile and needs no maximum
         self.range_ends = config.normalisation == 'minmax'
         n = self.n = store.n_templates
-        segments = getattr(store, 'segments', None) if segments is None else segments
-        self.segments = None if segments is None or segments.single else segments
+        if segments is None and hasattr(store, 'places'):
+            segments = store.places()
+        self.segments = None if segments is None or segments.trivial else segments
         self.candidates, self.beam = int(candidates), int(beam)
         # the window model (paper preset) has no calibrated confidence to widen on
         self.wide_candidates = max(self.candidates, int(wide_candidates)) \
@@ -162,6 +163,8 @@ class FastEngine:
         self._keep = np.zeros((config.s_max, m))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
+        if self._hindsight is not None:
+            self._hindsight.places = self.segments
         self._ts = config.template_standardise
         if self._ts:
             # per method and template: over the frames it was sampled in, the sums of
@@ -537,7 +540,8 @@ class FastEngine:
         previous, self._previous = self._previous, match
         return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
-                                revision_rate=rate, off_route=self._off_probability())
+                                revision_rate=rate, off_route=self._off_probability(),
+                                places=self.segments)
 
     def _off_score(self) -> float:
         off = None if self._filter is None else self._filter.off

@@ -346,7 +346,8 @@ class SpeedFilter:
         self.history = int(history)
         #: the off-route state (``offroute.OffRoute``; None: the robot is always on the map)
         self.off = None if off_level is None else OffRoute(
-            off_level, float(np.log(eps)), self.memory, self.history)
+            off_level, float(np.log(eps)), -float(np.log(max(self.n, 1))), self.memory,
+            self.history)
         states = []  # (class index, on-speed step, previous-phase state index)
         self.speeds = tuple(float(v) for v in speeds if v <= v_max)
         if not self.speeds:
@@ -419,6 +420,11 @@ class SpeedFilter:
         # the start of a traverse and nowhere else)
         self.start_cost = np.array([0.0 if cls_of[s] in free else self.change_cost
                                     for s in range(len(states))])
+        # the templates from which a step of d walks past the end of their segment (into
+        # the off-route state), per step d
+        last = np.full(self.n, self.n - 1) if self.segments is None else self.segments.last
+        room = last - np.arange(self.n)
+        self._tails = {d: np.flatnonzero(room < d) for d in range(1, int(v_max) + 1)}
         self.reset()
 
     def entered(self, prev: np.ndarray, out: np.ndarray | None = None,
@@ -539,7 +545,7 @@ class SpeedFilter:
             np.subtract(emission[None, :], self.start_cost[:, None], out=cur)
             self._note_best(cur)
             if self.off is not None:
-                self.off.step(-np.inf, weight)
+                self.off.step(-np.inf, weight=weight)
             return cur
         prev = self.scores[(self.t - 1) % h]
         kept = self.entered(prev, out=self._kept, stay_cost=stay_cost)
@@ -550,14 +556,29 @@ class SpeedFilter:
             self._segment_entries(cur, kept)
         js, jk = self._jump[(self.t - 1) % h]
         best = float(prev[js, jk])
-        # the jump to anywhere, from the map's best state or from off the route
-        source = best if self.off is None else max(best, self.off.score)
-        np.maximum(cur, source + self.log_eps, out=cur)
+        # the jump to anywhere from the map's best state, and the return from off the route
+        source = best + self.log_eps
+        walked = -np.inf
+        if self.off is not None:
+            source = max(source, self.off.score + self.off.log_return)
+            walked = self._walked_off(kept)
+        np.maximum(cur, source, out=cur)
         add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._note_best(cur)
         if self.off is not None:
-            self.off.step(best, weight)
+            self.off.step(best, walked, weight)
         return cur
+
+    def _walked_off(self, kept: np.ndarray) -> float:
+        """The best score with which a path steps past the end of its segment this frame
+        (``offroute.OffRoute``: it walked off the mapped stretch)."""
+        best = -np.inf
+        for i, steps in enumerate(self.entries):
+            for d, cost in steps:
+                tail = self._tails.get(d)
+                if tail is not None and tail.size:
+                    best = max(best, float(kept[i][tail].max()) + cost)
+        return best
 
     def _segment_entries(self, cur: np.ndarray, kept: np.ndarray) -> None:
         """Enter the first templates of every segment after the first from their own segment
@@ -611,10 +632,12 @@ class SpeedFilter:
                 if v + cost > best_v:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]
-            off = -np.inf if self.off is None else self.off.previous(back)
-            if max(prev[js, jk], off) + self.log_eps > best_v:
+            jump = prev[js, jk] + self.log_eps
+            back_v = -np.inf if self.off is None else \
+                self.off.previous(back) + self.off.log_return
+            if max(jump, back_v) > best_v:
                 # the jump; from off the route, the path holds its template back to it
-                best = (int(jk), int(js)) if prev[js, jk] >= off else (k, s)
+                best = (int(jk), int(js)) if jump >= back_v else (k, s)
             path[i - 1], state[i - 1] = best
         self.last_states = state  # the speed states of the path (tests, debugging)
         return path, np.array([self.state_speed[s] for s in state])

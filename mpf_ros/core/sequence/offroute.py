@@ -1,20 +1,22 @@
 """The hypothesis that the robot is at none of the map's places: off the route (a detour, a
-stretch the map lacks, a route it never held).
+stretch the map lacks, past the end of the map).
 
 Every state of the velocity-state filter (``hmm.SpeedFilter``) is a place of the map, so
 the filter's posterior is always *relative*: when the robot walks where the map has nothing,
 the least bad place still collects all the mass (a path stuck at the end of a segment, or
 the template that looks most like the unknown place), at a confidence of 1. ``OffRoute`` is
-one more state, outside the map, whose emission is a fixed ``level`` per frame of evidence:
-it explains any frame as well as a template that matches it at that level. A path along the
-route matches its frames better than that and wins; where no sequence of templates does,
-the off-route state takes the mass, the confidence of every place falls, and the match is
-reported ``off_route``.
+one more state, outside the map:
 
-It is entered from the best state of the map at the same cost as a jump (``eps``), it stays
-at no cost, and the map's states may be entered from it as by the jump (``log eps / N`` to
-each), so that returning to the route is a relocalisation like any other. Its score fades
-with the filter's memory like every other state's.
+* it is entered by every path that steps past the end of a segment, at that path's own
+  score (the robot drove on beyond the mapped stretch), and from the map's best state at the
+  cost of a jump (``eps``: the robot left the route anywhere);
+* its emission is a fixed ``level`` per frame of evidence: it explains any frame as well as
+  a template that matches it at that level. A path along the route matches its frames
+  better and wins; where no sequence of templates does, the off-route state keeps the mass;
+* the map's states are entered from it at ``1 / N`` each (the robot comes back somewhere:
+  leaving it is a relocalisation without the jump's ``eps``).
+
+Its score fades with the filter's memory like every other state's.
 
 ROS-free; numpy only.
 """
@@ -31,14 +33,17 @@ class OffRoute:
 
     ``level``: its emission per frame of evidence (a log observation, <= 0: what the
     emission of a template that matches the frame only that well would be); ``log_enter``:
-    the log cost of entering it from the map's best state; ``memory``: the filter's fade per
-    frame."""
+    the log cost of entering it from the map's best state (``log eps``); ``log_return``:
+    that of entering one of the map's templates from it (``-log N``); ``memory``: the
+    filter's fade per frame."""
 
-    def __init__(self, level: float, log_enter: float, memory: float, history: int) -> None:
+    def __init__(self, level: float, log_enter: float, log_return: float, memory: float,
+                 history: int) -> None:
         if not (math.isfinite(level) and level <= 0.0):
             raise ValueError(f'off-route level: expected a finite log observation <= 0, got '
                              f'{level}')
         self.level, self.log_enter = float(level), float(log_enter)
+        self.log_return = float(log_return)
         self.memory, self.history = float(memory), int(history)
         self.reset()
 
@@ -46,18 +51,23 @@ class OffRoute:
         self.t = -1
         self.scores = np.full(self.history, -np.inf)
 
-    def step(self, best_prev: float, weight: float = 1.0) -> float:
+    def step(self, best_prev: float, walked: float = -np.inf, weight: float = 1.0) -> float:
         """The newest frame: ``best_prev`` is the map's best state score at the frame before
-        (-inf at the first frame, when the robot starts on the route); ``weight`` the frame's
-        evidence (``motion.evidence_weight``)."""
+        (-inf at the first frame: the robot starts on the route), ``walked`` the best score
+        of a path that stepped past the end of a segment into this frame (before its
+        emission); ``weight`` the frame's evidence (``motion.evidence_weight``)."""
         self.t += 1
         if self.t == 0:
             score = -np.inf
         else:
             prev = self.scores[(self.t - 1) % self.history]
             score = max(prev, best_prev + self.log_enter)
-            score = score * self.memory ** weight + weight * self.level if \
-                np.isfinite(score) else score
+            if np.isfinite(score):
+                score *= self.memory ** weight
+            score = max(score, walked * self.memory ** weight if np.isfinite(walked)
+                        else -np.inf)
+            if np.isfinite(score):
+                score += weight * self.level
         self.scores[self.t % self.history] = score
         return score
 
@@ -70,6 +80,25 @@ class OffRoute:
     @property
     def score(self) -> float:
         return self.previous(0) if self.t >= 0 else -np.inf
+
+
+def walked_off(kept: np.ndarray, entries, last: np.ndarray, idx: np.ndarray | None = None
+               ) -> float:
+    """The best score with which a path steps past the end of its segment this frame:
+    ``kept`` ``(states, K)`` the scores each state is entered with (``SpeedFilter.entered``)
+    at the templates ``idx`` (None: all N), ``entries`` each state's ``(step, log cost)``
+    pairs, ``last`` the last template of each template's segment ``(N,)``."""
+    at = np.arange(kept.shape[1]) if idx is None else idx
+    room = last[at] - at  # how far each template is from its segment's end
+    best = -np.inf
+    for i, steps in enumerate(entries):
+        for d, cost in steps:
+            if d <= 0:
+                continue
+            over = room < d
+            if over.any():
+                best = max(best, float(kept[i][over].max()) + cost)
+    return best
 
 
 def off_probability(final: np.ndarray, off: float, scale: float) -> float:

@@ -10,7 +10,7 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.decide.confidence import discounted, hindsight_evidence, new_hindsight
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, MPFEngine, localized_result
-from mpf_ros.core.sequence.offroute import OffRoute
+from mpf_ros.core.sequence.offroute import OffRoute, walked_off
 from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame, step_costs
 
 class SparseFilter:
@@ -37,7 +37,9 @@ class SparseFilter:
         self.history = config.s_max
         #: the off-route state (``offroute.OffRoute``), as the exact filter's
         self.off = None if config.off_route_level is None else OffRoute(
-            config.off_route_level, float(np.log(config.eps)), self.memory, self.history)
+            config.off_route_level, float(np.log(config.eps)), -float(np.log(max(n, 1))),
+            self.memory, self.history)
+        self._last = np.full(n, n - 1) if self.segments is None else self.segments.last
         self.reset()
 
     def reset(self) -> None:
@@ -59,7 +61,7 @@ class SparseFilter:
         if self.t == 0:
             cur = emission[None, :] - self._proto.start_cost[:, None]
             if self.off is not None:
-                self.off.step(-np.inf, weight)
+                self.off.step(-np.inf, weight=weight)
         else:
             pidx, prev = self._idx[(self.t - 1) % h], self._scores[(self.t - 1) % h]
             kept = self._proto.entered(prev, stay_cost=stay_cost)
@@ -80,11 +82,14 @@ class SparseFilter:
             js, jk = self._jump[(self.t - 1) % h]
             jpos = int(np.searchsorted(pidx, jk))
             best = float(prev[js, jpos])
-            source = best if self.off is None else max(best, self.off.score)
-            np.maximum(cur, source + self.log_eps, out=cur)
+            source, walked = best + self.log_eps, -np.inf
+            if self.off is not None:  # the return from off the route, and the walk into it
+                source = max(source, self.off.score + self.off.log_return)
+                walked = walked_off(kept, self.entries, self._last, pidx)
+            np.maximum(cur, source, out=cur)
             add_frame(self, cur, emission, weight, stop_cost, move_cost)
             if self.off is not None:
-                self.off.step(best, weight)
+                self.off.step(best, walked, weight)
         self._idx[self.t % h], self._scores[self.t % h] = idx, cur
         st, pos = divmod(int(np.argmax(cur)), idx.shape[0])
         self._jump[self.t % h] = (st, int(idx[pos]))
@@ -121,10 +126,12 @@ class SparseFilter:
                     best_v, best = v + cost, (j, src)
             js, jk = self._jump[(self.t - back) % h]
             jpos = int(np.searchsorted(pidx, jk))
-            off = -np.inf if self.off is None else self.off.previous(back)
-            if best is None or max(prev[js, jpos], off) + self.log_eps > best_v:
+            jump = prev[js, jpos] + self.log_eps
+            back_v = -np.inf if self.off is None else \
+                self.off.previous(back) + self.off.log_return
+            if best is None or max(jump, back_v) > best_v:
                 # the jump; from off the route, the path holds its template back to it
-                best = (int(jk), int(js)) if best is None or prev[js, jpos] >= off else (k, s)
+                best = (int(jk), int(js)) if best is None or jump >= back_v else (k, s)
             path[i - 1], state[i - 1] = best
         return path, np.array([self.state_speed[s] for s in state])
 
