@@ -133,3 +133,28 @@ def test_a_belief_from_log_weights_is_the_belief_from_their_exp():
         assert a.interval(c, 0.95) == b.interval(c, 0.95)
         assert a.mass(c, 2) == pytest.approx(b.mass(c, 2))
         assert a.tempered(2.0).interval(c) == b.tempered(2.0).interval(c)
+
+
+def test_a_frame_that_matches_its_place_worse_than_off_the_route_is_not_accepted():
+    """With an off-route level, the newest frame itself must match the published template at
+    least that well: an engine acceptance, or a verified one at its shift, is withdrawn
+    where the frame's own emission there is below the level (the robot has just left the
+    route, and the sequence's memory still holds it on it)."""
+    w = np.exp(-0.5 * (np.arange(100) - 50.0) ** 2)
+    level = CFG.off_route_level
+    assert level is not None
+    good, bad = (lambda k: level + 0.5), (lambda k: level - 0.5)
+    kept = decide(_result(accepted=True, confidence=0.999), Belief(w), None, CFG, 100,
+                  frame_evidence=good)
+    cut = decide(_result(accepted=True, confidence=0.999), Belief(w), None, CFG, 100,
+                 frame_evidence=bad)
+    assert kept.accepted and not cut.accepted and cut.template == kept.template
+    moved = decide(_result(), Belief(w), Verdict(1, True, 90, 10), CFG, 100,
+                   frame_evidence=lambda k: level + 0.5 if k == 51 else level - 0.5)
+    assert moved.template == 51 and moved.accepted
+    assert not decide(_result(), Belief(w), Verdict(1, True, 90, 10), CFG, 100,
+                      frame_evidence=bad).accepted
+    import dataclasses
+    paper_like = dataclasses.replace(CFG, off_route_level=None)  # no level: no such check
+    assert decide(_result(accepted=True, confidence=0.999), Belief(w), None, paper_like, 100,
+                  frame_evidence=bad).accepted

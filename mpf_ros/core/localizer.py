@@ -195,7 +195,8 @@ class Localizer:
             verdict = self.last_verdict = self.verify(result, desc.get('cells'))
         belief = self.engine.belief() if result.localized and \
             hasattr(self.engine, 'belief') else None
-        return decide(result, belief, verdict, self.config, self.store.n_templates)
+        return decide(result, belief, verdict, self.config, self.store.n_templates,
+                      frame_evidence=getattr(self.engine, 'frame_evidence', None))
 
     def verify(self, result: MatchResult, cells) -> Verdict | None:
         """What the verifier (``core/decide/verify.py``) says of the engine's path this frame

@@ -30,7 +30,8 @@ from mpf_ros.core.sequence.engine import MatchResult
 
 def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
            config: EngineConfig, n_templates: int,
-           interval_temperature: float = INTERVAL_TEMPERATURE) -> MatchResult:
+           interval_temperature: float = INTERVAL_TEMPERATURE,
+           frame_evidence=None) -> MatchResult:
     """The published result of a frame from the engine's ``result``, its ``belief`` (None
     where the engine has none: SeqSLAM) and verification's ``verdict`` (None: not verified
     this frame). A verified match the engine did not accept itself is moved to the verified
@@ -38,7 +39,9 @@ def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
     and not ``verified``, beyond). Every localized result gets the interval of
     templates that holds ``INTERVAL_LEVEL`` of the posterior, read at ``interval_temperature``
     times the confidence's temperature (within the verified stretch, for a verified match),
-    around the published template."""
+    around the published template. ``frame_evidence(template)``: the newest frame's own
+    emission at a template (``MPFEngine.frame_evidence``); with an off-route level, a match
+    whose frame scores below it is not accepted."""
     if not result.localized:
         return result
     changes: dict = {}
@@ -65,5 +68,13 @@ def decide(result: MatchResult, belief: Belief | None, verdict: Verdict | None,
     if belief is not None:
         lo, hi = belief.tempered(interval_temperature).interval(template, INTERVAL_LEVEL)
         changes.update(interval_low=lo, interval_high=hi)
+    level = config.off_route_level
+    if level is not None and frame_evidence is not None and \
+            changes.get('accepted', result.accepted):
+        # the newest frame itself must match the published place at least as well as the
+        # off-route state explains it: a robot that has just left the route is still on it
+        # by the sequence's memory for a frame or two, never by that frame
+        if not frame_evidence(template) >= level:
+            changes['accepted'] = False
     return dataclasses.replace(result, **changes) if changes else result
 

@@ -361,6 +361,20 @@ class MPFEngine:
                                                           cfg.confidence_temperature),
                                 places=self.segments)
 
+    def frame_evidence(self, template: int) -> float:
+        """How well the newest frame alone matches ``template``: its emission there, the best
+        within the confidence radius in the template's segment (``decision.decide`` holds it
+        against the off-route level); NaN before the first frame."""
+        if self._frame < 0:
+            return float('nan')
+        e = self._emissions[self._frame % self.config.s_max]
+        r = self.config.confidence_radius
+        lo, hi = max(0, template - r), min(self.n - 1, template + r)
+        if self.segments is not None:
+            a, b = self.segments.bounds(template)
+            lo, hi = max(lo, a), min(hi, b)
+        return float(e[lo:hi + 1].max())
+
     def off_score(self) -> float:
         """The off-route state's score at the newest frame (-inf without one)."""
         off = None if self._filter is None else self._filter.off

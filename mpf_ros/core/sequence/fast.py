@@ -537,11 +537,26 @@ class FastEngine:
         confidence = self.last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
         self._last = (final, idx, pure, conf_evidence)
+        self._newest = (idx, emission)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
                                 revision_rate=rate, off_route=self._off_probability(),
                                 places=self.segments)
+
+    def frame_evidence(self, template: int) -> float:
+        """``MPFEngine.frame_evidence`` over the newest frame's active templates (-inf where
+        none of them is within the confidence radius)."""
+        newest = getattr(self, '_newest', None)
+        if newest is None:
+            return float('nan')
+        idx, emission = newest
+        r = self.config.confidence_radius
+        near = (idx >= template - r) & (idx <= template + r)
+        if self.segments is not None:
+            a, b = self.segments.bounds(template)
+            near &= (idx >= a) & (idx <= b)
+        return float(emission[near].max()) if near.any() else -np.inf
 
     def _off_score(self) -> float:
         off = None if self._filter is None else self._filter.off
