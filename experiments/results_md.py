@@ -17,6 +17,8 @@ TITLES = {'trust/protocol.json': 'The robust preset on the development data, ver
                                        'tolerance, intervals)',
           'trust/interval_study.json': 'The interval\'s temperature, leave-one-dataset-out',
           'trust/map_subset.json': 'Decisions far from a stretch taken out of the map',
+          'trust/off_route_against_before.json': 'The protocol run by run against the code '
+                                                 'before segments and the off-route state',
           'faults/faults.json': 'The faults a robot meets: holes, kidnaps, laps, a detour, '
                                 'occlusions, a camera restart (in-sample)',
           'faults/off_route_study.json': 'The off-route level, leave-one-dataset-out',
@@ -172,7 +174,7 @@ def main() -> int:
            'each section names the command that made it, its commit, date and machine.', '']
     for path in sorted((ROOT / 'results').rglob('*.json')):
         rel = path.relative_to(ROOT / 'results').as_posix()
-        if rel.startswith('trust/before/'):  # the earlier runs a comparison reads
+        if rel.startswith(('trust/before/', 'faults/levels/')):  # what a study reads
             continue
         d = json.loads(path.read_text())
         table = d.get('table') or (study_table(d) if 'leave_one_dataset_out' in d else None) \
