@@ -24,7 +24,7 @@ from mpf_ros.core.sequence.hmm import (SpeedFilter, column_quality, local_contra
 from mpf_ros.core.describe.cnn import CNNDMatcher, CNNMatcher
 from mpf_ros.core.describe.hog import HOGMatcher
 from mpf_ros.core.describe.sad import SADMatcher
-from mpf_ros.core.sequence.offroute import off_probability
+from mpf_ros.core.sequence.offroute import frame_evidence, off_probability
 from mpf_ros.core.sequence.motion import evidence_weight, local_ceiling, move_cost, stop_cost
 
 NOT_LOCALIZED = 'not_localized'
@@ -362,18 +362,12 @@ class MPFEngine:
                                 places=self.segments)
 
     def frame_evidence(self, template: int) -> float:
-        """How well the newest frame alone matches ``template``: its emission there, the best
-        within the confidence radius in the template's segment (``decision.decide`` holds it
-        against the off-route level); NaN before the first frame."""
+        """How well the newest frame alone matches ``template`` (``offroute.frame_evidence``:
+        ``decision.decide`` holds it against the off-route level); NaN before a frame."""
         if self._frame < 0:
             return float('nan')
-        e = self._emissions[self._frame % self.config.s_max]
-        r = self.config.confidence_radius
-        lo, hi = max(0, template - r), min(self.n - 1, template + r)
-        if self.segments is not None:
-            a, b = self.segments.bounds(template)
-            lo, hi = max(lo, a), min(hi, b)
-        return float(e[lo:hi + 1].max())
+        return frame_evidence(self._emissions[self._frame % self.config.s_max], template,
+                              self.config.confidence_radius, self.segments)
 
     def off_score(self) -> float:
         """The off-route state's score at the newest frame (-inf without one)."""

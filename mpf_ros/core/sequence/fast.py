@@ -33,6 +33,7 @@ from mpf_ros.core.decide.posterior import Belief
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, localized_result
 from mpf_ros.core.sequence.fusion import RULES
 from mpf_ros.core.sequence.hmm import max_outside_among
+from mpf_ros.core.sequence.offroute import frame_evidence
 from mpf_ros.core.sequence.sparse import SparseColumn, SparseFilter, SparseWindow
 
 _log = logging.getLogger('mpf_ros')
@@ -73,13 +74,12 @@ class FastEngine:
                  cache_dir: str | Path | None = None, one_product: bool = True,
                  segments=None) -> None:
         """``cache_dir``: a folder for the index this engine derives from the map
-        (``core/map/fast_cache.py``): loaded from there when an entry for this map and these sizes
-        exists, else built and written there; ``None``: built, not cached.
+        (``core/map/fast_cache.py``): loaded from there when an entry for this map and these
+        sizes exists, else built and written there; ``None``: built, not cached.
         ``cache_status`` says what happened. ``one_product``: rank with every coarse index
-        in one int8 product a frame (``Ranking``); False: one product per index, as before
-        2026-12-21 (kept for ``scripts/bench_ranking.py``). ``segments``: where the map is
-        continuous (``core/map/segments.py``; None: the store's own): no step crosses into
-        the next segment, and the confidence's radius ends at the match's segment."""
+        in one int8 product a frame (``Ranking``); False: one product per index (kept for
+        ``scripts/bench_ranking.py``). ``segments``: the map's (``core/map/segments.py``;
+        None: the store's own places), as ``MPFEngine`` honours them."""
         for name, v in (('candidates', candidates), ('sample', sample), ('beam', beam),
                         ('coarse_dims', coarse_dims), ('wide_candidates', wide_candidates)):
             if not isinstance(v, (int, np.integer)) or v < 1:
@@ -536,8 +536,7 @@ class FastEngine:
         self.confidence_evidence = conf_evidence
         confidence = self.last_confidence = self._confidence(final, idx, pure, pos,
                                                               conf_evidence)
-        self._last = (final, idx, pure, conf_evidence)
-        self._newest = (idx, emission)
+        self._last, self._newest = (final, idx, pure, conf_evidence), (idx, emission)
         previous, self._previous = self._previous, match
         return localized_result(cfg, self.frame, match, quality, confidence, path,
                                 self._keep[order], speeds[-1], self._evidence_seen, previous,
@@ -545,27 +544,17 @@ class FastEngine:
                                 places=self.segments)
 
     def frame_evidence(self, template: int) -> float:
-        """``MPFEngine.frame_evidence`` over the newest frame's active templates (-inf where
-        none of them is within the confidence radius)."""
+        """``MPFEngine.frame_evidence`` over the newest frame's active templates."""
         newest = getattr(self, '_newest', None)
-        if newest is None:
-            return float('nan')
-        idx, emission = newest
-        r = self.config.confidence_radius
-        near = (idx >= template - r) & (idx <= template + r)
-        if self.segments is not None:
-            a, b = self.segments.bounds(template)
-            near &= (idx >= a) & (idx <= b)
-        return float(emission[near].max()) if near.any() else -np.inf
+        return float('nan') if newest is None else frame_evidence(
+            newest[1], template, self.config.confidence_radius, self.segments, newest[0])
 
     def _off_score(self) -> float:
         off = None if self._filter is None else self._filter.off
         return -np.inf if off is None else off.score
 
-    def _off_probability(self) -> float:
-        """The off-route state's posterior probability over all N templates and it."""
-        b = self.belief()
-        return 0.0 if b is None else b.off_probability
+    def _off_probability(self) -> float:  # over all N templates and the off-route state
+        return self.belief().off_probability
 
     def belief(self) -> Belief | None:
         """The newest frame's posterior over all N templates (``posterior.Belief``): the

@@ -110,3 +110,21 @@ def off_probability(final: np.ndarray, off: float, scale: float) -> float:
     z_off = math.exp((off - top) * scale)
     total = float(np.exp((np.asarray(final, np.float64) - top) * scale).sum()) + z_off
     return z_off / total if total > 0 else 0.0
+
+
+def frame_evidence(emission: np.ndarray, template: int, radius: int, segments=None,
+                   idx: np.ndarray | None = None) -> float:
+    """How well the newest frame alone matches ``template``: its ``emission`` there, the best
+    within ``radius`` templates in the template's segment (``decision.decide`` holds it
+    against the off-route level). ``idx``: the templates ``emission`` scores, sorted (the
+    fast path's active set; None: all); -inf where none of them is near."""
+    lo, hi = template - radius, template + radius
+    if segments is not None:
+        a, b = segments.bounds(template)
+        lo, hi = max(lo, a), min(hi, b)
+    if idx is None:
+        lo, hi = max(0, lo), min(emission.shape[0] - 1, hi)
+        return float(emission[lo:hi + 1].max()) if hi >= lo else -np.inf
+    near = (idx >= lo) & (idx <= hi)
+    return float(emission[near].max()) if near.any() else -np.inf
+
