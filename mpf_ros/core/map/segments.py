@@ -176,18 +176,6 @@ class Segments:
         return f'{len(self)} segments: ' + ', '.join(parts)
 
 
-def metres_between(positions: np.ndarray, kind: str) -> np.ndarray:
-    """Distances in metres between consecutive positions ``(N, 2)`` (x, y in metres, or lat,
-    lon in degrees)."""
-    p = np.asarray(positions, np.float64)
-    d = np.diff(p, axis=0)
-    if kind == 'latlon':
-        lat = np.radians(0.5 * (p[1:, 0] + p[:-1, 0]))
-        d = d * np.array([111_320.0, 1.0])[None, :]
-        d[:, 1] *= 111_320.0 * np.cos(lat)
-    return np.hypot(d[:, 0], d[:, 1])
-
-
 def recording_gaps(stamps: np.ndarray | None) -> np.ndarray:
     """The frames of a recording (stamps in seconds, in order) that follow a gap of more than
     ``GAP_FACTOR`` times the median interval: the recording paused, or the camera restarted.
@@ -219,7 +207,8 @@ def find_segments(n: int, positions: np.ndarray | None = None, position_kind: st
     why: dict[int, str] = {int(s): 'source' for s in source_starts if 0 < int(s) < n}
     step = None
     if positions is not None and position_kind in ('xy', 'latlon') and n > 2:
-        step = metres_between(positions, position_kind)
+        from mpf_ros.core.map.poses import metric_steps
+        step = metric_steps(positions, position_kind)
         ok = np.isfinite(step)
         good = step[ok & (step > 0)]
         if good.size >= 2:

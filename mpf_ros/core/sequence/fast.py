@@ -33,7 +33,7 @@ from mpf_ros.core.decide.posterior import Belief
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, localized_result
 from mpf_ros.core.sequence.fusion import RULES
 from mpf_ros.core.sequence.hmm import max_outside_among
-from mpf_ros.core.sequence.offroute import frame_evidence
+from mpf_ros.core.sequence.offroute import frame_evidence, off_probability
 from mpf_ros.core.sequence.sparse import SparseColumn, SparseFilter, SparseWindow
 
 _log = logging.getLogger('mpf_ros')
@@ -101,8 +101,7 @@ class FastEngine:
         # takes its scale from the sample's quantile and needs no maximum
         self.range_ends = config.normalisation == 'minmax'
         n = self.n = store.n_templates
-        if segments is None and hasattr(store, 'places'):
-            segments = store.places()
+        segments = store.places() if segments is None and hasattr(store, 'places') else segments
         self.segments = None if segments is None or segments.trivial else segments
         self.candidates, self.beam = int(candidates), int(beam)
         # the window model (paper preset) has no calibrated confidence to widen on
@@ -163,7 +162,7 @@ class FastEngine:
         self._keep = np.zeros((config.s_max, m))
         self._weights = np.ones(config.s_max)  # frames of evidence of each buffered frame
         self._hindsight = new_hindsight(config) if self._filter is not None else None
-        if self._hindsight is not None:
+        if self._hindsight is not None:  # a place mapped twice is not a revision
             self._hindsight.places = self.segments
         self._ts = config.template_standardise
         if self._ts:
@@ -545,16 +544,19 @@ class FastEngine:
 
     def frame_evidence(self, template: int) -> float:
         """``MPFEngine.frame_evidence`` over the newest frame's active templates."""
-        newest = getattr(self, '_newest', None)
-        return float('nan') if newest is None else frame_evidence(
-            newest[1], template, self.config.confidence_radius, self.segments, newest[0])
+        idx, emission = getattr(self, '_newest', (None, None))
+        return float('nan') if idx is None else frame_evidence(
+            emission, template, self.config.confidence_radius, self.segments, idx)
 
     def _off_score(self) -> float:
-        off = None if self._filter is None else self._filter.off
-        return -np.inf if off is None else off.score
+        return -np.inf if self._filter is None or self._filter.off is None else \
+            self._filter.off.score
 
     def _off_probability(self) -> float:  # over all N templates and the off-route state
-        return self.belief().off_probability
+        final, idx, pure, evidence = self._last
+        scale, top = evidence / self.config.confidence_temperature, final.max()
+        rest = rest_weight(np.exp((final[pure] - top) * scale), idx.shape[0], self.n)
+        return off_probability(final, self._off_score(), scale, (self.n - idx.shape[0]) * rest)
 
     def belief(self) -> Belief | None:
         """The newest frame's posterior over all N templates (``posterior.Belief``): the
@@ -577,9 +579,7 @@ class FastEngine:
         z = np.exp((final - final.max()) * scale)
         w = np.full(self.n, rest_weight(z[pure], idx.shape[0], self.n))
         w[idx] = z
-        off = self._off_score()
-        return Belief(w, segments=self.segments,
-                      off=(off - final.max()) * scale if np.isfinite(off) else -np.inf)
+        return Belief(w, segments=self.segments, off=(self._off_score() - final.max()) * scale)
 
     def _window_mode(self, final, idx, pure, evidence) -> int:
         cfg = self.config

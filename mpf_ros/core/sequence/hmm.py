@@ -11,7 +11,7 @@ from fractions import Fraction
 
 import numpy as np
 
-from mpf_ros.core.sequence.offroute import OffRoute
+from mpf_ros.core.sequence.offroute import OffRoute, entry_table, walk_costs, walked_off
 
 
 def normalise_observation(d: np.ndarray, eps: float = 0.001, o_thresh: float = 0.5) -> np.ndarray:
@@ -423,8 +423,7 @@ class SpeedFilter:
         # the templates from which a step of d walks past the end of their segment (into
         # the off-route state), per step d
         last = np.full(self.n, self.n - 1) if self.segments is None else self.segments.last
-        room = last - np.arange(self.n)
-        self._tails = {d: np.flatnonzero(room < d) for d in range(1, int(v_max) + 1)}
+        self._walk = walk_costs(entry_table(self.entries), last - np.arange(self.n))
         self.reset()
 
     def entered(self, prev: np.ndarray, out: np.ndarray | None = None,
@@ -561,24 +560,13 @@ class SpeedFilter:
         walked = -np.inf
         if self.off is not None:
             source = max(source, self.off.score + self.off.log_return)
-            walked = self._walked_off(kept)
+            walked = walked_off(kept, *self._walk)
         np.maximum(cur, source, out=cur)
         add_frame(self, cur, emission, weight, stop_cost, move_cost)
         self._note_best(cur)
         if self.off is not None:
             self.off.step(best, walked, weight)
         return cur
-
-    def _walked_off(self, kept: np.ndarray) -> float:
-        """The best score with which a path steps past the end of its segment this frame
-        (``offroute.OffRoute``: it walked off the mapped stretch)."""
-        best = -np.inf
-        for i, steps in enumerate(self.entries):
-            for d, cost in steps:
-                tail = self._tails.get(d)
-                if tail is not None and tail.size:
-                    best = max(best, float(kept[i][tail].max()) + cost)
-        return best
 
     def _segment_entries(self, cur: np.ndarray, kept: np.ndarray) -> None:
         """Enter the first templates of every segment after the first from their own segment

@@ -82,33 +82,51 @@ class OffRoute:
         return self.previous(0) if self.t >= 0 else -np.inf
 
 
-def walked_off(kept: np.ndarray, entries, last: np.ndarray, idx: np.ndarray | None = None
-               ) -> float:
+def entry_table(entries) -> tuple[np.ndarray, np.ndarray]:
+    """Each state's ``(step, log cost)`` pairs (``SpeedFilter.entries``) as two
+    ``(states, E)`` arrays (steps padded with -1, costs with -inf)."""
+    width = max(len(e) for e in entries)
+    steps = np.full((len(entries), width), -1)
+    costs = np.full((len(entries), width), -np.inf)
+    for i, e in enumerate(entries):
+        for j, (d, c) in enumerate(e):
+            steps[i, j], costs[i, j] = d, c
+    return steps, costs
+
+
+def walk_costs(table: tuple[np.ndarray, np.ndarray], room: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray]:
+    """``(near, cost)``: the templates from which some step walks past the end of their
+    segment (``room``: how far each template is from its segment's end), and for each state
+    ``(states, len(near))`` the best log cost of such a step from there (``-inf``: none);
+    ``table`` from ``entry_table``."""
+    steps, costs = table
+    near = np.flatnonzero(room < steps.max())
+    over = steps[:, :, None] > room[near][None, None, :]
+    return near, np.where(over, costs[:, :, None], -np.inf).max(axis=1)
+
+
+def walked_off(kept: np.ndarray, near: np.ndarray, cost: np.ndarray) -> float:
     """The best score with which a path steps past the end of its segment this frame:
-    ``kept`` ``(states, K)`` the scores each state is entered with (``SpeedFilter.entered``)
-    at the templates ``idx`` (None: all N), ``entries`` each state's ``(step, log cost)``
-    pairs, ``last`` the last template of each template's segment ``(N,)``."""
-    at = np.arange(kept.shape[1]) if idx is None else idx
-    room = last[at] - at  # how far each template is from its segment's end
-    best = -np.inf
-    for i, steps in enumerate(entries):
-        for d, cost in steps:
-            if d <= 0:
-                continue
-            over = room < d
-            if over.any():
-                best = max(best, float(kept[i][over].max()) + cost)
-    return best
+    ``kept`` ``(states, K)`` the scores each state is entered with (``SpeedFilter.entered``),
+    ``near`` and ``cost`` from ``walk_costs`` over the same K templates."""
+    if near.size == 0:
+        return -np.inf
+    return float((kept[:, near] + cost).max())
 
 
-def off_probability(final: np.ndarray, off: float, scale: float) -> float:
+def off_probability(final: np.ndarray, off: float, scale: float, rest: float = 0.0) -> float:
     """The posterior probability of the off-route state beside the map's ``final`` scores,
-    read at ``scale`` (evidence / temperature, as the confidence reads them)."""
+    read at ``scale`` (evidence / temperature, as the confidence reads them). ``rest``: the
+    weight of templates ``final`` does not hold (the fast path's inactive ones), relative to
+    the best of ``final``."""
     if not np.isfinite(off):
         return 0.0
-    top = max(float(np.max(final)), float(off))
+    best = float(np.max(final))
+    top = max(best, float(off))
     z_off = math.exp((off - top) * scale)
-    total = float(np.exp((np.asarray(final, np.float64) - top) * scale).sum()) + z_off
+    total = float(np.exp((np.asarray(final, np.float64) - top) * scale).sum()) + z_off + \
+        rest * math.exp((best - top) * scale)
     return z_off / total if total > 0 else 0.0
 
 

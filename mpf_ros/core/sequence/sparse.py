@@ -10,7 +10,7 @@ import numpy as np
 from mpf_ros.core.config import EngineConfig
 from mpf_ros.core.decide.confidence import discounted, hindsight_evidence, new_hindsight
 from mpf_ros.core.sequence.engine import NOT_LOCALIZED, MatchResult, MPFEngine, localized_result
-from mpf_ros.core.sequence.offroute import OffRoute, walked_off
+from mpf_ros.core.sequence.offroute import OffRoute, entry_table, walk_costs, walked_off
 from mpf_ros.core.sequence.hmm import SpeedFilter, add_frame, step_costs
 
 class SparseFilter:
@@ -40,6 +40,7 @@ class SparseFilter:
             config.off_route_level, float(np.log(config.eps)), -float(np.log(max(n, 1))),
             self.memory, self.history)
         self._last = np.full(n, n - 1) if self.segments is None else self.segments.last
+        self._table = entry_table(self.entries)
         self.reset()
 
     def reset(self) -> None:
@@ -85,7 +86,7 @@ class SparseFilter:
             source, walked = best + self.log_eps, -np.inf
             if self.off is not None:  # the return from off the route, and the walk into it
                 source = max(source, self.off.score + self.off.log_return)
-                walked = walked_off(kept, self.entries, self._last, pidx)
+                walked = walked_off(kept, *walk_costs(self._table, self._last[pidx] - pidx))
             np.maximum(cur, source, out=cur)
             add_frame(self, cur, emission, weight, stop_cost, move_cost)
             if self.off is not None:
